@@ -1,0 +1,1 @@
+"""Attacks on the target's observed history (installed as ``trajrobust.attacks``)."""

@@ -1,0 +1,1 @@
+"""Imports the built-in attacks so their decorators register them."""

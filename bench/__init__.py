@@ -1,0 +1,7 @@
+"""trajrobust: a reproducible benchmark of adversarial robustness for trajectory prediction.
+
+Import names: ``trajrobust`` (this folder, ``bench/`` in the repository), ``trajrobust.attacks``,
+``trajrobust.defenses`` and ``trajrobust.datasets``. The plugin API is :mod:`trajrobust.api`.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""The LaneGCN-style predictor and the SSAT head."""

@@ -1,0 +1,125 @@
+"""Presets: every size, width and budget that differs between a CI smoke run and the paper.
+
+``smoke`` runs in seconds (CI), ``quick`` in minutes on two cores, ``paper`` at the paper's scale
+(LaneGCN's published widths, full splits, Zhang et al.'s evaluation attack) for a GPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    width: int = 128  # LaneGCN's n_actor = n_map = 128
+    num_scales: int = 6  # pre/suc dilations 1, 2, 4, ..., 32
+    num_modes: int = 6
+    actor_blocks: tuple[int, ...] = (32, 64, 128)  # FPN channel widths (LaneGCN: 32, 64, 128)
+    map_layers: int = 4  # LaneGCN's MapNet has 4 fuse layers
+    fusion_layers: int = 2  # A2M/M2A/A2A rounds (LaneGCN: 2)
+    a2m_dist_m: float = 7.0
+    m2m_dist_m: float = 6.0
+    m2a_dist_m: float = 6.0
+    a2a_dist_m: float = 100.0
+    # SSAT head
+    z_gauss_dim: int = 16  # (ours) METHOD.md section 5
+    aae_hidden: int = 128
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class AttackBudget:
+    iterations: int
+    restarts: int
+    eps_m: float = 1.0
+    step: float = 0.1  # divided by 10 for ade/fde (the attack's step_scale)
+    patience: int = 20  # a restart stops when its best has not improved for more than this
+    min_grad_sum: float = 0.1  # ... or when sum |grad| falls below this
+    sign_gradient: bool = False  # Madry's sign-PGD instead of Zhang's raw gradient (ours)
+    subset: int | None = None  # attack a fixed seeded subset of the evaluation split (None = all)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int
+    batch_size: int
+    lr: float = 1e-3
+    lr_steps: tuple[int, ...] = ()  # epochs at which lr is divided by 10
+    weight_decay: float = 0.0
+    adv_epochs: int = 2  # adversarial fine-tuning epochs after the benign stage
+    adv_lr: float = 5e-4
+    aae_benign_epochs: int = 2  # benign fine-tuning of the SSAT AAE head on a trained extractor
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    sizes: dict[str, int | None]  # scenarios per split (None = the whole split)
+    model: ModelConfig
+    train: TrainConfig
+    eval_attack: AttackBudget
+    train_attack: AttackBudget
+    eval_batch_size: int = 64
+    torch_threads: int = 2
+    label_fraction: float = 1.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        return d
+
+    def with_overrides(self, **kw: Any) -> "Preset":
+        return replace(self, **kw)
+
+
+SMOKE = Preset(
+    name="smoke",
+    sizes={"train": 96, "val": 24, "test": 24},
+    model=ModelConfig(width=16, num_scales=3, actor_blocks=(8, 16), map_layers=1, fusion_layers=1,
+                      z_gauss_dim=4, aae_hidden=16),
+    train=TrainConfig(epochs=2, batch_size=16, lr=2e-3, adv_epochs=1, aae_benign_epochs=1),
+    eval_attack=AttackBudget(iterations=5, restarts=2, subset=16),
+    train_attack=AttackBudget(iterations=2, restarts=1),
+    eval_batch_size=32, torch_threads=1,
+)
+
+QUICK = Preset(
+    name="quick",
+    sizes={"train": 2400, "val": 200, "test": 300},
+    model=ModelConfig(width=48, num_scales=4, actor_blocks=(16, 32, 48), map_layers=2, fusion_layers=1,
+                      z_gauss_dim=16, aae_hidden=64),
+    train=TrainConfig(epochs=14, batch_size=32, lr=2e-3, lr_steps=(11,), adv_epochs=2, adv_lr=5e-4,
+                      aae_benign_epochs=2),
+    eval_attack=AttackBudget(iterations=30, restarts=3, subset=120),
+    train_attack=AttackBudget(iterations=5, restarts=1),
+    eval_batch_size=60, torch_threads=2,
+)
+
+PAPER = Preset(
+    name="paper",
+    sizes={"train": None, "val": None, "test": None},
+    model=ModelConfig(),  # LaneGCN's published widths
+    train=TrainConfig(epochs=36, batch_size=32, lr=1e-3, lr_steps=(32,), adv_epochs=6, adv_lr=1e-4,
+                      aae_benign_epochs=6),
+    eval_attack=AttackBudget(iterations=100, restarts=10, subset=2000),  # Zhang et al.'s settings
+    train_attack=AttackBudget(iterations=10, restarts=1),
+    eval_batch_size=64, torch_threads=8,
+    extra={"synthetic_sizes": {"train": 40000, "val": 4000, "test": 4000}},
+)
+
+PRESETS: dict[str, Preset] = {p.name: p for p in (SMOKE, QUICK, PAPER)}
+
+
+def get_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,1 @@
+"""MLflow tracking, the matrix, tables and the leaderboard."""

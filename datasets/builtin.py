@@ -1,0 +1,3 @@
+"""Imports the built-in datasets so their decorators register them."""
+
+from trajrobust.datasets import synthetic  # noqa: F401

@@ -1,0 +1,1 @@
+"""Defenses: how a model is trained and run (installed as ``trajrobust.defenses``)."""

@@ -1,0 +1,1 @@
+"""Imports the built-in defenses so their decorators register them."""
