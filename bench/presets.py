@@ -22,6 +22,9 @@ class ModelConfig:
     m2m_dist_m: float = 6.0
     m2a_dist_m: float = 6.0
     a2a_dist_m: float = 100.0
+    # (ours) the head regresses per-step displacements summed into positions; False = LaneGCN's
+    # direct positions
+    cumulative_output: bool = True
     # SSAT head
     z_gauss_dim: int = 16  # (ours) METHOD.md section 5
     aae_hidden: int = 128

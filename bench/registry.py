@@ -45,6 +45,7 @@ class Registry(Generic[T]):
 
     # -- registration -------------------------------------------------------------------------
     def add(self, name: str, obj: T, source: str | None = None) -> T:
+        self._ensure_loaded()  # so a clash with a built-in is caught whenever it is registered
         source = source or self._loading_source or BUILTIN
         if name in self._entries:
             prev = self._entries[name]

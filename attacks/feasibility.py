@@ -1,0 +1,131 @@
+"""Feasibility of a perturbed history: Zhang et al.'s theta scaling, vectorised (METHOD.md section 3).
+
+Zhang's ``hard_constraint`` (AdvTrajectoryPrediction, ``prediction/attack/constraint.py``) tries
+theta = 1.00, 0.99, ... one after another until theta * delta passes every check. Here every
+candidate of every row is checked at once: the (rows x 99 candidates x frames) tensor of perturbed
+histories goes through the finite differences of
+:func:`trajrobust.datasets.limits.motion_profile` in float64, and the largest passing theta per row
+is picked with one ``argmax``. There is no Python loop over thetas or rows.
+
+Checks on ``x = hist + theta * delta`` (the perturbed *observed* history only):
+
+- per-frame deviation ``||theta * delta_t|| <= eps`` (also on ``x - hist`` as the model receives it,
+  so a float32 input never exceeds eps through rounding);
+- speed, |lon_acc|, |lat_acc|, |lon_jerk|, |lat_jerk| within the limits, each limit raised per row
+  to the benign history's own maximum where that is higher (so theta = 0 is always feasible).
+
+A row where no candidate passes gets theta = 0: the result counts a zero perturbation.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from trajrobust.datasets.limits import LIMIT_NAMES, PhysicalLimits
+
+#: The candidate scalings, largest first: 1.00, 0.99, ..., 0.02 (Zhang stops at 0.01 unchecked).
+THETAS = torch.arange(100, 1, -1, dtype=torch.float64) / 100
+#: What the gradient step uses where no candidate passes (Zhang's last theta).
+FALLBACK_THETA = 0.01
+
+
+def motion_profile_torch(xy: torch.Tensor, dt: torch.Tensor | float) -> dict[str, torch.Tensor]:
+    """Torch twin of :func:`trajrobust.datasets.limits.motion_profile` for xy (..., T, 2).
+
+    v = diff(x)/dt, a = diff(v)/dt, j = diff(a)/dt; u = v/|v|, right normal r = (u_y, -u_x);
+    lon_acc[i] = |u[i].a[i]|, lat_acc[i] = |r[i].a[i]|, lon_jerk[i] = |u[i].j[i]|,
+    lat_jerk[i] = |r[i].j[i]| (i indexes the first of the differenced frames, as Zhang's
+    ``get_metrics``). ``dt`` is a scalar or has the shape of ``xy[..., 0, 0]``.
+    """
+    dt = torch.as_tensor(dt, dtype=xy.dtype, device=xy.device)
+    if dt.ndim:
+        dt = dt[..., None, None]
+    v = (xy[..., 1:, :] - xy[..., :-1, :]) / dt
+    a = (v[..., 1:, :] - v[..., :-1, :]) / dt
+    j = (a[..., 1:, :] - a[..., :-1, :]) / dt
+    speed = torch.linalg.vector_norm(v, dim=-1)
+    u = v / speed.clamp_min(1e-9)[..., None]
+    ux, uy = u[..., 0], u[..., 1]
+    na, nj = a.shape[-2], j.shape[-2]
+    ax, ay, jx, jy = a[..., 0], a[..., 1], j[..., 0], j[..., 1]
+    return {
+        "speed": speed,
+        "lon_acc": (ux[..., :na] * ax + uy[..., :na] * ay).abs(),
+        "lat_acc": (uy[..., :na] * ax - ux[..., :na] * ay).abs(),
+        "lon_jerk": (ux[..., :nj] * jx + uy[..., :nj] * jy).abs(),
+        "lat_jerk": (uy[..., :nj] * jx - ux[..., :nj] * jy).abs(),
+    }
+
+
+def raised_limits(hist: torch.Tensor, dt: torch.Tensor, limits: PhysicalLimits) -> torch.Tensor:
+    """(N, 5) float64 limits per row (order of ``LIMIT_NAMES``): each limit raised to the benign
+    history's own maximum where that is higher, so the benign history (theta = 0) always passes."""
+    if hist.shape[-2] < 4:
+        raise ValueError(f"feasibility needs at least 4 observed frames for jerk, got {hist.shape[-2]}")
+    prof = motion_profile_torch(hist.double(), dt.double())
+    base = torch.tensor([getattr(limits, k) for k in LIMIT_NAMES], dtype=torch.float64, device=hist.device)
+    own = torch.stack([prof[k].amax(dim=-1) for k in LIMIT_NAMES], dim=-1)
+    return torch.maximum(base, own)
+
+
+def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, eps: float,
+                   limits: torch.Tensor, thetas: torch.Tensor | None = None) -> torch.Tensor:
+    """Largest theta in ``thetas`` (default :data:`THETAS`, descending) with ``hist + theta * delta``
+    feasible.
+
+    hist, delta: (N, T, 2) in the model's dtype (the perturbed candidates are formed in that dtype,
+    exactly as the model will receive them, then checked in float64); dt: (N,); limits: (N, 5)
+    from :func:`raised_limits`. Returns (N,) float64, 0 where no candidate passes.
+
+    Same rule as :func:`motion_profile_torch` compared with the limits, written to be cheap (it runs
+    every attack iteration on rows x 99 candidates x frames): differences are not divided by dt,
+    the limits are multiplied by dt, dt^2, dt^3 instead; |u.a| <= L becomes (v.a)^2 <= L^2 |v|^2
+    (no square roots, no division); candidates above eps / max_t ||delta_t|| for every row are
+    skipped, as the deviation check rejects them anyway.
+    """
+    th = (THETAS if thetas is None else thetas).to(device=hist.device, dtype=torch.float64)
+    delta64 = delta.double()
+    hist64 = hist.double()
+    dnorm = torch.linalg.vector_norm(delta64, dim=-1).amax(-1)  # (N,)
+    # the deviation check is monotone in theta: drop candidates no row can pass
+    th_dev = eps / dnorm.clamp_min(1e-300)
+    k0 = int((th > th_dev.max()).sum())
+    zero = torch.zeros((), dtype=torch.float64, device=hist.device)
+    if k0 == th.numel():
+        return zero.expand(hist.shape[0]).clone()
+    th = th[k0:]
+    x = (hist[:, None] + th.to(hist.dtype)[None, :, None, None] * delta[:, None]).double()  # (N, C, T, 2)
+    ok = th[None, :] <= th_dev[:, None]  # per-frame ||theta * delta_t|| <= eps
+    ok &= ((x - hist64[:, None]).square().sum(-1) <= eps * eps).all(-1)  # ... as the model receives it
+    dt = dt.double()
+    sc = torch.stack([dt, dt * dt, dt * dt, dt ** 3, dt ** 3], -1) * limits  # limits in per-frame units
+    sq = (sc * sc)[:, None, None, :]  # (N, 1, 1, 5)
+    v = x[..., 1:, :] - x[..., :-1, :]
+    a = v[..., 1:, :] - v[..., :-1, :]
+    j = a[..., 1:, :] - a[..., :-1, :]
+    vx, vy = v[..., 0], v[..., 1]
+    v2 = vx * vx + vy * vy  # (N, C, T-1)
+    ok &= (v2 <= sq[..., 0]).all(-1)
+    na, nj = a.shape[-2], j.shape[-2]
+    for q, n_q, lon, lat in ((a, na, 1, 2), (j, nj, 3, 4)):
+        ux, uy, w2 = vx[..., :n_q], vy[..., :n_q], v2[..., :n_q]
+        qx, qy = q[..., 0], q[..., 1]
+        ok &= ((ux * qx + uy * qy).square() <= sq[..., lon] * w2).all(-1)
+        ok &= ((uy * qx - ux * qy).square() <= sq[..., lat] * w2).all(-1)
+    first = ok.to(torch.uint8).argmax(dim=1)  # thetas are descending: the first pass is the largest
+    return torch.where(ok.any(dim=1), th[first], zero)
+
+
+def violations(xy: torch.Tensor, hist: torch.Tensor, dt: torch.Tensor, eps: float,
+               limits: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per row, how far ``xy`` (N, T, 2) exceeds each check (<= 0 means it passes), float64.
+
+    For reports and the contract suite: ``deviation`` is max_t ||xy_t - hist_t|| - eps and each
+    kinematic entry is max over frames of the quantity minus its (raised) limit.
+    """
+    xy64, hist64 = xy.double(), hist.double()
+    out = {"deviation": torch.linalg.vector_norm(xy64 - hist64, dim=-1).amax(-1) - eps}
+    prof = motion_profile_torch(xy64, dt.double())
+    for i, name in enumerate(LIMIT_NAMES):
+        out[name] = prof[name].amax(-1) - limits[:, i]
+    return out

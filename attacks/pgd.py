@@ -1,0 +1,305 @@
+"""The shared attack optimiser: Zhang et al.'s gradient ascent with theta scaling, batched.
+
+Zhang et al., CVPR 2022 (https://arxiv.org/abs/2201.05057), code AdvTrajectoryPrediction,
+``prediction/attack/gradient.py`` (``GradientAttacker.run``); METHOD.md section 3 is the authority.
+Per restart r of a scenario (a "row"), for up to ``budget.iterations`` iterations:
+
+1. theta = largest of {1.00, ..., 0.02} with ``hist + theta * delta`` feasible
+   (:mod:`trajrobust.attacks.feasibility`); none passes -> the result counts theta = 0, the step
+   below uses 0.01 (Zhang's last value).
+2. objective J = ``attack.objective(predictor(batch, hist + theta * delta).top(), truth)`` with theta
+   a constant, so dJ/d(delta) = theta * dJ/d(input).
+3. best tracking: the row's counted objective (J where feasible, else the benign objective, since a
+   zero perturbation is what counts) replaces the row's best when strictly larger.
+4. delta <- delta + step * grad (raw gradient; its sign with ``budget.sign_gradient``), with
+   step = ``budget.step * attack.step_scale``.
+5. the row stops when its own best counted objective has not improved for more than
+   ``budget.patience`` iterations, or when sum |grad| < ``budget.min_grad_sum``.
+
+delta starts uniformly in [-eps, eps]^2 per frame, drawn from a generator keyed by
+(seed, scenario id, restart), so neither batch size nor order changes a result. The best over
+restarts is the first restart reaching the largest best (as Zhang's sequential loop keeps it).
+
+Batching: all rows (scenarios x restarts) go through the predictor together; stopped rows are
+dropped from the forward pass (the batch is re-selected only when the active set changes). The
+reference path (``restarts_batched=False``) runs every scenario alone, its restarts one after
+another, as Zhang's code does; both share :func:`_optimise`, so they differ only in batching.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from dataclasses import dataclass, fields
+from typing import Iterator, Sequence
+
+import torch
+
+from trajrobust.api import Attack, Predictor
+from trajrobust.attacks.feasibility import FALLBACK_THETA, feasible_theta, raised_limits
+from trajrobust.batch import Batch
+from trajrobust.datasets.limits import PhysicalLimits
+from trajrobust.hashing import stable_hash
+from trajrobust.metrics import Truth, directions
+from trajrobust.presets import AttackBudget
+
+
+@dataclass
+class AttackResult:
+    """Per scenario (B rows, in the order of the attacked batch).
+
+    ``adv_hist`` is exactly the history the model saw when it produced ``objective`` (the batch's
+    dtype); ``delta = adv_hist - hist`` in float64. Where no perturbation beat the benign history,
+    ``adv_hist`` equals ``batch.hist``, ``theta`` is 0 and ``restart`` is -1.
+    """
+
+    adv_hist: torch.Tensor  # (B, Th, 2) benign hist + theta * delta of the best feasible perturbation
+    delta: torch.Tensor  # (B, Th, 2) float64, the perturbation applied (adv_hist - hist)
+    theta: torch.Tensor  # (B,) float64 scaling of the best perturbation (0 = benign kept)
+    objective: torch.Tensor  # (B,) float64 best objective (>= benign_objective)
+    benign_objective: torch.Tensor  # (B,) float64
+    iterations: torch.Tensor  # (B,) long, iterations run, summed over the scenario's restarts
+    limited: torch.Tensor  # (B,) bool, theta < 1 (the bound or the limits scaled the best one down)
+    restart: torch.Tensor  # (B,) long, restart of the best perturbation (-1 = benign kept)
+
+    @property
+    def deviation_m(self) -> torch.Tensor:
+        """(B,) mean over frames of ||theta * delta_t|| (the effective deviation)."""
+        return torch.linalg.vector_norm(self.delta, dim=-1).mean(-1)
+
+    def select(self, idx: torch.Tensor | Sequence[int]) -> "AttackResult":
+        idx = torch.as_tensor(idx, dtype=torch.long, device=self.theta.device)
+        return AttackResult(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+
+    @staticmethod
+    def cat(parts: Sequence["AttackResult"]) -> "AttackResult":
+        return AttackResult(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(AttackResult)})
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers the callers share
+
+def resolve_attack(attack: Attack | type[Attack] | str) -> Attack:
+    """An Attack instance from an instance, a subclass or a registered name."""
+    if isinstance(attack, str):
+        from trajrobust.registry import ATTACKS
+
+        attack = ATTACKS.get(attack)
+    if isinstance(attack, type):
+        if not issubclass(attack, Attack):
+            raise TypeError(f"{attack!r} is not a subclass of trajrobust.api.Attack")
+        attack = attack()
+    if not isinstance(attack, Attack):
+        raise TypeError(f"expected an Attack, its class or its registered name, got {type(attack).__name__}")
+    return attack
+
+
+def truth_of(batch: Batch) -> Truth:
+    """The benign truth of a batch (directions of travel from the benign history, METHOD.md s. 2)."""
+    return directions(batch.fut, batch.hist[:, -1], batch.heading, batch.hist[:, -2])
+
+
+def attack_success(attack: Attack, benign_metric: torch.Tensor, adv_metric: torch.Tensor, tau: float = 0.5,
+                   absolute: float | None = None) -> torch.Tensor:
+    """(B,) bool: did the attack succeed (METHOD.md section 3, "Success")?
+
+    Default (ours): the attacked metric moved by more than ``tau`` metres in the attacked direction,
+    ``sign * (adv - benign) > tau`` with ``sign = attack.metric_sign``. With ``absolute`` set, the
+    paper's reading instead: ``sign * adv > absolute``. NaN metrics (no direction of travel) are
+    never a success.
+    """
+    sign = float(attack.metric_sign)
+    adv = adv_metric.double()
+    if absolute is not None:
+        return (sign * adv > absolute) & torch.isfinite(adv)
+    gain = sign * (adv - benign_metric.double())
+    return (gain > tau) & torch.isfinite(gain)
+
+
+def subset_indices(scenario_ids: Sequence[str], subset: int | None, seed: int) -> list[int]:
+    """A fixed, seeded subset of ``subset`` scenarios, independent of the list's order (sorted)."""
+    if subset is None or subset >= len(scenario_ids):
+        return list(range(len(scenario_ids)))
+    keys = [stable_hash({"attack_subset": seed, "scenario": sid}) for sid in scenario_ids]
+    return sorted(sorted(range(len(scenario_ids)), key=lambda i: (keys[i], i))[:subset])
+
+
+def start_seed(seed: int, scenario_id: str, restart: int) -> int:
+    """Seed of the generator of one restart's random start (63 bits of a stable hash)."""
+    return int(stable_hash({"seed": int(seed), "scenario": str(scenario_id), "restart": int(restart)}), 16) & (2**63 - 1)
+
+
+def random_starts(scenario_ids: Sequence[str], restarts: Sequence[int], t_hist: int, eps: float, seed: int,
+                  device: torch.device | str = "cpu") -> torch.Tensor:
+    """(rows, Th, 2) float64 starts, uniform in [-eps, eps]^2 per frame, one generator per row."""
+    out = torch.empty((len(scenario_ids), t_hist, 2), dtype=torch.float64)
+    g = torch.Generator()
+    for i, (sid, r) in enumerate(zip(scenario_ids, restarts)):
+        g.manual_seed(start_seed(seed, sid, r))
+        out[i] = torch.rand((t_hist, 2), generator=g, dtype=torch.float64)
+    return (out * (2 * eps) - eps).to(device)
+
+
+def _modules(predictor: object) -> list[torch.nn.Module]:
+    if isinstance(predictor, torch.nn.Module):
+        return [predictor]
+    found = []
+    for attr in ("model", "module", "net"):
+        m = getattr(predictor, attr, None)
+        if isinstance(m, torch.nn.Module):
+            found.append(m)
+    return found
+
+
+@contextmanager
+def eval_mode(predictor: object) -> Iterator[None]:
+    """Put the predictor's model(s) in eval mode; restore every submodule's mode afterwards.
+
+    Works for an ``nn.Module`` or an object with a ``model`` attribute (e.g. ``DefendedPredictor``).
+    """
+    roots = _modules(predictor)
+    saved = [(m, m.training) for root in roots for m in root.modules()]
+    for root in roots:
+        root.eval()
+    try:
+        yield
+    finally:
+        for m, mode in saved:
+            m.training = mode
+
+
+# ---------------------------------------------------------------------------------------------
+# The optimiser
+
+@dataclass
+class _Rows:
+    """Best per row (scenario x restart) after :func:`_optimise`."""
+
+    objective: torch.Tensor  # (R,) float64, starts at the benign objective
+    theta: torch.Tensor  # (R,) float64, 0 = benign kept
+    adv_hist: torch.Tensor  # (R, Th, 2) model dtype
+    found: torch.Tensor  # (R,) bool, something beat the benign objective
+    iterations: torch.Tensor  # (R,) long
+
+
+def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Truth, attack: Attack,
+              budget: AttackBudget, lim: torch.Tensor, benign: torch.Tensor, delta0: torch.Tensor) -> _Rows:
+    """Gradient ascent for independent rows; row i attacks scenario ``scen[i]`` of ``batch``.
+
+    lim (R, 5) raised limits and benign (R,) objective per row; delta0 (R, Th, 2) random starts.
+    """
+    dtype = batch.hist.dtype
+    hist = batch.hist[scen]
+    dt = batch.dt[scen].double()
+    n_rows = scen.shape[0]
+    step = float(budget.step) * float(attack.step_scale)
+    delta = delta0.to(dtype).clone()
+    best = _Rows(objective=benign.clone(), theta=torch.zeros_like(benign), adv_hist=hist.clone(),
+                 found=torch.zeros(n_rows, dtype=torch.bool, device=hist.device),
+                 iterations=torch.zeros(n_rows, dtype=torch.long, device=hist.device))
+    local_best = torch.full_like(benign, -torch.inf)
+    stall = torch.zeros(n_rows, dtype=torch.long, device=hist.device)
+    active = torch.arange(n_rows, device=hist.device)
+    sub = None
+    for _ in range(int(budget.iterations)):
+        if active.numel() == 0:
+            break
+        if sub is None:  # the active set changed: re-select once, not every iteration
+            sub, t_sub = batch.select(scen[active]), truth.select(scen[active])
+            h_sub, dt_sub, lim_sub, ben_sub = hist[active], dt[active], lim[active], benign[active]
+            full = active.numel() == n_rows
+        d = delta if full else delta[active]
+        with torch.no_grad():
+            theta = feasible_theta(h_sub, d, dt_sub, budget.eps_m, lim_sub)
+        feasible = theta > 0
+        th_use = torch.where(feasible, theta, torch.full_like(theta, FALLBACK_THETA)).to(dtype)
+        d_req = d.detach().requires_grad_(True)
+        with torch.enable_grad():
+            x = h_sub + th_use[:, None, None] * d_req
+            obj = attack.objective(predictor(sub, x).top(), t_sub)
+            if obj.shape != (d.shape[0],):
+                raise ValueError(f"attack {attack.name!r}: objective returned shape {tuple(obj.shape)}, "
+                                 f"expected ({d.shape[0]},)")
+            (grad,) = torch.autograd.grad(obj.sum(), d_req)
+        with torch.no_grad():
+            counted = torch.where(feasible, obj.detach().double(), ben_sub)
+            better = counted > best.objective[active]
+            if bool(better.any()):
+                idx = active[better]
+                best.objective[idx] = counted[better]
+                best.theta[idx] = theta[better]
+                best.adv_hist[idx] = x.detach()[better]
+                best.found[idx] = True
+            improved = counted > local_best[active]
+            local_best[active] = torch.where(improved, counted, local_best[active])
+            stall[active] = torch.where(improved, torch.zeros_like(stall[active]), stall[active] + 1)
+            best.iterations[active] += 1
+            g_sum = grad.abs().sum(dim=(1, 2)).double()
+            upd = grad.sign() if budget.sign_gradient else grad
+            if full:
+                delta = d + step * upd
+            else:
+                delta[active] = d + step * upd
+            stop = (stall[active] > budget.patience) | (g_sum < budget.min_grad_sum)
+            if bool(stop.any()):
+                active = active[~stop]
+                sub = None
+    return best
+
+
+def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack] | str, budget: AttackBudget,
+               limits: PhysicalLimits, *, seed: int, truth: Truth | None = None,
+               restarts_batched: bool = True) -> AttackResult:
+    """Attack every scenario of ``batch`` (METHOD.md section 3); see the module docstring.
+
+    ``predictor(batch, hist)`` is the defense's whole inference path (differentiable in hist);
+    ``truth`` defaults to :func:`truth_of` ``(batch)`` (benign). ``budget.subset`` is not applied
+    here: pick the scenarios first (:func:`subset_indices`). ``restarts_batched=False`` is the
+    reference path (one scenario at a time, restarts one after another) for ``bench perf attack``.
+    """
+    attack = resolve_attack(attack)
+    if not bool(batch.has_fut.all()):
+        bad = [sid for sid, ok in zip(batch.scenario_id, batch.has_fut.tolist()) if not ok]
+        raise ValueError(f"attack {attack.name!r} needs the true future; scenarios without one: {bad[:5]}")
+    if budget.restarts < 1 or budget.iterations < 0:
+        raise ValueError(f"attack budget needs restarts >= 1 and iterations >= 0, got {budget}")
+    truth = truth_of(batch) if truth is None else truth
+    b, r, th = batch.size, int(budget.restarts), batch.hist.shape[1]
+    dev = batch.hist.device
+    lim = raised_limits(batch.hist, batch.dt, limits)  # (B, 5)
+    with eval_mode(predictor):
+        if restarts_batched:
+            with torch.no_grad():
+                benign = attack.objective(predictor(batch, batch.hist).top(), truth).double()
+            scen = torch.arange(b, device=dev).repeat_interleave(r)
+            starts = random_starts([batch.scenario_id[i] for i in scen.tolist()], list(range(r)) * b, th,
+                                   budget.eps_m, seed, dev)
+            rows = _optimise(predictor, batch, scen, truth, attack, budget, lim[scen], benign[scen], starts)
+        else:
+            benign, parts = [], []
+            for i in range(b):
+                one, t_one = batch.select([i]), truth.select(torch.tensor([i], device=dev))
+                with torch.no_grad():
+                    ben = attack.objective(predictor(one, one.hist).top(), t_one).double()
+                benign.append(ben)
+                zero = torch.zeros(1, dtype=torch.long, device=dev)
+                for k in range(r):
+                    start = random_starts([batch.scenario_id[i]], [k], th, budget.eps_m, seed, dev)
+                    parts.append(_optimise(predictor, one, zero, t_one, attack, budget, lim[i:i + 1], ben, start))
+            benign = torch.cat(benign)
+            rows = _Rows(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Rows)})
+    return _reduce(batch, rows, benign, b, r)
+
+
+def _reduce(batch: Batch, rows: _Rows, benign: torch.Tensor, b: int, r: int) -> AttackResult:
+    """Best restart per scenario: the first reaching the largest best (Zhang's strict '>')."""
+    obj = rows.objective.view(b, r)
+    k = obj.argmax(dim=1)  # argmax returns the first maximum
+    ar = torch.arange(b, device=obj.device)
+    pick = ar * r + k
+    found = rows.found[pick]
+    adv = rows.adv_hist[pick]
+    theta = rows.theta[pick]
+    return AttackResult(
+        adv_hist=adv, delta=adv.double() - batch.hist.double(), theta=theta, objective=obj[ar, k],
+        benign_objective=benign, iterations=rows.iterations.view(b, r).sum(1), limited=theta < 1,
+        restart=torch.where(found, k, torch.full_like(k, -1)))

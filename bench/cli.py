@@ -1,0 +1,197 @@
+"""The ``bench`` command line.
+
+    bench run --defense ssat --train-attack ade --test-attack all      # train (or load) and evaluate
+    bench list [datasets|attacks|defenses]                             # what is registered, and from where
+    bench data inspect|export ...                                      # real dataset adapters
+    bench perf attack|data ...                                         # speed benchmarks
+    bench matrix / bench tables / bench leaderboard                    # the generalization matrix and tables
+
+Options every command shares: ``--device``, ``--cache-dir`` (env ``TRAJROBUST_CACHE``),
+``--tracking-uri`` (env ``MLFLOW_TRACKING_URI``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from tabulate import tabulate
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
+    p.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("TRAJROBUST_CACHE", ".trajrobust_cache")),
+                   help="datasets and trained models (env TRAJROBUST_CACHE; default .trajrobust_cache)")
+    p.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"),
+                   help="MLflow store (env MLFLOW_TRACKING_URI; default sqlite:///mlflow.db)")
+
+
+def _run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default="synthetic", help="a registered dataset (bench list datasets)")
+    p.add_argument("--root", type=Path, default=None, help="the dataset's folder (real datasets)")
+    p.add_argument("--defense", default="original", help="a registered defense (bench list defenses)")
+    p.add_argument("--train-attack", default="ade",
+                   help="attack to train under (defenses that train under one); others are keyed 'none'")
+    p.add_argument("--test-attack", default="all", help="NAME[,NAME...] | all (the paper's three) | none")
+    p.add_argument("--preset", default="quick", choices=["smoke", "quick", "paper"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--label-fraction", type=float, default=None, help="share of semantic labels used in training")
+    p.add_argument("--on-error", default="raise", choices=["raise", "skip"], help="malformed dataset files")
+    p.add_argument("--splits", default=None, help="train,val,test folder names of a real dataset")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a defense option (repeatable), e.g. --option mixup_mode=ratio")
+    p.add_argument("--tau", type=float, default=0.5, help="attack success threshold in metres (default 0.5)")
+    p.add_argument("--export", type=Path, default=None, help="write DIR/<attack>.npz arrays")
+    p.add_argument("--no-track", action="store_true", help="do not log this run to MLflow")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def parse_options(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for it in items:
+        if "=" not in it:
+            raise SystemExit(f"bench: --option needs KEY=VALUE, got {it!r}")
+        k, v = it.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def run_config_from_args(args: argparse.Namespace):
+    from trajrobust.runner import RunConfig, parse_test_attacks
+
+    return RunConfig(dataset=args.dataset, root=args.root, defense=args.defense, train_attack=args.train_attack,
+                     test_attacks=parse_test_attacks(args.test_attack), preset=args.preset, seed=args.seed,
+                     device=args.device, cache_dir=args.cache_dir, export_dir=args.export,
+                     label_fraction=args.label_fraction, on_error=args.on_error,
+                     split_names=tuple(args.splits.split(",")) if args.splits else None,
+                     defense_options=parse_options(args.option), success_tau_m=args.tau, progress=not args.quiet)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from trajrobust.registry import DATASETS, DEFENSES
+    from trajrobust.runner import Runner
+
+    DATASETS.entry(args.dataset)
+    DEFENSES.entry(args.defense)
+    cfg = run_config_from_args(args)
+    runner = Runner(cfg)
+    result = runner.run()
+    print(format_result(result))
+    if cfg.export_dir is not None:
+        from trajrobust.export import write_exports
+
+        for path in write_exports(result, cfg.export_dir):
+            print(f"wrote {path}")
+    if not args.no_track:
+        try:
+            from trajrobust.tracking.store import log_run
+        except ImportError:
+            log_run = None
+        if log_run is not None:
+            run_id = log_run(result, tracking_uri=args.tracking_uri, epoch_log=runner.epoch_log)
+            print(f"tracked in {args.tracking_uri} (run {run_id})")
+    return 0
+
+
+def format_result(result) -> str:
+    cfg = result.config
+    lines = [f"dataset={cfg.dataset} defense={cfg.defense} train_attack={result.train_attack} preset={cfg.preset} "
+             f"seed={cfg.seed} model_key={result.model_key} parameters={result.num_parameters:,}"]
+    rows = []
+    for group, m in result.benign.items():
+        rows.append([group, m["scenarios"], m["ade"], m["fde"], m["lateral"], m["longitudinal"], m["min_ade"],
+                     m["min_fde"], m["miss"], m["cv_ade"], m["ade_over_cv"], m["min_ade_over_cv"]])
+    lines.append("\nBenign (test split, top-1 mode; cv = constant-velocity baseline, mean velocity of the last 0.5 s)")
+    lines.append(tabulate(rows, headers=["group", "n", "ADE", "FDE", "lat", "lon", "minADE6", "minFDE6", "miss",
+                                         "cv ADE", "ADE/cv", "minADE6/cv"], floatfmt=".3f"))
+    if result.attacks:
+        rows = []
+        for name, a in result.attacks.items():
+            rows.append([name, a["scenarios"], f"{a['ade_benign']:.3f} / {a['ade_adv']:.3f}",
+                         f"{a['fde_benign']:.3f} / {a['fde_adv']:.3f}",
+                         f"{a['lateral_benign']:.3f} / {a['lateral_adv']:.3f}",
+                         f"{a['longitudinal_benign']:.3f} / {a['longitudinal_adv']:.3f}",
+                         f"{a['success_rate']:.2f}", f"{a['limited_share']:.2f}", f"{a['effective_deviation_m']:.3f}",
+                         f"{a['seconds_per_scenario']:.3f}"])
+        lines.append("\nAttacked (seeded subset of the test split; benign / attacked)")
+        lines.append(tabulate(rows, headers=["attack", "n", "ADE", "FDE", "lateral", "longitudinal", "success",
+                                             "theta<1", "mean |theta*delta|", "s/scenario"]))
+    lines.append(f"\nwall time {result.wall_seconds:.1f}s (training/loading {result.train_seconds:.1f}s)")
+    return "\n".join(lines)
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from trajrobust.registry import REGISTRIES
+
+    kinds = [args.kind] if args.kind else list(REGISTRIES)
+    for kind in kinds:
+        reg = REGISTRIES[kind]
+        rows = [[e.name, e.source, (e.obj.__doc__ or "").strip().splitlines()[0] if e.obj.__doc__ else ""]
+                for e in reg.entries()]
+        print(f"{kind}:")
+        print(tabulate(rows, headers=["name", "source", "description"]))
+        for w in reg.plugin_warnings:
+            print(f"warning: {w}")
+        print()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bench", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("run", help="train (or load) a defense's model and evaluate it under attacks")
+    _run_args(p)
+    _common(p)
+    p.set_defaults(func=cmd_run)
+    p = sub.add_parser("list", help="registered datasets, attacks and defenses with their source")
+    p.add_argument("kind", nargs="?", choices=["datasets", "attacks", "defenses"])
+    p.set_defaults(func=cmd_list)
+    perf = sub.add_parser("perf", help="speed benchmarks").add_subparsers(dest="perf_command", required=True)
+    _add_optional(sub, perf)
+    return parser
+
+
+def _add_optional(sub, perf) -> None:
+    """Commands whose modules register their own parsers."""
+    from trajrobust import perfcli
+
+    perfcli.add_perf_attack_parser(perf, _common)
+    try:
+        from trajrobust import datacli
+    except ImportError:
+        datacli = None
+    if datacli is not None:
+        datacli.add_data_parser(sub)
+        datacli.add_perf_data_parser(perf)
+    try:
+        from trajrobust.tracking import cli as tracking_cli
+    except ImportError:
+        tracking_cli = None
+    if tracking_cli is not None:
+        tracking_cli.add_parsers(sub, _common)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (KeyError, ValueError, FileNotFoundError, RuntimeError) as exc:
+        # user errors (unknown names list the valid ones; bad files name file, row and problem)
+        if os.environ.get("TRAJROBUST_TRACEBACK"):
+            raise
+        print(f"bench: error: {exc}", file=sys.stderr)
+        print("(set TRAJROBUST_TRACEBACK=1 for the traceback)", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

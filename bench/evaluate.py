@@ -1,0 +1,160 @@
+"""Evaluation: benign metrics on the test split and attacked metrics on its seeded attack subset.
+
+Per-scenario results are a DataFrame (one row per scenario and attack, ``attack == "none"`` for
+benign) so tracking, tables and bootstrap intervals all read the same records.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+from trajrobust.api import ScenarioSet
+from trajrobust.hashing import stable_hash
+from trajrobust.metrics import Truth, constant_velocity, directions, per_scenario
+from trajrobust.presets import AttackBudget
+from trajrobust.train import batches
+
+METRICS = ("ade", "fde", "lateral", "longitudinal", "min_ade", "min_fde", "miss")
+
+
+def truth_of(batch) -> Truth:
+    return directions(batch.fut, batch.hist[:, -1], batch.heading, batch.hist[:, -2])
+
+
+def attack_subset(n: int, budget: AttackBudget, seed: int) -> np.ndarray:
+    """The fixed, seeded subset of scenario indices an evaluation attack runs on (sorted)."""
+    if budget.subset is None or budget.subset >= n:
+        return np.arange(n)
+    rng = np.random.default_rng(int(stable_hash({"attack_subset": seed, "n": n}), 16))
+    return np.sort(rng.choice(n, size=budget.subset, replace=False))
+
+
+def _groups(test_set: ScenarioSet, idx: np.ndarray) -> list[str]:
+    return [str(test_set.scenarios[i].diagnostics.get("maneuver_group", "all")) for i in idx]
+
+
+def evaluate_benign(predictor: Any, test_set: ScenarioSet, *, batch_size: int, num_scales: int,
+                    device: torch.device | str, progress: bool = True) -> pd.DataFrame:
+    """Top-mode metrics of the predictor and of the constant-velocity baseline, per scenario."""
+    rows = []
+    predictor.eval()
+    n_batches = -(-len(test_set) // batch_size)
+    for idx, b in tqdm(batches(test_set, batch_size, num_scales, device=device), total=n_batches,
+                       desc="benign evaluation", leave=False, disable=not progress):
+        with torch.no_grad():
+            p = predictor(b, b.hist)
+            truth = truth_of(b)
+            m = per_scenario(p.top().double(), p.traj.double(), truth)
+            cv = constant_velocity(b.hist.double(), b.fut.shape[1], b.dt.double())
+            mcv = per_scenario(cv, cv[:, None], truth)
+        ok = b.has_fut.cpu().numpy()
+        for k, i in enumerate(idx):
+            if not ok[k]:
+                continue
+            row = {"scenario_id": test_set.scenarios[i].scenario_id, "index": int(i),
+                   "group": _groups(test_set, [i])[0], "attack": "none"}
+            row.update({name: float(m[name][k]) for name in METRICS})
+            row.update({f"cv_{name}": float(mcv[name][k]) for name in ("ade", "fde")})
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+@dataclass
+class AttackOutcome:
+    records: pd.DataFrame  # per scenario: benign and attacked metrics, theta, deviation, success
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)  # the --export arrays
+    seconds: float = 0.0
+
+
+def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: str, budget: AttackBudget, *,
+                    seed: int, batch_size: int, num_scales: int, device: torch.device | str,
+                    tau_m: float = 0.5, progress: bool = True) -> AttackOutcome:
+    """Run one attack on the seeded subset of ``test_set`` and measure its effect."""
+    from trajrobust.attacks.pgd import attack_success, run_attack
+    from trajrobust.registry import ATTACKS
+
+    attack = ATTACKS.get(attack_name)()
+    usable = np.array([i for i, s in enumerate(test_set.scenarios) if s.has_future])
+    idx_all = usable[attack_subset(len(usable), budget, seed)]
+    sub = ScenarioSet(**{**test_set.__dict__, "scenarios": [test_set.scenarios[i] for i in idx_all]})
+    rows, arrays = [], {k: [] for k in ("scenario_id", "hist", "adv_hist", "fut", "pred_benign", "pred_adv", "theta")}
+    t0 = time.time()
+    n_batches = -(-len(sub) // batch_size)
+    for local_idx, b in tqdm(batches(sub, batch_size, num_scales, device=device), total=n_batches,
+                             desc=f"attack {attack_name}", leave=False, disable=not progress):
+        truth = truth_of(b)
+        res = run_attack(predictor, b, attack, budget, test_set.limits, seed=seed, truth=truth)
+        with torch.no_grad():
+            predictor.eval()
+            pb = predictor(b, b.hist)
+            pa = predictor(b, res.adv_hist)
+            mb = per_scenario(pb.top().double(), pb.traj.double(), truth)
+            ma = per_scenario(pa.top().double(), pa.traj.double(), truth)
+            mb_att = attack.metric(pb.top().double(), truth)
+            ma_att = attack.metric(pa.top().double(), truth)
+            success = attack_success(attack, mb_att, ma_att, tau=tau_m)
+        eff = (res.adv_hist - b.hist).norm(dim=-1).mean(-1)
+        anchor = b.anchor.cpu().numpy()[:, None]
+        for k, li in enumerate(local_idx):
+            i = int(idx_all[li])
+            row = {"scenario_id": test_set.scenarios[i].scenario_id, "index": i,
+                   "group": _groups(test_set, [i])[0], "attack": attack_name}
+            row.update({name: float(mb[name][k]) for name in METRICS})
+            row.update({f"adv_{name}": float(ma[name][k]) for name in METRICS})
+            row.update({"attack_metric_benign": float(mb_att[k]), "attack_metric_adv": float(ma_att[k]),
+                        "success": bool(success[k]), "theta": float(res.theta[k]),
+                        "limited": bool(res.limited[k]), "effective_deviation_m": float(eff[k]),
+                        "max_deviation_m": float((res.adv_hist - b.hist).norm(dim=-1).max(-1).values[k]),
+                        "iterations": int(res.iterations[k]), "objective": float(res.objective[k]),
+                        "benign_objective": float(res.benign_objective[k])})
+            rows.append(row)
+        arrays["scenario_id"] += list(b.scenario_id)
+        arrays["hist"].append(b.hist.double().cpu().numpy() + anchor)
+        arrays["adv_hist"].append(res.adv_hist.detach().double().cpu().numpy() + anchor)
+        arrays["fut"].append(b.fut.double().cpu().numpy() + anchor)
+        arrays["pred_benign"].append(pb.top().double().cpu().numpy() + anchor)
+        arrays["pred_adv"].append(pa.top().double().cpu().numpy() + anchor)
+        arrays["theta"].append(res.theta.double().cpu().numpy())
+    seconds = time.time() - t0
+    out = {"scenario_id": np.array(arrays["scenario_id"], dtype=np.str_)}
+    for k in ("hist", "adv_hist", "fut", "pred_benign", "pred_adv", "theta"):
+        out[k] = np.concatenate(arrays[k]) if arrays[k] else np.zeros((0,))
+    out["dt"] = np.array(test_set.dt_s)
+    return AttackOutcome(records=pd.DataFrame(rows), arrays=out, seconds=seconds)
+
+
+def summarise_attack(rec: pd.DataFrame, attack_name: str, seconds: float) -> dict[str, float]:
+    """The per-attack line of ``bench run``'s table."""
+    out: dict[str, float] = {"attack": attack_name, "scenarios": len(rec)}
+    for name in ("ade", "fde", "lateral", "longitudinal", "min_ade", "miss"):
+        out[f"{name}_benign"] = float(rec[name].mean())
+        out[f"{name}_adv"] = float(rec[f"adv_{name}"].mean())
+    out["success_rate"] = float(rec["success"].mean())
+    out["limited_share"] = float(rec["limited"].mean())
+    out["effective_deviation_m"] = float(rec["effective_deviation_m"].mean())
+    out["seconds_per_scenario"] = seconds / max(len(rec), 1)
+    return out
+
+
+def summarise_benign(rec: pd.DataFrame) -> dict[str, Any]:
+    """Overall and per-manoeuvre benign metrics with the constant-velocity ratios."""
+    def one(df: pd.DataFrame) -> dict[str, float]:
+        d = {name: float(df[name].mean()) for name in METRICS}
+        d["cv_ade"] = float(df["cv_ade"].mean())
+        d["cv_fde"] = float(df["cv_fde"].mean())
+        d["ade_over_cv"] = d["ade"] / d["cv_ade"] if d["cv_ade"] > 0 else float("nan")
+        d["min_ade_over_cv"] = d["min_ade"] / d["cv_ade"] if d["cv_ade"] > 0 else float("nan")
+        d["scenarios"] = len(df)
+        return d
+    out = {"all": one(rec)}
+    for g, df in rec.groupby("group", sort=True):
+        if g != "all":
+            out[str(g)] = one(df)
+    return out

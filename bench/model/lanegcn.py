@@ -1,0 +1,259 @@
+"""LaneGCN-style predictor (Liang et al. 2020) with the normalisation inside the forward pass.
+
+Pipeline, as LaneGCN: ActorNet (1-D conv feature pyramid over each actor's history) ->
+MapNet (lane-graph convolution over multi-scale predecessor/successor and left/right relations) ->
+A2M (actor-to-lane) -> M2M (lane-to-lane) -> M2A (lane-to-actor) -> A2A (actor-to-actor) ->
+K=6 mode regression head with LaneGCN's destination-aware scoring. Without a lane graph the map
+stages are skipped (map-free).
+
+Normalisation to the target's frame (origin = last observed position, rotation to the heading
+of the last observed displacement, see :func:`frame_from_history`) is computed from the history
+it is given, so an attack on world-frame positions goes through it, as in a deployed system.
+Only the target's future is predicted (it is the only track with a labelled future everywhere).
+"""
+
+from __future__ import annotations
+
+
+import torch
+from torch import nn
+
+from trajrobust.api import Prediction
+from trajrobust.batch import Batch
+from trajrobust.model.layers import Att, GraphFuse, Linear, LinearRes, Res1d, pairs_within
+from trajrobust.presets import ModelConfig
+
+MODEL_CODE_VERSION = "lanegcn-1"  # bump when a change alters results: it is part of the run key
+FRAME_MIN_DISP_M = 0.5
+
+
+def frame_from_history(hist: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Differentiable frame (origin (B,2), unit heading (B,2)) from the target history.
+
+    The displacement over the last 5 frames where it is longer than 0.5 m, otherwise the
+    dataset heading, otherwise the whole-history displacement, otherwise +x (the same rule as
+    ``trajrobust.datasets.scenario.frame_heading``).
+    """
+    origin = hist[:, -1]
+    span = hist[:, -1] - hist[:, max(0, hist.shape[1] - 5)]
+    whole = hist[:, -1] - hist[:, 0]
+    n_span = span.norm(dim=-1, keepdim=True)
+    n_whole = whole.norm(dim=-1, keepdim=True)
+    head_vec = torch.stack([torch.cos(heading), torch.sin(heading)], -1).to(hist.dtype)
+    head_ok = torch.isfinite(heading)[:, None]
+    fallback = torch.where(head_ok, torch.nan_to_num(head_vec),
+                           torch.where(n_whole > 1e-3, whole / n_whole.clamp_min(1e-9),
+                                       torch.tensor([1.0, 0.0], dtype=hist.dtype, device=hist.device)))
+    u = torch.where(n_span > FRAME_MIN_DISP_M, span / n_span.clamp_min(1e-9), fallback)
+    return origin, u
+
+
+def to_local(xy: torch.Tensor, origin: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """World (anchor-relative) points (B, ..., 2) into the target frame (x ahead, y left)."""
+    shape = (xy.shape[0],) + (1,) * (xy.dim() - 2)
+    d = xy - origin.view(*shape, 2)
+    c, s = u[:, 0].view(shape), u[:, 1].view(shape)
+    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], dim=-1)
+
+
+def to_world(xy: torch.Tensor, origin: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    shape = (xy.shape[0],) + (1,) * (xy.dim() - 2)
+    c, s = u[:, 0].view(shape), u[:, 1].view(shape)
+    x = c * xy[..., 0] - s * xy[..., 1]
+    y = s * xy[..., 0] + c * xy[..., 1]
+    return torch.stack([x, y], dim=-1) + origin.view(*shape, 2)
+
+
+class ActorNet(nn.Module):
+    """1-D convolutions with a feature pyramid over (displacement x, y, valid) per frame."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        chans = list(cfg.actor_blocks)
+        self.groups = nn.ModuleList()
+        n_in = 3
+        for i, c in enumerate(chans):
+            stride = 1 if i == 0 else 2
+            self.groups.append(nn.Sequential(Res1d(n_in, c, stride=stride), Res1d(c, c)))
+            n_in = c
+        w = cfg.width
+        self.lateral = nn.ModuleList([nn.Sequential(nn.Conv1d(c, w, 3, padding=1, bias=False), nn.GroupNorm(1, w))
+                                      for c in chans])
+        self.output = Res1d(w, w)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (N, 3, T) -> (N, width), the feature at the last time step."""
+        outs = []
+        for g in self.groups:
+            x = g(x)
+            outs.append(x)
+        out = self.lateral[-1](outs[-1])
+        for i in range(len(outs) - 2, -1, -1):
+            out = nn.functional.interpolate(out, size=outs[i].shape[-1], mode="linear", align_corners=False)
+            out = out + self.lateral[i](outs[i])
+        return self.output(out)[:, :, -1]
+
+
+class MapNet(nn.Module):
+    """Lane node features from segment centre, vector and attributes, then graph convolution."""
+
+    def __init__(self, cfg: ModelConfig, relations: list[str]):
+        super().__init__()
+        w = cfg.width
+        self.ctr_in = nn.Sequential(nn.Linear(2, w), nn.ReLU(inplace=True), Linear(w, w, act=False))
+        self.vec_in = nn.Sequential(nn.Linear(2, w), nn.ReLU(inplace=True), Linear(w, w, act=False))
+        self.attr_in = nn.Linear(4, w, bias=False)
+        self.fuse = GraphFuse(w, relations, cfg.map_layers)
+
+    def forward(self, ctrs: torch.Tensor, vecs: torch.Tensor, attr: torch.Tensor,
+                edges: dict[str, torch.Tensor]) -> torch.Tensor:
+        feat = torch.relu(self.ctr_in(ctrs) + self.vec_in(vecs) + self.attr_in(attr))
+        return self.fuse(feat, edges)
+
+
+class AttStack(nn.Module):
+    def __init__(self, n_agt: int, n_ctx: int, layers: int):
+        super().__init__()
+        self.att = nn.ModuleList([Att(n_agt, n_ctx) for _ in range(layers)])
+
+    def forward(self, agts, agt_ctrs, ctx, ctx_ctrs, hi, wi):
+        for a in self.att:
+            agts = a(agts, agt_ctrs, ctx, ctx_ctrs, hi, wi)
+        return agts
+
+
+class PredHead(nn.Module):
+    """K regression heads and LaneGCN's destination-aware scoring (AttDest + classifier)."""
+
+    def __init__(self, width: int, num_modes: int, t_fut: int, cumulative: bool = True):
+        super().__init__()
+        self.num_modes, self.t_fut, self.cumulative = num_modes, t_fut, cumulative
+        self.reg = nn.ModuleList([nn.Sequential(LinearRes(width, width), nn.Linear(width, 2 * t_fut))
+                                  for _ in range(num_modes)])
+        self.dest_dist = nn.Sequential(nn.Linear(2, width), nn.ReLU(inplace=True), Linear(width, width))
+        self.dest_agt = Linear(2 * width, width)
+        self.cls = nn.Sequential(LinearRes(width, width), nn.Linear(width, 1))
+
+    def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """feat (B, C) -> local trajectories (B, K, Tf, 2) and scores (B, K)."""
+        b = feat.shape[0]
+        steps = torch.stack([h(feat) for h in self.reg], dim=1).view(b, self.num_modes, self.t_fut, 2)
+        # per-step displacements summed into positions (ours): LaneGCN regresses positions directly;
+        # the cumulative form reaches 30-50 m horizons in far fewer epochs on a CPU budget
+        reg = torch.cumsum(steps, dim=2) if self.cumulative else steps
+        dest = reg[:, :, -1].detach()  # LaneGCN scores modes by their end point, without moving it
+        d = self.dest_dist(-dest.reshape(-1, 2))  # agent at the local origin
+        f = self.dest_agt(torch.cat([d, feat.repeat_interleave(self.num_modes, 0)], dim=1))
+        scores = self.cls(f).view(b, self.num_modes)
+        return reg, scores
+
+
+class LaneGCN(nn.Module):
+    def __init__(self, cfg: ModelConfig, t_hist: int, t_fut: int):
+        super().__init__()
+        self.cfg, self.t_hist, self.t_fut = cfg, t_hist, t_fut
+        self.relations = [f"pre{k}" for k in range(cfg.num_scales)] + \
+            [f"suc{k}" for k in range(cfg.num_scales)] + ["left", "right"]
+        w = cfg.width
+        self.actor_net = ActorNet(cfg)
+        self.map_net = MapNet(cfg, self.relations)
+        self.a2m = AttStack(w, w, cfg.fusion_layers)
+        self.m2m = GraphFuse(w, self.relations, cfg.map_layers)
+        self.m2a = AttStack(w, w, cfg.fusion_layers)
+        self.a2a = AttStack(w, w, cfg.fusion_layers)
+        self.head = PredHead(w, cfg.num_modes, t_fut, cfg.cumulative_output)
+
+    # -- feature extractor F (SSAT's terminology) ----------------------------------------------
+    def features(self, batch: Batch, hist: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple]:
+        """Per-target feature after actor-actor fusion (B, width) and the frame (origin, u)."""
+        hist = batch.hist if hist is None else hist
+        b, th = hist.shape[:2]
+        origin, u = frame_from_history(hist, batch.heading)
+        # actors: target first, then neighbours, all in the target's frame
+        pos = torch.cat([hist[:, None], batch.nbr_hist.to(hist.dtype)], dim=1)  # (B, A, Th, 2)
+        valid = torch.cat([torch.ones(b, 1, th, dtype=torch.bool, device=hist.device), batch.nbr_valid], dim=1)  # (B, A, Th)
+        local = to_local(pos, origin, u) * valid[..., None]
+        disp = torch.zeros_like(local)
+        step_ok = valid[:, :, 1:] & valid[:, :, :-1]
+        disp[:, :, 1:] = (local[:, :, 1:] - local[:, :, :-1]) * step_ok[..., None]
+        a = pos.shape[1]
+        x = torch.cat([disp, valid[..., None].to(hist.dtype)], dim=-1)  # (B, A, Th, 3)
+        actor_mask = valid.any(dim=-1)  # (B, A)
+        # last valid position of each actor as its centre for the fusion distances
+        t_idx = torch.arange(th, device=hist.device).expand_as(valid)
+        last = torch.where(valid, t_idx, torch.full_like(t_idx, -1)).max(dim=-1).values.clamp_min(0)
+        ctrs = torch.gather(local, 2, last[..., None, None].expand(b, a, 1, 2)).squeeze(2)  # (B, A, 2)
+        flat_mask = actor_mask.reshape(-1)
+        feats = x.new_zeros(b * a, self.cfg.width)
+        idx = flat_mask.nonzero(as_tuple=True)[0]
+        feats = feats.index_copy(0, idx, self.actor_net(x.reshape(b * a, th, 3)[idx].transpose(1, 2)))
+        flat_ctrs = ctrs.reshape(b * a, 2)
+        if batch.num_lanes and bool(batch.lane_mask.any()):
+            lane_ctrs = to_local(batch.lane_ctrs.to(hist.dtype), origin, u)
+            c, s = u[:, 0, None], u[:, 1, None]
+            lv = batch.lane_vecs.to(hist.dtype)
+            lane_vecs = torch.stack([c * lv[..., 0] + s * lv[..., 1], -s * lv[..., 0] + c * lv[..., 1]], -1)
+            L = batch.num_lanes
+            flat_lane_ctrs = lane_ctrs.reshape(b * L, 2)
+            edges = {r: e for r, e in batch.edges.items() if r in self.relations}
+            lanes = self.map_net(flat_lane_ctrs, lane_vecs.reshape(b * L, 2),
+                                 batch.lane_attr.to(hist.dtype).reshape(b * L, 4), edges)
+            hi, wi = pairs_within(lane_ctrs, batch.lane_mask, ctrs, actor_mask, self.cfg.a2m_dist_m)
+            lanes = self.a2m(lanes, flat_lane_ctrs, feats, flat_ctrs, hi, wi)
+            lanes = self.m2m(lanes, edges)
+            hi, wi = pairs_within(ctrs, actor_mask, lane_ctrs, batch.lane_mask, self.cfg.m2a_dist_m)
+            feats = self.m2a(feats, flat_ctrs, lanes, flat_lane_ctrs, hi, wi)
+        hi, wi = pairs_within(ctrs, actor_mask, ctrs, actor_mask, self.cfg.a2a_dist_m)
+        feats = self.a2a(feats, flat_ctrs, feats, flat_ctrs, hi, wi)
+        return feats.view(b, a, -1)[:, 0], (origin, u)
+
+    def decode(self, feat: torch.Tensor, frame: tuple) -> Prediction:
+        reg, scores = self.head(feat)
+        origin, u = frame
+        return Prediction(traj=to_world(reg, origin, u), scores=scores)
+
+    def forward(self, batch: Batch, hist: torch.Tensor | None = None) -> Prediction:
+        feat, frame = self.features(batch, hist)
+        return self.decode(feat, frame)
+
+
+def num_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def trajectory_loss(pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor | None = None,
+                    margin: float = 0.2, cls_th: float = 2.0, cls_ignore: float = 0.2,
+                    weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """LaneGCN's loss: smooth L1 (Eq. 2 of the paper) on the best mode (by final displacement)
+    plus the max-margin score loss. ``weights`` (B,) weight scenarios (e.g. successful attacks)."""
+    traj, scores = pred.traj, pred.scores
+    b = traj.shape[0]
+    w = torch.ones(b, device=traj.device, dtype=traj.dtype) if weights is None else weights.to(traj.dtype)
+    if has_fut is not None:
+        w = w * has_fut.to(traj.dtype)
+    denom = w.sum().clamp_min(1e-9)
+    dist = (traj[:, :, -1] - fut[:, None, -1]).norm(dim=-1)  # (B, K)
+    min_dist, best = dist.min(dim=1)
+    ar = torch.arange(b, device=traj.device)
+    reg = nn.functional.smooth_l1_loss(traj[ar, best], fut, reduction="none").sum(dim=(1, 2))
+    reg_loss = (reg * w).sum() / (denom * fut.shape[1])
+    # max-margin: modes clearly worse than the best must score at least `margin` lower
+    mgn = scores[ar, best][:, None] - scores  # (B, K)
+    mask_scn = (min_dist < cls_th).to(traj.dtype) * w
+    mask_mode = ((dist - min_dist[:, None]) > cls_ignore).to(traj.dtype) * mask_scn[:, None]
+    cls = (torch.relu(margin - mgn) * mask_mode).sum() / mask_mode.sum().clamp_min(1.0)
+    return {"reg": reg_loss, "cls": cls, "total": reg_loss + cls}
+
+
+def init_seed_everything(seed: int) -> None:
+    import random
+
+    import numpy as np
+
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+__all__ = ["LaneGCN", "trajectory_loss", "frame_from_history", "to_local", "to_world", "num_parameters",
+           "MODEL_CODE_VERSION"]

@@ -1,0 +1,54 @@
+"""The run key: one hash of everything that determines a result.
+
+``run_key(spec, scope="model")`` covers what determines the trained weights (dataset and its cache
+key, preset, seed, model configuration and code version, defense and its configuration, train
+attack (``none`` for defenses that do not train under one) and its budget, physical limits, label
+fraction); ``scope="result"`` adds the evaluation: the test attack and its budget, the success
+threshold. Checkpoints are keyed by the model scope (testing on more attacks never retrains);
+tracking and resumption use the result scope.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from trajrobust.hashing import stable_hash
+
+KEY_SCHEMA = 1
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    dataset: str
+    dataset_cache_keys: dict[str, str]  # split -> cache key (covers raw files / generator)
+    preset: dict[str, Any]  # the resolved preset (Preset.to_json())
+    seed: int
+    model_code_version: str
+    defense: str
+    defense_config: dict[str, Any]
+    train_attack: str  # "none" for defenses that ignore it
+    train_budget: dict[str, Any] | None
+    limits: dict[str, float]
+    label_fraction: float = 1.0
+    eval_budget: dict[str, Any] = field(default_factory=dict)
+    success_tau_m: float = 0.5
+
+
+def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None) -> str:
+    """Hash of ``spec`` restricted to ``scope`` ("model" or "result"); see the module docstring."""
+    preset = dict(spec.preset)
+    model_part = {
+        "schema": KEY_SCHEMA, "dataset": spec.dataset, "dataset_cache_keys": spec.dataset_cache_keys,
+        "preset": {k: preset.get(k) for k in ("name", "sizes", "model", "train", "extra")},
+        "seed": spec.seed, "model_code_version": spec.model_code_version, "defense": spec.defense,
+        "defense_config": spec.defense_config, "train_attack": spec.train_attack,
+        "train_budget": spec.train_budget if spec.train_attack != "none" else None,
+        "limits": spec.limits, "label_fraction": spec.label_fraction,
+    }
+    if scope == "model":
+        return stable_hash(model_part)
+    if scope != "result":
+        raise ValueError(f"scope must be 'model' or 'result', not {scope!r}")
+    return stable_hash({"model": model_part, "eval_budget": spec.eval_budget, "test_attack": test_attack,
+                        "success_tau_m": spec.success_tau_m, "eval_batch_size": None})

@@ -1,0 +1,265 @@
+"""One benchmark run: data -> (cached) trained model of a defense -> benign and attacked evaluation.
+
+``Runner`` holds what several runs share (the loaded splits, trained models by key), so the matrix
+can reuse it; :func:`run` is the one-shot entry point behind ``bench run``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+from trajrobust.api import DatasetOptions, ScenarioSet
+from trajrobust.checkpoint import load_weights, save_weights
+from trajrobust.datasets.cache import load_split
+from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_attack, summarise_benign
+from trajrobust.model.factory import build_model
+from trajrobust.model.lanegcn import MODEL_CODE_VERSION, init_seed_everything, num_parameters
+from trajrobust.predictor import DefendedPredictor
+from trajrobust.presets import Preset, get_preset
+from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
+from trajrobust.runkey import RunSpec, run_key
+from trajrobust.train import FitContext
+
+PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
+DATASET_SPLITS = {"synthetic": ("train", "val", "test")}
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("TRAJROBUST_CACHE", ".trajrobust_cache"))
+
+
+def parse_test_attacks(value: str | list[str]) -> list[str]:
+    """``all`` -> the paper's three, ``none`` -> benign only, else a comma list of names."""
+    names = value if isinstance(value, list) else [v.strip() for v in value.split(",") if v.strip()]
+    out: list[str] = []
+    for n in names:
+        if n == "all":
+            out += [a for a in PAPER_ATTACKS if a not in out]
+        elif n == "none":
+            continue
+        else:
+            ATTACKS.entry(n)  # clear error listing the valid ones
+            if n not in out:
+                out.append(n)
+    return out
+
+
+@dataclass
+class RunConfig:
+    dataset: str = "synthetic"
+    root: Path | None = None
+    defense: str = "original"
+    train_attack: str = "ade"
+    test_attacks: list[str] = field(default_factory=lambda: list(PAPER_ATTACKS))
+    preset: str = "quick"
+    seed: int = 0
+    device: str = "cpu"
+    cache_dir: Path = field(default_factory=default_cache_dir)
+    export_dir: Path | None = None
+    label_fraction: float | None = None  # None = the preset's
+    on_error: str = "raise"
+    split_names: tuple[str, str, str] | None = None  # (train, val, test) folder names of the dataset
+    defense_options: dict[str, Any] = field(default_factory=dict)
+    success_tau_m: float = 0.5
+    progress: bool = True
+    threads: int | None = None  # None = the preset's fixed torch thread count
+
+
+@dataclass
+class RunResult:
+    config: RunConfig
+    model_key: str
+    result_key: str
+    train_attack: str
+    benign: dict[str, Any]
+    attacks: dict[str, dict[str, float]]
+    records: pd.DataFrame
+    num_parameters: int
+    wall_seconds: float
+    train_seconds: float
+    limits: dict[str, float]
+    exports: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    spec: RunSpec | None = None
+
+
+class Runner:
+    """Loads a dataset once and trains/loads models by their model key."""
+
+    def __init__(self, cfg: RunConfig):
+        DATASETS.entry(cfg.dataset)
+        self.cfg = cfg
+        self.preset: Preset = get_preset(cfg.preset)
+        torch.set_num_threads(cfg.threads or self.preset.torch_threads)
+        self.device = torch.device(cfg.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("--device cuda was asked for, but torch sees no CUDA device")
+        self.cache_dir = Path(cfg.cache_dir)
+        ds_cls = DATASETS.get(cfg.dataset)
+        splits = cfg.split_names or getattr(ds_cls, "default_splits", None) or ("train", "val", "test")
+        sizes = self.preset.sizes
+        if cfg.dataset == "synthetic" and "synthetic_sizes" in self.preset.extra:
+            sizes = self.preset.extra["synthetic_sizes"]
+        self.split_names = splits
+        self.opts = DatasetOptions(root=Path(cfg.root) if cfg.root else None, seed=0,
+                                   sizes={splits[0]: sizes["train"], splits[1]: sizes["val"], splits[2]: sizes["test"]},
+                                   on_error=cfg.on_error, cache_dir=self.cache_dir,
+                                   extra={"num_scales": 6})
+        self._sets: dict[str, ScenarioSet] = {}
+        self._models: dict[str, torch.nn.Module] = {}
+        self.epoch_log: list[dict[str, Any]] = []
+
+    # -- data ---------------------------------------------------------------------------------
+    def split(self, role: str) -> ScenarioSet:
+        """role: train | val | test."""
+        if role not in self._sets:
+            name = self.split_names[("train", "val", "test").index(role)]
+            s = load_split(self.cfg.dataset, name, self.opts)
+            if role == "train":
+                s = hide_labels(s, self.label_fraction, self.cfg.seed)
+            self._sets[role] = s
+        return self._sets[role]
+
+    @property
+    def label_fraction(self) -> float:
+        return self.preset.label_fraction if self.cfg.label_fraction is None else float(self.cfg.label_fraction)
+
+    # -- keys ---------------------------------------------------------------------------------
+    def effective_train_attack(self, defense: str, train_attack: str) -> str:
+        cls = DEFENSES.get(defense)
+        if not cls.uses_train_attack:
+            return "none"
+        if train_attack in ("none", "all"):
+            raise ValueError(f"defense {defense!r} trains under one attack: give --train-attack NAME "
+                             f"(one of {', '.join(ATTACKS.names())})")
+        ATTACKS.entry(train_attack)
+        return train_attack
+
+    def spec(self, defense: str, train_attack: str, options: dict[str, Any] | None = None) -> RunSpec:
+        ta = self.effective_train_attack(defense, train_attack)
+        d = self.defense(defense, options)
+        test = self.split("test")
+        return RunSpec(
+            dataset=self.cfg.dataset,
+            dataset_cache_keys={r: self.split(r).cache_key for r in ("train", "val", "test")},
+            preset=self.preset.to_json(), seed=self.cfg.seed, model_code_version=MODEL_CODE_VERSION,
+            defense=defense, defense_config=d.config(), train_attack=ta,
+            train_budget=self.preset.train_attack.to_json() if ta != "none" else None,
+            limits=test.limits.as_dict(), label_fraction=self.label_fraction,
+            eval_budget=self.preset.eval_attack.to_json(), success_tau_m=self.cfg.success_tau_m)
+
+    def _defense_options(self, defense: str) -> dict[str, Any]:
+        return self.cfg.defense_options if defense == self.cfg.defense else {}
+
+    def defense(self, name: str, options: dict[str, Any] | None = None):
+        """An instance of defense ``name``; options default to the command line's for its defense."""
+        opts = self._defense_options(name) if options is None else options
+        try:
+            return DEFENSES.get(name)(**opts)
+        except TypeError as exc:
+            raise ValueError(f"bad option for defense {name!r}: {exc}") from None
+
+    # -- models -------------------------------------------------------------------------------
+    def model(self, defense: str, train_attack: str, options: dict[str, Any] | None = None) -> torch.nn.Module:
+        """The trained model of ``defense`` (from the cache when its model key is there)."""
+        spec = self.spec(defense, train_attack, options)
+        key = run_key(spec, scope="model")
+        if key in self._models:
+            return self._models[key]
+        d = self.defense(defense, options)
+        work = self.cache_dir / "models" / key
+        final = work / "model.safetensors"
+        model = build_model(d.model_kind, self.preset.model, self.split("train").t_hist,
+                            self.split("train").t_fut).to(self.device)
+        if final.exists():
+            load_weights(model, final, self.device)
+        else:
+            init_seed_everything(self.cfg.seed)
+            ctx = FitContext(
+                preset=self.preset, train_set=self.split("train"), val_set=self.split("val"), device=self.device,
+                seed=self.cfg.seed, work_dir=work, build_model=self._fresh_model,
+                benign_model=lambda: self._copy("original", {}), trained=self._copy,
+                train_attack=ATTACKS.get(spec.train_attack)() if spec.train_attack != "none" else None,
+                train_budget=self.preset.train_attack, options=d.config(),
+                progress=self.cfg.progress, log=self._log)
+            if defense == "original":
+                from trajrobust.defenses.original import train_benign
+
+                trained = train_benign(d, ctx)
+            else:
+                trained = d.fit(ctx)
+            model.load_state_dict(trained.state_dict())
+            save_weights(model, final, {"model_key": key, "defense": defense, "train_attack": spec.train_attack,
+                                        "spec": spec.__dict__})
+        model.eval()
+        self._models[key] = model
+        return model
+
+    def _fresh_model(self, kind: str) -> torch.nn.Module:
+        t = self.split("train")
+        return build_model(kind, self.preset.model, t.t_hist, t.t_fut).to(self.device)
+
+    def _copy(self, defense: str, options: dict[str, Any]) -> torch.nn.Module:
+        """A fresh copy of another defense's trained model (callers fine-tune it)."""
+        src = self.model(defense, "none", options)
+        m = self._fresh_model(self.defense(defense, options).model_kind)
+        m.load_state_dict(src.state_dict())
+        return m
+
+    def _log(self, stage: str, metrics: dict[str, float], step: int) -> None:
+        self.epoch_log.append({"stage": stage, "epoch": step, **metrics})
+
+    # -- evaluation -----------------------------------------------------------------------------
+    def run(self, defense: str | None = None, train_attack: str | None = None,
+            test_attacks: list[str] | None = None) -> RunResult:
+        t0 = time.time()
+        self.epoch_log = []
+        defense = defense or self.cfg.defense
+        train_attack = train_attack or self.cfg.train_attack
+        test_attacks = self.cfg.test_attacks if test_attacks is None else test_attacks
+        spec = self.spec(defense, train_attack)
+        model = self.model(defense, train_attack)
+        train_seconds = time.time() - t0
+        predictor = DefendedPredictor(model, self.defense(defense))
+        test = self.split("test")
+        ev = dict(batch_size=self.preset.eval_batch_size, num_scales=self.preset.model.num_scales, device=self.device,
+                  progress=self.cfg.progress)
+        benign_rec = evaluate_benign(predictor, test, **ev)
+        recs = [benign_rec]
+        attacks: dict[str, dict[str, float]] = {}
+        exports: dict[str, dict[str, np.ndarray]] = {}
+        for name in tqdm(test_attacks, desc="test attacks", disable=not self.cfg.progress or len(test_attacks) < 2,
+                         leave=False):
+            out = evaluate_attack(predictor, test, name, self.preset.eval_attack, seed=self.cfg.seed,
+                                  tau_m=self.cfg.success_tau_m, **ev)
+            attacks[name] = summarise_attack(out.records, name, out.seconds)
+            recs.append(out.records)
+            exports[name] = out.arrays
+        return RunResult(config=self.cfg, model_key=run_key(spec, "model"),
+                         result_key=run_key(spec, "result", ",".join(test_attacks)),
+                         train_attack=spec.train_attack, benign=summarise_benign(benign_rec), attacks=attacks,
+                         records=pd.concat(recs, ignore_index=True), num_parameters=num_parameters(model),
+                         wall_seconds=time.time() - t0, train_seconds=train_seconds,
+                         limits=test.limits.as_dict(), exports=exports, spec=spec)
+
+
+def hide_labels(s: ScenarioSet, fraction: float, seed: int) -> ScenarioSet:
+    """Keep a seeded ``fraction`` of the semantic labels of a training split, hide the rest."""
+    if fraction >= 1.0:
+        return s
+    rng = np.random.default_rng(10_000 + seed)
+    keep = rng.random(len(s.scenarios)) < fraction
+    scen = [x if k else replace(x, lat_label=-1, headway_s=float("nan")) for x, k in zip(s.scenarios, keep)]
+    return replace(s, scenarios=scen)
+
+
+def run(cfg: RunConfig) -> RunResult:
+    return Runner(cfg).run()

@@ -1,0 +1,147 @@
+"""The training loop every defense uses: epochs, Adam with a step schedule, per-epoch
+checkpoints (resume where it stopped), deterministic shuffling, tqdm progress.
+
+A defense supplies a ``step_fn(model, batch, epoch) -> dict`` returning at least ``"total"`` (the
+loss to minimise) and any logged scalars; :func:`fit_stage` does the rest.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from trajrobust.api import ScenarioSet
+from trajrobust.batch import Batch, collate
+from trajrobust.checkpoint import load_state, load_weights, save_state, save_weights
+from trajrobust.presets import AttackBudget, Preset
+
+StepFn = Callable[[torch.nn.Module, Batch, int], dict[str, torch.Tensor]]
+
+
+@dataclass
+class FitContext:
+    """Everything a defense's ``fit`` needs."""
+
+    preset: Preset
+    train_set: ScenarioSet
+    val_set: ScenarioSet
+    device: torch.device
+    seed: int
+    work_dir: Path  # this model's checkpoint folder (keyed by the model key)
+    build_model: Callable[[str], torch.nn.Module]  # model_kind -> fresh model on device
+    benign_model: Callable[[], torch.nn.Module]  # a copy of the cached `original` model (trained on demand)
+    # a copy of another defense's trained model (keyed with train attack `none`), e.g. the shared
+    # benign AAE model of the SSAT family: trained(name, options)
+    trained: Callable[[str, dict], torch.nn.Module] = None  # type: ignore[assignment]
+    train_attack: Any = None  # an Attack instance or None
+    train_budget: AttackBudget | None = None
+    options: dict[str, Any] = field(default_factory=dict)  # defense options (resolved)
+    log: Callable[[str, dict[str, float], int], None] = lambda stage, metrics, step: None
+    progress: bool = True
+
+    @property
+    def num_scales(self) -> int:
+        return self.preset.model.num_scales
+
+
+def batches(scenarios: ScenarioSet, batch_size: int, num_scales: int, *, shuffle_seed: int | None = None,
+            device: torch.device | str = "cpu") -> Iterator[tuple[np.ndarray, Batch]]:
+    """Batches in a seeded order (``shuffle_seed`` None = file order); yields (indices, batch)."""
+    n = len(scenarios.scenarios)
+    order = np.arange(n)
+    if shuffle_seed is not None:
+        order = np.random.default_rng(shuffle_seed).permutation(n)
+    for i in range(0, n, batch_size):
+        idx = order[i:i + batch_size]
+        yield idx, collate([scenarios.scenarios[j] for j in idx], num_scales=num_scales).to(device)
+
+
+def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: StepFn, *, epochs: int,
+              lr: float, lr_steps: tuple[int, ...] = (), params: list | None = None,
+              extra_optimizers: dict[str, torch.optim.Optimizer] | None = None,
+              eval_fn: Callable[[torch.nn.Module], dict[str, float]] | None = None) -> torch.nn.Module:
+    """Train ``model`` for ``epochs`` with checkpoints in ``ctx.work_dir/stage``; resumable.
+
+    The final weights land in ``<stage>/final.safetensors``; when it exists the stage is done and
+    is loaded, not retrained. Each epoch ends with ``<stage>/last.pt`` (weights, optimisers,
+    epoch): an interrupted run resumes from the epoch after it.
+    """
+    stage_dir = ctx.work_dir / stage
+    final = stage_dir / "final.safetensors"
+    if final.exists():
+        return load_weights(model, final, ctx.device)
+    params = list(model.parameters()) if params is None else params
+    opt = torch.optim.Adam(params, lr=lr, weight_decay=ctx.preset.train.weight_decay)
+    optimizers = {"main": opt, **(extra_optimizers or {})}
+    base_lrs = {k: [g["lr"] for g in o.param_groups] for k, o in optimizers.items()}  # before any resume
+    start = 0
+    last = stage_dir / "last.pt"
+    if last.exists():
+        state = load_state(last, ctx.device)
+        model.load_state_dict(state["model"])
+        for name, o in optimizers.items():
+            o.load_state_dict(state["optim"][name])
+        start = int(state["epoch"]) + 1
+        tqdm.write(f"[{stage}] resuming after epoch {start} of {epochs} from {last}")
+    bs = ctx.preset.train.batch_size
+    n_batches = math.ceil(len(ctx.train_set) / bs)
+    for epoch in range(start, epochs):
+        factor = 0.1 ** sum(epoch >= s for s in lr_steps)
+        for name, o in optimizers.items():
+            for g, base in zip(o.param_groups, base_lrs[name]):
+                g["lr"] = base * factor
+        model.train()
+        sums: dict[str, float] = {}
+        t0 = time.time()
+        bar = tqdm(batches(ctx.train_set, bs, ctx.num_scales, shuffle_seed=ctx.seed * 1000 + epoch,
+                           device=ctx.device), total=n_batches, desc=f"{stage} epoch {epoch + 1}/{epochs}",
+                   leave=False, disable=not ctx.progress, mininterval=1.0)
+        for _, batch in bar:
+            out = step_fn(model, batch, epoch)
+            loss = out["total"]
+            if loss.requires_grad:
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, 10.0)
+                opt.step()
+            for k, v in out.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach() if isinstance(v, torch.Tensor) else v)
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+        metrics = {f"train_{k}": v / n_batches for k, v in sums.items()}
+        metrics["epoch_seconds"] = time.time() - t0
+        if eval_fn is not None:
+            model.eval()
+            with torch.no_grad():
+                metrics.update(eval_fn(model))
+        ctx.log(stage, metrics, epoch)
+        shown = ", ".join(f"{k}={v:.3f}" for k, v in metrics.items() if k in ("train_total", "val_ade", "val_min_ade"))
+        if ctx.progress:
+            tqdm.write(f"[{stage}] epoch {epoch + 1}/{epochs}: {shown} ({metrics['epoch_seconds']:.0f}s)")
+        save_state(last, {"model": model.state_dict(), "optim": {k: o.state_dict() for k, o in optimizers.items()},
+                          "epoch": epoch})
+    save_weights(model, final, {"stage": stage, "epochs": epochs})
+    return model
+
+
+def val_metrics_fn(ctx: FitContext, predictor_of: Callable[[torch.nn.Module], Any]) -> Callable:
+    """Benign validation ADE / minADE_6 of the top mode, for the per-epoch log."""
+    from trajrobust.metrics import multimodal
+
+    def run(model: torch.nn.Module) -> dict[str, float]:
+        pred_fn = predictor_of(model)
+        ades, mins = [], []
+        for _, b in batches(ctx.val_set, ctx.preset.eval_batch_size, ctx.num_scales, device=ctx.device):
+            p = pred_fn(b, b.hist)
+            top = p.top()
+            ok = b.has_fut
+            ades.append((top - b.fut).norm(dim=-1).mean(-1)[ok])
+            mins.append(multimodal(p.traj, b.fut)["min_ade"][ok])
+        return {"val_ade": float(torch.cat(ades).mean()), "val_min_ade": float(torch.cat(mins).mean())}
+    return run

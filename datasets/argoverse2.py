@@ -1,0 +1,365 @@
+"""Argoverse 2 Motion Forecasting adapter (Wilson et al., NeurIPS Datasets 2021; DATASETS.md).
+
+Layout: ``<root>/<split>/<scenario_id>/scenario_<scenario_id>.parquet`` and
+``log_map_archive_<scenario_id>.json`` beside it, splits ``train``, ``val``, ``test``.
+
+Protocol (METHOD.md section 1): 110 steps at 10 Hz, 50 observed + 60 future; we take the last 20
+observed (timesteps 30-49) as history and the first 30 future (50-79) as future **(ours)**. The
+target is ``focal_track_id``; its heading at timestep 49 is the scenario's ``heading_rad``.
+Neighbours: every other track of a dynamic type (vehicle, pedestrian, motorcyclist, cyclist, bus)
+observed at timestep 49 (LaneGCN keeps actors present at the last observed frame), with validity
+masks over 30-49. ``test`` holds timesteps 0-49 only: its futures are NaN and it has no labels.
+
+Lane graph: all lane segments of the scenario's local map; the centreline is ``centerline`` where
+present, else the midline of the two lane boundaries (both resampled to the larger point count).
+Links to lanes absent from the local map are dropped. AV2 has no turn tag, so the turn attribute
+is derived from the centreline: a total heading change above 45 degrees left (right) is a left
+(right) turn **(ours)**; ``intersect`` from ``is_intersection``; ``control`` is 0 (AV2 has no
+traffic-control attribute). Dilation scales: ``opts.extra["num_scales"]`` (default 6).
+
+Physical limits: focal and scored tracks (object_category >= 2) of type vehicle or bus, each run of
+consecutive timesteps a track, at 0.1 s **(ours: fragments are left out as too noisy)**.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trajrobust.api import DatasetOptions, register_dataset
+from trajrobust.datasets.adapter import FileDataset
+from trajrobust.datasets.labels import headway_label, lateral_label
+from trajrobust.datasets.lanegraph import build_lane_graph, links_to_pairs, midline, turns_from_centerlines
+from trajrobust.datasets.raw import DatasetFormatError, FileResult, finite_or_error, first_duplicate
+from trajrobust.datasets.scenario import LaneGraph, Scenario
+
+try:  # 3-5x faster than json on map archives; same values (both parse floats exactly)
+    import orjson as _json
+except ImportError:  # pragma: no cover
+    import json as _json
+
+DT_S = 0.1
+HIST_STEPS = range(30, 50)  # last 20 of the 50 observed timesteps
+FUT_STEPS = range(50, 80)  # first 30 of the 60 future timesteps
+LAST_OBS = 49
+NUM_TIMESTAMPS = 110
+DYNAMIC_TYPES = ("vehicle", "pedestrian", "motorcyclist", "cyclist", "bus")  # av2's dynamic object types
+VEHICLE_TYPES = ("vehicle", "bus")
+SCORED_CATEGORIES = (2, 3)  # SCORED_TRACK, FOCAL_TRACK
+TURN_ANGLE_RAD = np.radians(45.0)
+
+# column -> kind of Arrow type it must have (DATASETS.md, "Argoverse 2 Motion Forecasting")
+COLUMNS = {
+    "observed": "bool", "track_id": "string", "object_type": "string", "object_category": "integer",
+    "timestep": "integer", "position_x": "floating", "position_y": "floating", "heading": "floating",
+    "velocity_x": "floating", "velocity_y": "floating", "scenario_id": "string", "focal_track_id": "string",
+    "city": "string", "start_timestamp": "number", "end_timestamp": "number", "num_timestamps": "integer",
+}
+FLOAT_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+LANE_KEYS = ("id", "is_intersection", "left_lane_boundary", "right_lane_boundary", "left_neighbor_id",
+             "right_neighbor_id", "predecessors", "successors")
+
+
+@dataclass(frozen=True)
+class Context:
+    root: Path
+    has_future: bool
+    lanes: bool  # False: only the limit tracks and usability are needed (limits pass)
+    num_scales: int
+
+
+def _type_ok(kind: str, typ) -> bool:
+    import pyarrow.types as pt
+
+    if pt.is_dictionary(typ):
+        typ = typ.value_type
+    if kind == "string":
+        return pt.is_string(typ) or pt.is_large_string(typ) or pt.is_string_view(typ)
+    if kind == "bool":
+        return pt.is_boolean(typ)
+    if kind == "integer":
+        return pt.is_integer(typ)
+    if kind == "floating":
+        return pt.is_floating(typ)
+    if kind == "number":  # start/end_timestamp: int64 or float64
+        return pt.is_integer(typ) or pt.is_floating(typ)
+    raise AssertionError(kind)
+
+
+def _codes(col) -> tuple[np.ndarray, list[str]]:
+    """Integer codes and the dictionary of a string column (codes follow first appearance)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if not pa.types.is_dictionary(arr.type):
+        arr = pc.dictionary_encode(arr)
+    return arr.indices.to_numpy(zero_copy_only=False).astype(np.int64), arr.dictionary.to_pylist()
+
+
+def read_tracks(path: Path) -> dict[str, Any]:
+    """Read and check one scenario parquet; returns dense per-track grids (NaN where absent)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:  # ParquetFile on the bytes, single-threaded: half the cost of pq.read_table on small files
+        table = pq.ParquetFile(pa.BufferReader(path.read_bytes()), pre_buffer=False).read(use_threads=False)
+    except Exception as exc:  # arrow raises several types for unreadable files
+        raise DatasetFormatError(path, None, f"not a readable parquet file ({exc})", kind="unreadable") from None
+    names = set(table.column_names)
+    for col, kind in COLUMNS.items():
+        if col not in names:
+            raise DatasetFormatError(path, None, f"missing column {col!r}", kind="missing column")
+        typ = table.schema.field(col).type
+        if not _type_ok(kind, typ):
+            raise DatasetFormatError(path, None, f"column {col!r} has type {typ}, expected {kind}",
+                                     kind="wrong type")
+        if table.column(col).null_count:
+            import pyarrow.compute as pc
+
+            i = int(np.argmax(pc.is_null(table.column(col)).to_numpy(zero_copy_only=False)))
+            raise DatasetFormatError(path, i + 1, f"column {col!r} has a missing value", kind="missing value",
+                                     row_kind="row")
+    row = lambda i: i + 1  # noqa: E731  (1-based table rows)
+    floats = {name: table.column(name).to_numpy().astype(np.float64) for name in FLOAT_COLUMNS}
+    for name, values in floats.items():
+        finite_or_error(values, path, name, row, row_kind="row")
+    xy = np.stack([floats["position_x"], floats["position_y"]], axis=1)
+    step = table.column("timestep").to_numpy().astype(np.int64)
+    n_ts = int(table.column("num_timestamps")[0].as_py()) if table.num_rows else NUM_TIMESTAMPS
+    bad = (step < 0) | (step >= max(n_ts, LAST_OBS + 1))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise DatasetFormatError(path, i + 1, f"timestep {step[i]} outside 0..{n_ts - 1}", kind="bad value",
+                                 row_kind="row")
+    track, track_ids = _codes(table.column("track_id"))
+    focal_codes, focal_ids = _codes(table.column("focal_track_id"))
+    if len(focal_ids) != 1:
+        raise DatasetFormatError(path, None, f"focal_track_id has {len(focal_ids)} values, expected one per file",
+                                 kind="bad value")
+    n_tr, n_t = len(track_ids), int(max(n_ts, step.max(initial=LAST_OBS) + 1))
+    dup = first_duplicate(track * n_t + step)
+    if dup is not None:
+        raise DatasetFormatError(path, dup[1] + 1, f"duplicate (timestep {step[dup[1]]}, track "
+                                 f"{track_ids[track[dup[1]]]!r}), first at row {dup[0] + 1}", kind="duplicate",
+                                 row_kind="row")
+    if focal_ids[0] not in track_ids:
+        raise DatasetFormatError(path, None, f"no target: focal track {focal_ids[0]!r} has no rows", kind="no target")
+    pos = np.full((n_tr, n_t, 2), np.nan)
+    pos[track, step] = xy
+    heading = np.full((n_tr, n_t), np.nan)
+    heading[track, step] = floats["heading"]
+    # per-track type and category from each track's first row
+    first_row = np.full(n_tr, -1, np.int64)
+    first_row[track[::-1]] = np.arange(len(track))[::-1]
+    otype_codes, otype_names = _codes(table.column("object_type"))
+    category = table.column("object_category").to_numpy().astype(np.int64)
+    return {"pos": pos, "heading": heading, "track_ids": track_ids, "focal": track_ids.index(focal_ids[0]),
+            "type": np.array(otype_names, dtype=object)[otype_codes[first_row]] if n_tr else np.array([], object),
+            "category": category[first_row], "scenario_id": str(table.column("scenario_id")[0].as_py()),
+            "city": str(table.column("city")[0].as_py())}
+
+
+def _limit_tracks(t: dict[str, Any]) -> tuple[list[np.ndarray], list[float]]:
+    """Runs of consecutive valid timesteps of scored/focal vehicle tracks (physical limits)."""
+    keep = np.isin(t["type"], VEHICLE_TYPES) & np.isin(t["category"], SCORED_CATEGORIES)
+    tracks = []
+    for k in np.nonzero(keep)[0]:
+        valid = np.isfinite(t["pos"][k, :, 0])
+        edges = np.diff(np.concatenate([[0], valid.astype(np.int8), [0]]))
+        for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
+            if b - a >= 4:
+                tracks.append(t["pos"][k, a:b].copy())
+    return tracks, [DT_S] * len(tracks)
+
+
+def _points(raw: Any, map_path: Path, lane: Any, key: str) -> np.ndarray:
+    try:
+        pts = np.array([(p["x"], p["y"]) for p in raw], np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DatasetFormatError(map_path, None, f"lane segment {lane}: {key} is not a list of {{x, y, z}} points "
+                                 f"({type(exc).__name__}: {exc})", kind="bad map") from None
+    if pts.ndim != 2 or len(pts) < 2:
+        raise DatasetFormatError(map_path, None, f"lane segment {lane}: {key} has {len(pts)} point(s), need 2",
+                                 kind="bad map")
+    if not np.isfinite(pts).all():
+        raise DatasetFormatError(map_path, None, f"lane segment {lane}: {key} has NaN or inf", kind="NaN or inf")
+    return pts
+
+
+def _polylines(lists: list[Any], labels: list[tuple[Any, str]], map_path: Path) -> list[np.ndarray]:
+    """Point lists ``[{x, y, z}, ...]`` -> (M, 2) arrays, converted in one pass; on a bad list the
+    per-list check names the lane and key."""
+    try:
+        counts = np.array([len(pts) for pts in lists], np.int64)
+        flat = np.array([(p["x"], p["y"]) for pts in lists for p in pts], np.float64).reshape(-1, 2)
+    except (KeyError, TypeError, ValueError):
+        for pts, (lane, key) in zip(lists, labels):
+            _points(pts, map_path, lane, key)
+        raise
+    if (counts < 2).any() or not np.isfinite(flat).all():
+        for pts, (lane, key) in zip(lists, labels):
+            _points(pts, map_path, lane, key)
+    return np.split(flat, np.cumsum(counts)[:-1])
+
+
+def read_map(map_path: Path, num_scales: int) -> tuple[LaneGraph, dict[str, Any]]:
+    """Lane graph of a scenario's ``log_map_archive_*.json`` (see module docstring)."""
+    try:
+        data = _json.loads(map_path.read_bytes())
+    except FileNotFoundError:
+        raise DatasetFormatError(map_path, None, "map file is missing", kind="missing file") from None
+    except ValueError as exc:  # JSONDecodeError (json and orjson) carry the line
+        line = getattr(exc, "lineno", None)
+        raise DatasetFormatError(map_path, line, f"not valid JSON ({getattr(exc, 'msg', exc)})",
+                                 kind="unparsable") from None
+    if not isinstance(data, dict) or not isinstance(data.get("lane_segments"), dict):
+        raise DatasetFormatError(map_path, None, "no 'lane_segments' object at the top level", kind="missing key")
+    segs = list(data["lane_segments"].values())
+    lists, labels, pairs, ids, inter = [], [], [], [], []
+    for seg in segs:
+        if not isinstance(seg, dict):
+            raise DatasetFormatError(map_path, None, "a lane segment is not an object", kind="bad map")
+        for key in LANE_KEYS:
+            if key not in seg:
+                raise DatasetFormatError(map_path, None, f"lane segment {seg.get('id', '?')}: missing key {key!r}",
+                                         kind="missing key")
+        lid = seg["id"]
+        if seg.get("centerline"):
+            lists.append(seg["centerline"])
+            labels.append((lid, "centerline"))
+        else:  # midline of the two boundaries
+            pairs.append(len(lists))
+            lists += [seg["left_lane_boundary"], seg["right_lane_boundary"]]
+            labels += [(lid, "left_lane_boundary"), (lid, "right_lane_boundary")]
+        ids.append(lid)
+        inter.append(bool(seg["is_intersection"]))
+    arrays = _polylines(lists, labels, map_path)
+    mid = set(pairs)
+    polylines, i = [], 0
+    while i < len(arrays):
+        if i in mid:
+            polylines.append(midline(arrays[i], arrays[i + 1]))
+            i += 2
+        else:
+            polylines.append(arrays[i])
+            i += 1
+    n_centerline = len(segs) - len(pairs)
+    try:
+        lane_ids = np.array(ids, np.int64)
+        lane_idx = np.arange(len(segs))
+        pre_src = np.repeat(lane_idx, [len(s["predecessors"]) for s in segs])
+        pre_dst = np.array([x for s in segs for x in s["predecessors"]], np.int64)
+        suc_src = np.repeat(lane_idx, [len(s["successors"]) for s in segs])
+        suc_dst = np.array([x for s in segs for x in s["successors"]], np.int64)
+        left = [(i, s["left_neighbor_id"]) for i, s in enumerate(segs) if s["left_neighbor_id"] is not None]
+        right = [(i, s["right_neighbor_id"]) for i, s in enumerate(segs) if s["right_neighbor_id"] is not None]
+        left_a = np.array(left, np.int64).reshape(-1, 2)
+        right_a = np.array(right, np.int64).reshape(-1, 2)
+    except (TypeError, ValueError) as exc:
+        raise DatasetFormatError(map_path, None, f"lane ids or links are not integers ({exc})", kind="bad map") from None
+    graph = build_lane_graph(
+        polylines, pre_pairs=links_to_pairs(lane_ids, pre_src, pre_dst),
+        suc_pairs=links_to_pairs(lane_ids, suc_src, suc_dst),
+        left_pairs=links_to_pairs(lane_ids, left_a[:, 0], left_a[:, 1]),
+        right_pairs=links_to_pairs(lane_ids, right_a[:, 0], right_a[:, 1]),
+        turn=turns_from_centerlines(polylines, TURN_ANGLE_RAD), control=np.zeros(len(segs)), intersect=np.array(inter, np.float64),
+        num_scales=num_scales)
+    return graph, {"lanes": len(segs), "lanes_with_centerline": n_centerline}
+
+
+def map_path_of(parquet: Path) -> Path:
+    sid = parquet.stem[len("scenario_"):]
+    return parquet.parent / f"log_map_archive_{sid}.json"
+
+
+def parse(path: Path, ctx: Context) -> FileResult:
+    """One scenario parquet (and its map) -> at most one Scenario; see the module docstring."""
+    res = FileResult(unusable=Counter())
+    t = read_tracks(path)
+    res.tracks, res.dts = _limit_tracks(t)
+    pos, focal = t["pos"], t["focal"]
+    hist = pos[focal, HIST_STEPS.start:HIST_STEPS.stop]
+    if t["type"][focal] not in VEHICLE_TYPES:
+        res.unusable[f"target not a vehicle ({t['type'][focal]})"] += 1
+        return res
+    if not np.isfinite(hist).all():
+        res.unusable["target not observed at every timestep 30-49"] += 1
+        return res
+    if ctx.has_future:
+        if pos.shape[1] <= FUT_STEPS.stop - 1 or not np.isfinite(pos[focal, FUT_STEPS.start:FUT_STEPS.stop]).all():
+            res.unusable["target has no complete future (timesteps 50-79)"] += 1
+            return res
+        fut = pos[focal, FUT_STEPS.start:FUT_STEPS.stop].copy()
+    else:
+        fut = np.full((len(FUT_STEPS), 2), np.nan)
+    others = np.arange(pos.shape[0]) != focal
+    nbr = np.nonzero(others & np.isfinite(pos[:, LAST_OBS, 0]) & np.isin(t["type"], DYNAMIC_TYPES))[0]
+    nbr_xy = pos[nbr, HIST_STEPS.start:HIST_STEPS.stop]
+    nbr_valid = np.isfinite(nbr_xy[..., 0])
+    nbr_xy = np.where(nbr_valid[..., None], nbr_xy, 0.0)
+    heading = float(t["heading"][focal, LAST_OBS])
+    lat, hw = -1, float("nan")
+    if ctx.has_future:
+        is_vehicle = np.isin(t["type"][nbr], VEHICLE_TYPES)
+        lat = lateral_label(hist, fut, heading)
+        hw = headway_label(hist, DT_S, nbr_xy[:, -1], nbr_valid[:, -1] & is_vehicle, heading)
+    lanes, map_info = None, {}
+    if ctx.lanes:
+        lanes, map_info = read_map(map_path_of(path), ctx.num_scales)
+    res.scenarios.append(Scenario(
+        scenario_id=t["scenario_id"], dt_s=DT_S, hist_xy_m=hist.copy(), fut_xy_m=fut, nbr_hist_xy_m=nbr_xy,
+        nbr_valid=nbr_valid, lanes=lanes, heading_rad=heading, lat_label=int(lat), headway_s=float(hw),
+        diagnostics={"file": path.relative_to(ctx.root).as_posix(), "city": t["city"],
+                     "target_track": t["track_ids"][focal], "nbr_track_ids": [t["track_ids"][k] for k in nbr],
+                     **map_info}))
+    return res
+
+
+@register_dataset
+class Argoverse2(FileDataset):
+    """Argoverse 2 Motion Forecasting scenarios (parquet tracks + per-scenario map JSON)."""
+
+    name = "argoverse2"
+    version = "1"
+    dt_s = DT_S
+    t_hist = len(HIST_STEPS)
+    t_fut = len(FUT_STEPS)
+    splits = ("train", "val", "test")
+    no_future_splits = ("test",)
+    layout = ("<root>/{train,val,test}/<scenario_id>/scenario_<scenario_id>.parquet and "
+              "log_map_archive_<scenario_id>.json beside it")
+
+    def split_files(self, root: Path, split: str) -> list[Path]:
+        folder = root / split
+        if not folder.is_dir():
+            return []
+        # a scenario folder without its parquet is reported by parse (missing file), not hidden
+        return sorted(d / f"scenario_{d.name}.parquet" for d in folder.iterdir() if d.is_dir())
+
+    def fingerprint(self, split: str, opts: DatasetOptions) -> dict[str, Any]:
+        from trajrobust.datasets.raw import fingerprint_files
+
+        fp = super().fingerprint(split, opts)
+        root = self.root_of(opts)  # the map archives are raw input too
+        fp["maps"] = fingerprint_files([m for f in self.split_files(root, split)
+                                        if (m := map_path_of(f)).exists()], root)
+        return fp
+
+    def parse_function(self):
+        return parse_checked
+
+    def make_context(self, root: Path, split: str, opts: DatasetOptions, *, lanes: bool) -> Context:
+        return Context(root=root, has_future=split not in self.no_future_splits, lanes=lanes,
+                       num_scales=int(opts.extra.get("num_scales", 6)))
+
+
+def parse_checked(path: Path, ctx: Context) -> FileResult:
+    """:func:`parse`, with a missing parquet reported as a malformed scenario folder."""
+    if not path.exists():
+        raise DatasetFormatError(path, None, "scenario folder has no scenario parquet", kind="missing file")
+    return parse(path, ctx)

@@ -1,0 +1,52 @@
+"""SSAT: Semi-supervised Semantics-guided Adversarial Training (the paper's method, Sec. 3 and
+Algorithm 1; METHOD.md section 5).
+
+Starts from the shared benign AAE model (`ssat-benign`), then per batch: attack with the train
+attack (model in eval mode), keep the samples whose attack succeeded, weight L_semi by
+``flip_weight`` (default 5, ours) where the attacked lateral class (argmax of the attacked z_lat)
+differs from the label, and update with L_D, L_G, L_semi and L_traj.
+
+Options (``--option KEY=VALUE``): ``tau`` 0.5, ``flip_weight`` 5, ``lambda_g`` 0.1,
+``lambda_semi`` 1.0, ``lon_prior`` refit|paper.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from trajrobust.api import Defense, register_defense
+from trajrobust.defenses.ssat_training import SSATOptions, fit_adversarial_ssat
+from trajrobust.train import FitContext
+
+
+@register_defense
+class SSAT(Defense):
+    """SSAT (the paper's method). ``bench run --defense ssat --train-attack ade``."""
+
+    name = "ssat"
+    uses_train_attack = True
+    model_kind = "ssat"
+    semi = True
+    mixup = "none"
+
+    def __init__(self, tau: float = 0.5, flip_weight: float = 5.0, lambda_g: float = 0.1, lambda_semi: float = 1.0,
+                 lon_prior: str = "refit", mixup_ratio: float = 2.0, mixup: str | None = None,
+                 label_free_benign: bool = False):
+        self.opts = SSATOptions(tau=tau, flip_weight=flip_weight, lambda_g=lambda_g, lambda_semi=lambda_semi,
+                                lon_prior=lon_prior, semi=self.semi, mixup=mixup or self.mixup,
+                                mixup_ratio=mixup_ratio)
+        self.label_free_benign = bool(label_free_benign)
+
+    def config(self) -> dict[str, Any]:
+        return {**self.opts.to_json(), "label_free_benign": self.label_free_benign}
+
+    def benign_options(self) -> dict[str, Any]:
+        """Options of the shared `ssat-benign` model this defense starts from."""
+        return {"label_free": self.label_free_benign, "lon_prior": self.opts.lon_prior,
+                "lambda_g": self.opts.lambda_g, "lambda_semi": self.opts.lambda_semi}
+
+    def fit(self, ctx: FitContext) -> torch.nn.Module:
+        model = ctx.trained("ssat-benign", self.benign_options())
+        return fit_adversarial_ssat(ctx, self, model, self.opts)

@@ -1,0 +1,37 @@
+"""SSAT's benign stage on its own: the AAE model (LaneGCN extractor + semi-supervised adversarial
+autoencoder) fine-tuned on benign data with all four losses, before any adversarial training.
+
+It is the "without AT" model of SSAT and Unsup-SSAT in the paper's Tables 3-5, and the starting
+point of `ssat`, `mixup-ssat` and `unsup-ssat`, which share it (trained once, cached).
+Option ``label_free`` (default False) drops L_semi (the label-free benign stage, ours).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from trajrobust.api import Defense, register_defense
+from trajrobust.defenses.ssat_training import SSATOptions, fit_benign_aae
+from trajrobust.train import FitContext
+
+
+@register_defense
+class SSATBenign(Defense):
+    """SSAT's AAE model after its benign stage (no adversarial training)."""
+
+    name = "ssat-benign"
+    model_kind = "ssat"
+
+    def __init__(self, label_free: bool = False, lon_prior: str = "refit", lambda_g: float = 0.1,
+                 lambda_semi: float = 1.0):
+        self.opts = SSATOptions(semi=not label_free, lon_prior=lon_prior, lambda_g=lambda_g, lambda_semi=lambda_semi)
+
+    def config(self) -> dict[str, Any]:
+        o = self.opts
+        return {"label_free": not o.semi, "lon_prior": o.lon_prior, "lambda_g": o.lambda_g,
+                "lambda_semi": o.lambda_semi}
+
+    def fit(self, ctx: FitContext) -> torch.nn.Module:
+        return fit_benign_aae(ctx, self, self.opts)

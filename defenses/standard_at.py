@@ -1,0 +1,51 @@
+"""Standard adversarial training on the final trajectories (the SSAT paper, Sec. 3.2.1;
+"Standard AT" in Tables 2-5).
+
+Starting from the benign `original` model, each training batch is attacked with the train attack
+(model in eval mode); the model is then trained on the samples whose attack succeeded, with the
+true future as target and the trajectory loss of Eq. 2 (plus LaneGCN's score loss).
+Options: ``tau`` (success threshold, m; default 0.5).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from trajrobust.api import Defense, register_defense
+from trajrobust.defenses.adversarial import attack_training_batch
+from trajrobust.model.lanegcn import trajectory_loss
+from trajrobust.predictor import DefendedPredictor
+from trajrobust.train import FitContext, fit_stage, val_metrics_fn
+
+
+@register_defense
+class StandardAT(Defense):
+    """Adversarial training on successful attacks. ``bench run --defense standard-at --train-attack ade``."""
+
+    name = "standard-at"
+    uses_train_attack = True
+
+    def __init__(self, tau: float = 0.5):
+        self.tau = float(tau)
+
+    def config(self) -> dict[str, Any]:
+        return {"tau": self.tau}
+
+    def fit(self, ctx: FitContext) -> torch.nn.Module:
+        model = ctx.benign_model()
+
+        def step(m, batch, epoch):
+            adv = attack_training_batch(ctx, m, self, batch, epoch, self.tau)
+            idx = adv.success.nonzero(as_tuple=True)[0]
+            if idx.numel() == 0:
+                zero = batch.hist.new_zeros(())
+                return {"total": zero, "success_rate": zero}
+            sub = batch.select(idx)
+            loss = trajectory_loss(m(sub, adv.adv_hist[idx]), sub.fut, sub.has_fut)
+            return {**loss, "success_rate": torch.tensor(adv.success_rate)}
+
+        tc = ctx.preset.train
+        return fit_stage(ctx, model, f"standard-at-{ctx.train_attack.name}", step, epochs=tc.adv_epochs,
+                         lr=tc.adv_lr, eval_fn=val_metrics_fn(ctx, lambda mm: DefendedPredictor(mm, self)))

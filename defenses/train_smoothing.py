@@ -1,0 +1,33 @@
+"""Train-time smoothing (Zhang et al. 2022, "On Adversarial Robustness of Trajectory Prediction
+for Autonomous Vehicles", smooth=1; the SSAT paper's "Train-time Smo." row).
+
+The model is trained on smoothed target histories and the history is smoothed at test time too:
+a 3-point moving average with the endpoints kept (``transforms.smooth3``). The smoothing is
+part of the attacked inference path, so the attack optimises through it.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from trajrobust.api import Defense, register_defense
+from trajrobust.defenses.original import train_benign
+from trajrobust.defenses.transforms import smooth3
+from trajrobust.model.lanegcn import trajectory_loss
+from trajrobust.train import FitContext
+
+
+@register_defense
+class TrainSmoothing(Defense):
+    """Trained on smoothed histories, smoothed at test time. ``bench run --defense train-smoothing``."""
+
+    name = "train-smoothing"
+
+    def preprocess(self, hist: torch.Tensor) -> torch.Tensor:
+        return smooth3(hist)
+
+    def fit(self, ctx: FitContext) -> torch.nn.Module:
+        def step(model, batch, epoch):
+            return trajectory_loss(model(batch, smooth3(batch.hist)), batch.fut, batch.has_fut)
+
+        return train_benign(self, ctx, step=step)

@@ -1,0 +1,76 @@
+"""The LaneGCN-style predictor: shapes with and without a map, frame invariance, gradients."""
+
+import math
+
+import torch
+
+from scenario_factory import straight_scenario
+from trajrobust.batch import collate
+from trajrobust.model.factory import build_model
+from trajrobust.model.lanegcn import LaneGCN, num_parameters, trajectory_loss
+from trajrobust.presets import PAPER, SMOKE
+
+torch.set_num_threads(1)
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    return LaneGCN(SMOKE.model, 20, 30).eval()
+
+
+def test_output_shapes_with_and_without_map():
+    m = _model()
+    with_map = collate([straight_scenario(i) for i in range(3)], num_scales=SMOKE.model.num_scales)
+    p = m(with_map)
+    assert p.traj.shape == (3, 6, 30, 2) and p.scores.shape == (3, 6) and p.top().shape == (3, 30, 2)
+    no_map = collate([straight_scenario(i, lanes=False, n_nbr=0) for i in range(2)])
+    p2 = m(no_map)
+    assert p2.traj.shape == (2, 6, 30, 2) and torch.isfinite(p2.traj).all()
+
+
+def test_prediction_rotates_and_translates_with_the_world():
+    """Normalisation is inside the model: a rotated, shifted world gives the rotated prediction."""
+    m = _model()
+    a = straight_scenario(1, heading=0.3, origin=(0.0, 0.0))
+    b = straight_scenario(1, heading=0.3 + math.pi / 2, origin=(50.0, 20.0))
+    pa, pb = m(collate([a], num_scales=3)).top(), m(collate([b], num_scales=3)).top()
+    rot = torch.tensor([[0.0, -1.0], [1.0, 0.0]])  # +90 degrees
+    assert torch.allclose(pa @ rot.T, pb, atol=1e-3)
+
+
+def test_gradient_reaches_world_frame_history_through_normalisation():
+    m = _model()
+    batch = collate([straight_scenario(i) for i in range(2)], num_scales=3)
+    hist = batch.hist.clone().requires_grad_(True)
+    m(batch, hist).top().sum().backward()
+    assert hist.grad is not None and hist.grad.abs().sum() > 0
+
+
+def test_loss_decreases_on_a_fixed_batch():
+    torch.manual_seed(0)
+    m = LaneGCN(SMOKE.model, 20, 30).train()
+    batch = collate([straight_scenario(i) for i in range(4)], num_scales=3)
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    first = None
+    for _ in range(30):
+        loss = trajectory_loss(m(batch), batch.fut)["total"]
+        first = float(loss) if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.5 * first
+
+
+def test_paper_widths_match_lanegcn_size():
+    n = num_parameters(build_model("lanegcn", PAPER.model, 20, 30))
+    assert 3.3e6 < n < 4.1e6  # LaneGCN: about 3.7 M parameters
+
+
+def test_batch_repeat_matches_single():
+    m = _model()
+    batch = collate([straight_scenario(i) for i in range(3)], num_scales=3)
+    rep = batch.repeat(2)
+    assert rep.size == 6 and rep.scenario_id[:2] == ["test-0", "test-0"]
+    assert torch.allclose(m(rep).traj[::2], m(batch).traj, atol=1e-5)
+    sel = batch.select([2, 0])
+    assert torch.allclose(m(sel).traj[0], m(batch).traj[2], atol=1e-5)
