@@ -85,7 +85,6 @@ def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, ep
     """
     th = (THETAS if thetas is None else thetas).to(device=hist.device, dtype=torch.float64)
     delta64 = delta.double()
-    hist64 = hist.double()
     dnorm = torch.linalg.vector_norm(delta64, dim=-1).amax(-1)  # (N,)
     # the deviation check is monotone in theta: drop candidates no row can pass
     th_dev = eps / dnorm.clamp_min(1e-300)
@@ -94,24 +93,29 @@ def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, ep
     if k0 == th.numel():
         return zero.expand(hist.shape[0]).clone()
     th = th[k0:]
-    x = (hist[:, None] + th.to(hist.dtype)[None, :, None, None] * delta[:, None]).double()  # (N, C, T, 2)
+    # x and y as separate (N, C, T) tensors: reductions then run over a contiguous last axis
+    th_w = th.to(hist.dtype)[None, :, None]
+    hx, hy = hist[..., 0].contiguous(), hist[..., 1].contiguous()
+    xs = (hx[:, None] + th_w * delta[..., 0][:, None]).double()
+    ys = (hy[:, None] + th_w * delta[..., 1][:, None]).double()
     ok = th[None, :] <= th_dev[:, None]  # per-frame ||theta * delta_t|| <= eps
-    ok &= ((x - hist64[:, None]).square().sum(-1) <= eps * eps).all(-1)  # ... as the model receives it
+    ex, ey = xs - hx.double()[:, None], ys - hy.double()[:, None]
+    ok &= (ex * ex + ey * ey <= eps * eps).all(-1)  # ... also as the model receives it (float32 rounding)
     dt = dt.double()
     sc = torch.stack([dt, dt * dt, dt * dt, dt ** 3, dt ** 3], -1) * limits  # limits in per-frame units
     sq = (sc * sc)[:, None, None, :]  # (N, 1, 1, 5)
-    v = x[..., 1:, :] - x[..., :-1, :]
-    a = v[..., 1:, :] - v[..., :-1, :]
-    j = a[..., 1:, :] - a[..., :-1, :]
-    vx, vy = v[..., 0], v[..., 1]
+    vx, vy = xs[..., 1:] - xs[..., :-1], ys[..., 1:] - ys[..., :-1]
+    ax, ay = vx[..., 1:] - vx[..., :-1], vy[..., 1:] - vy[..., :-1]
+    jx, jy = ax[..., 1:] - ax[..., :-1], ay[..., 1:] - ay[..., :-1]
     v2 = vx * vx + vy * vy  # (N, C, T-1)
-    ok &= (v2 <= sq[..., 0]).all(-1)
-    na, nj = a.shape[-2], j.shape[-2]
-    for q, n_q, lon, lat in ((a, na, 1, 2), (j, nj, 3, 4)):
+    bad = v2 > sq[..., 0]  # per frame; one reduction over frames at the end
+    for qx, qy, lon, lat in ((ax, ay, 1, 2), (jx, jy, 3, 4)):
+        n_q = qx.shape[-1]
         ux, uy, w2 = vx[..., :n_q], vy[..., :n_q], v2[..., :n_q]
-        qx, qy = q[..., 0], q[..., 1]
-        ok &= ((ux * qx + uy * qy).square() <= sq[..., lon] * w2).all(-1)
-        ok &= ((uy * qx - ux * qy).square() <= sq[..., lat] * w2).all(-1)
+        b = bad[..., :n_q]
+        b |= torch.addcmul(ux * qx, uy, qy).square() > sq[..., lon] * w2
+        b |= torch.addcmul(uy * qx, -ux, qy).square() > sq[..., lat] * w2
+    ok &= ~bad.any(-1)
     first = ok.to(torch.uint8).argmax(dim=1)  # thetas are descending: the first pass is the largest
     return torch.where(ok.any(dim=1), th[first], zero)
 

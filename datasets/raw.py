@@ -182,6 +182,8 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
         out.dts.extend(res.dts)
         return cap is not None and len(out.scenarios) >= cap
 
+    if init is not None:  # in this process first: errors surface here, and forked workers inherit it
+        init(ctx)
     try:
         if workers > 1 and len(files) > min_parallel:
             # fork: workers inherit the imported modules and anything ``init`` already loaded here
@@ -194,8 +196,6 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
                         pool.terminate()
                         break
         else:
-            if init is not None:
-                init(ctx)
             for path in files:
                 if take(_guarded(fn, path, ctx, on_error)):
                     break
