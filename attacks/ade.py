@@ -15,7 +15,7 @@ from trajrobust.api import Attack, Truth, register_attack
 
 @register_attack
 class ADEAttack(Attack):
-    r"""Maximise :math:`\frac{1}{T}\sum_t \lVert p_t - s_t \rVert^2` (top mode p, truth s).
+    """Maximise the mean squared displacement (1/T) sum_t ||p_t - s_t||^2 (top mode p, truth s).
 
     The squared displacement is Zhang's objective (a smooth surrogate of ADE); the attack is judged
     by ADE itself (``metric``), success = ADE up by more than tau. Positions in metres, world frame.

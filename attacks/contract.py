@@ -132,8 +132,9 @@ class ContractPredictor(nn.Module):
 
 
 def contract_scenarios(n: int = 6, seed: int = 0, t_hist: int = 20, t_fut: int = 30, dt: float = 0.1) -> list[Scenario]:
-    """``n`` small scenarios: a vehicle on a gently curving road at 5-15 m/s with two neighbours
-    (one with a partial track) and a lane graph along its path. Deterministic in ``seed``."""
+    """``n`` small scenarios: a vehicle on a gently curving road at 5-15 m/s with one to three
+    neighbours (one with a partial track) and a lane graph along its path; scenarios differ in
+    their numbers of neighbours and lanes. Deterministic in ``seed``."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):
@@ -151,12 +152,14 @@ def contract_scenarios(n: int = 6, seed: int = 0, t_hist: int = 20, t_fut: int =
         xy += rng.uniform(-50, 50, size=2)
         hist, fut = xy[:t_hist], xy[t_hist:]
         normal = np.stack([-np.sin(ang), np.cos(ang)], -1)
-        nbrs = np.stack([xy[:t_hist] + 3.5 * normal[:t_hist] + rng.uniform(3, 8) * np.stack(
-            [np.cos(ang[:t_hist]), np.sin(ang[:t_hist])], -1), xy[:t_hist] - 3.5 * normal[:t_hist]])
-        valid = np.ones((2, t_hist), bool)
+        ahead = np.stack([np.cos(ang[:t_hist]), np.sin(ang[:t_hist])], -1)
+        nbrs = np.stack([xy[:t_hist] + 3.5 * normal[:t_hist] + rng.uniform(3, 8) * ahead,
+                         xy[:t_hist] - 3.5 * normal[:t_hist], xy[:t_hist] + rng.uniform(10, 20) * ahead])
+        valid = np.ones((3, t_hist), bool)
         valid[1, : t_hist // 2] = False  # a partial track
-        nbrs = np.where(valid[..., None], nbrs, 0.0)
-        pts = xy[::5]
+        n_nbr = 1 + i % 3  # scenarios differ in size, so batches carry padding
+        nbrs, valid = np.where(valid[..., None], nbrs, 0.0)[:n_nbr], valid[:n_nbr]
+        pts = xy[:: 3 + i % 4]
         ctrs, vecs = (pts[1:] + pts[:-1]) / 2, pts[1:] - pts[:-1]
         num = len(ctrs)
         suc0 = np.stack([np.arange(num - 1), np.arange(1, num)])
@@ -218,6 +221,15 @@ def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
     return torch.equal(a, b)
 
 
+def _param_dtype(predictor: Predictor) -> torch.dtype:
+    model = predictor if isinstance(predictor, nn.Module) else getattr(predictor, "model", None)
+    if isinstance(model, nn.Module):
+        for p in model.parameters():
+            if p.is_floating_point():
+                return p.dtype
+    return torch.float64
+
+
 def _require(cond: bool, msg: str) -> None:
     if not cond:
         raise AssertionError(msg)
@@ -228,7 +240,8 @@ def _check_class(attack: Attack) -> str:
     _require(isinstance(name, str) and bool(name), f"{type(attack).__name__}: class attribute `name` must be "
              f"a non-empty string")
     _require(getattr(attack, "metric_name", None) in METRIC_NAMES,
-             f"attack {name!r}: metric_name must be one of {METRIC_NAMES}, got {getattr(attack, 'metric_name', None)!r}")
+             f"attack {name!r}: metric_name must be one of {METRIC_NAMES}, "
+             f"got {getattr(attack, 'metric_name', None)!r}")
     _require(float(attack.metric_sign) in (1.0, -1.0), f"attack {name!r}: metric_sign must be +1 or -1, "
              f"got {attack.metric_sign!r}")
     _require(float(attack.step_scale) > 0, f"attack {name!r}: step_scale must be > 0, got {attack.step_scale!r}")
@@ -345,17 +358,18 @@ def check_attack(attack: Attack | type[Attack] | str, predictor: Predictor | Non
                  atol: float = 1e-4) -> dict[str, Any]:
     """Run the contract on ``attack`` (instance, class or registered name); AssertionError on failure.
 
-    Defaults: :class:`ContractPredictor` on :func:`contract_batch` in float64, :data:`CONTRACT_LIMITS`,
-    :data:`CONTRACT_BUDGET`. Pass your own predictor and batch (with futures) to check your model;
-    use float64 for the batch-size and finite-difference checks to be exact. Returns a summary
+    Defaults: :class:`ContractPredictor` in float64, :func:`contract_batch` (in the predictor's
+    dtype), :data:`CONTRACT_LIMITS`, :data:`CONTRACT_BUDGET`. Pass your own predictor (and batch,
+    with futures) to check your model; use float64 so the batch-size comparison (``atol``) and the
+    finite-difference gradient check are exact (the latter runs in float64 only). Returns a summary
     (mean objective gain, share of scenarios with theta < 1, predictor calls).
     """
     attack = resolve_attack(attack)
     name = _check_class(attack)
     if predictor is None:
         predictor = ContractPredictor().double()
-    if batch is None:
-        batch = contract_batch(dtype=torch.float64)
+    if batch is None:  # in the predictor's own dtype (float64 for the default)
+        batch = contract_batch(dtype=_param_dtype(predictor))
     limits = limits or CONTRACT_LIMITS
     budget = budget or CONTRACT_BUDGET
     _require(batch.size >= 2, "check_attack needs a batch of at least 2 scenarios")

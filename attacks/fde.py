@@ -14,7 +14,7 @@ from trajrobust.api import Attack, Truth, register_attack
 
 @register_attack
 class FDEAttack(Attack):
-    r"""Maximise :math:`\lVert p_T - s_T \rVert^2` (top mode p, truth s, last future frame T).
+    """Maximise the squared final displacement ||p_T - s_T||^2 (top mode p, truth s).
 
     Judged by ADE (``metric``); success = ADE up by more than tau. Defaults: ``step_scale = 0.1``
     (Zhang divides the step by 10 for ade/fde). Shapes: ``pred`` (B, T_fut, 2) -> (B,).

@@ -15,13 +15,16 @@ Checks on ``x = hist + theta * delta`` (the perturbed *observed* history only):
   to the benign history's own maximum where that is higher (so theta = 0 is always feasible).
 
 A row where no candidate passes gets theta = 0: the result counts a zero perturbation.
+:func:`feasible_theta_loop` is the same rule run as Zhang's code runs it (numpy, one candidate at a
+time), for the reference path of the speed benchmark.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from trajrobust.datasets.limits import LIMIT_NAMES, PhysicalLimits
+from trajrobust.datasets.limits import LIMIT_NAMES, PhysicalLimits, motion_profile
 
 #: The candidate scalings, largest first: 1.00, 0.99, ..., 0.02 (Zhang stops at 0.01 unchecked).
 THETAS = torch.arange(100, 1, -1, dtype=torch.float64) / 100
@@ -79,16 +82,18 @@ def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, ep
 
     Same rule as :func:`motion_profile_torch` compared with the limits, written to be cheap (it runs
     every attack iteration on rows x 99 candidates x frames): differences are not divided by dt,
-    the limits are multiplied by dt, dt^2, dt^3 instead; |u.a| <= L becomes (v.a)^2 <= L^2 |v|^2
-    (no square roots, no division); candidates above eps / max_t ||delta_t|| for every row are
-    skipped, as the deviation check rejects them anyway.
+    the limits are multiplied by dt, dt^2, dt^3 instead; |u.a| <= L becomes
+    (v.a)^2 <= L^2 max(|v|, floor)^2 (no square roots, no division); candidates above
+    eps / max_t ||delta_t|| for every row are skipped, as the deviation check rejects them anyway.
+    Only elementwise operations and exact reductions (all/any/max): a row's theta does not depend
+    on the other rows or the batch shape.
     """
     th = (THETAS if thetas is None else thetas).to(device=hist.device, dtype=torch.float64)
     delta64 = delta.double()
-    dnorm = torch.linalg.vector_norm(delta64, dim=-1).amax(-1)  # (N,)
+    dn = torch.sqrt(delta64[..., 0] * delta64[..., 0] + delta64[..., 1] * delta64[..., 1])  # (N, T)
     # the deviation check is monotone in theta: drop candidates no row can pass
-    th_dev = eps / dnorm.clamp_min(1e-300)
-    k0 = int((th > th_dev.max()).sum())
+    th_dev = eps / dn.amax(-1).clamp_min(1e-300)
+    k0 = int((th > th_dev.max() * (1 + 1e-12)).sum())  # margin: the exact check below decides
     zero = torch.zeros((), dtype=torch.float64, device=hist.device)
     if k0 == th.numel():
         return zero.expand(hist.shape[0]).clone()
@@ -98,9 +103,10 @@ def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, ep
     hx, hy = hist[..., 0].contiguous(), hist[..., 1].contiguous()
     xs = (hx[:, None] + th_w * delta[..., 0][:, None]).double()
     ys = (hy[:, None] + th_w * delta[..., 1][:, None]).double()
-    ok = th[None, :] <= th_dev[:, None]  # per-frame ||theta * delta_t|| <= eps
+    # per-frame ||theta * delta_t|| <= eps, then the same on x - hist as the model receives it
+    ok = (th[None, :, None] * dn[:, None, :] <= eps).all(-1)
     ex, ey = xs - hx.double()[:, None], ys - hy.double()[:, None]
-    ok &= (ex * ex + ey * ey <= eps * eps).all(-1)  # ... also as the model receives it (float32 rounding)
+    ok &= (ex * ex + ey * ey <= eps * eps).all(-1)
     dt = dt.double()
     sc = torch.stack([dt, dt * dt, dt * dt, dt ** 3, dt ** 3], -1) * limits  # limits in per-frame units
     sq = (sc * sc)[:, None, None, :]  # (N, 1, 1, 5)
@@ -109,15 +115,40 @@ def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, ep
     jx, jy = ax[..., 1:] - ax[..., :-1], ay[..., 1:] - ay[..., :-1]
     v2 = vx * vx + vy * vy  # (N, C, T-1)
     bad = v2 > sq[..., 0]  # per frame; one reduction over frames at the end
+    # u = v / max(|v|, 1e-9 m/s) as in motion_profile: the same floor, per frame
+    w2_all = torch.maximum(v2, ((1e-9 * dt) ** 2)[:, None, None])
     for qx, qy, lon, lat in ((ax, ay, 1, 2), (jx, jy, 3, 4)):
         n_q = qx.shape[-1]
-        ux, uy, w2 = vx[..., :n_q], vy[..., :n_q], v2[..., :n_q]
+        ux, uy, w2 = vx[..., :n_q], vy[..., :n_q], w2_all[..., :n_q]
         b = bad[..., :n_q]
-        b |= torch.addcmul(ux * qx, uy, qy).square() > sq[..., lon] * w2
-        b |= torch.addcmul(uy * qx, -ux, qy).square() > sq[..., lat] * w2
+        b |= (ux * qx + uy * qy).square() > sq[..., lon] * w2
+        b |= (uy * qx - ux * qy).square() > sq[..., lat] * w2
     ok &= ~bad.any(-1)
     first = ok.to(torch.uint8).argmax(dim=1)  # thetas are descending: the first pass is the largest
     return torch.where(ok.any(dim=1), th[first], zero)
+
+
+def feasible_theta_loop(hist: np.ndarray, delta: np.ndarray, dt: float, eps: float,
+                        limits: np.ndarray) -> float:
+    """Zhang's ``hard_constraint`` as his code runs it: one row, one theta after another from 1.00
+    down, :func:`trajrobust.datasets.limits.motion_profile` on each, stop at the first that passes.
+
+    The reference path of the benchmark (``run_attack(..., restarts_batched=False)``). hist, delta:
+    (T, 2) numpy arrays in the model's dtype (candidates formed in it, as in :func:`feasible_theta`);
+    limits: (5,) raised limits. Returns 0.0 where none passes.
+    """
+    hist64, delta64 = hist.astype(np.float64), delta.astype(np.float64)
+    dn = np.sqrt(delta64[:, 0] * delta64[:, 0] + delta64[:, 1] * delta64[:, 1])
+    for th in THETAS.tolist():
+        if not (th * dn <= eps).all():
+            continue
+        x = (hist + hist.dtype.type(th) * delta).astype(np.float64)
+        if (((x - hist64) ** 2).sum(-1) > eps * eps).any():
+            continue
+        prof = motion_profile(x, dt)
+        if all((prof[k] <= limits[i]).all() for i, k in enumerate(LIMIT_NAMES)):
+            return th
+    return 0.0
 
 
 def violations(xy: torch.Tensor, hist: torch.Tensor, dt: torch.Tensor, eps: float,

@@ -14,7 +14,7 @@ from trajrobust.api import Attack, Truth, register_attack
 
 @register_attack
 class LateralAttack(Attack):
-    r"""Maximise the mean lateral deviation :math:`\frac{1}{T}\sum_t (p_t - s_t)\cdot n_t`.
+    """Maximise the mean deviation to the right, (1/T) sum_t (p_t - s_t) . n_t.
 
     Sign convention: n_t = (u_t.y, -u_t.x) is the right normal of the true direction of travel
     u_t = normalise(s_t - s_{t-1}) (s_0 = last observed benign position, Zhang's backward

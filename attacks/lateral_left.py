@@ -14,7 +14,7 @@ from trajrobust.api import Attack, Truth, register_attack
 
 @register_attack
 class LateralLeftAttack(Attack):
-    r"""Maximise :math:`-\frac{1}{T}\sum_t (p_t - s_t)\cdot n_t`, the deviation to the left.
+    """Maximise the mean deviation to the left, -(1/T) sum_t (p_t - s_t) . n_t.
 
     Sign convention: ``metric`` is the signed lateral deviation (positive = right, as in the tables)
     and ``metric_sign = -1``: success = the deviation moved left (decreased) by more than tau.

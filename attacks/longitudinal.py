@@ -14,7 +14,7 @@ from trajrobust.api import Attack, Truth, register_attack
 
 @register_attack
 class LongitudinalAttack(Attack):
-    r"""Maximise the mean longitudinal deviation :math:`\frac{1}{T}\sum_t (p_t - s_t)\cdot u_t`.
+    """Maximise the mean deviation ahead, (1/T) sum_t (p_t - s_t) . u_t.
 
     Sign convention: u_t = normalise(s_t - s_{t-1}) is the true direction of travel (s_0 = last
     observed benign position), so positive = ahead of the truth. The metric is the same signed

@@ -14,7 +14,7 @@ from trajrobust.api import Attack, Truth, register_attack
 
 @register_attack
 class LongitudinalBackAttack(Attack):
-    r"""Maximise :math:`-\frac{1}{T}\sum_t (p_t - s_t)\cdot u_t`, the deviation backward.
+    """Maximise the mean deviation backward, -(1/T) sum_t (p_t - s_t) . u_t.
 
     Sign convention: ``metric`` is the signed longitudinal deviation (positive = ahead) and
     ``metric_sign = -1``: success = the deviation moved back (decreased) by more than tau.

@@ -66,7 +66,8 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _timed(fn: Callable[[], Any], repeats: int, device: torch.device, desc: str, progress: bool) -> tuple[list[float], Any]:
+def _timed(fn: Callable[[], Any], repeats: int, device: torch.device, desc: str,
+           progress: bool) -> tuple[list[float], Any]:
     times, out = [], None
     for _ in tqdm(range(repeats), desc=desc, leave=False, disable=not progress):
         _sync(device)

@@ -13,29 +13,33 @@ Per restart r of a scenario (a "row"), for up to ``budget.iterations`` iteration
    zero perturbation is what counts) replaces the row's best when strictly larger.
 4. delta <- delta + step * grad (raw gradient; its sign with ``budget.sign_gradient``), with
    step = ``budget.step * attack.step_scale``.
-5. the row stops when its own best counted objective has not improved for more than
-   ``budget.patience`` iterations, or when sum |grad| < ``budget.min_grad_sum``.
+5. the row stops when its own best J (as evaluated, like Zhang's ``local_best_loss``; at theta 0.01
+   where nothing passed, so an infeasible restart that still gains can move on) has not improved
+   for more than ``budget.patience`` iterations, or when sum |grad| < ``budget.min_grad_sum``.
 
 delta starts uniformly in [-eps, eps]^2 per frame, drawn from a generator keyed by
 (seed, scenario id, restart), so neither batch size nor order changes a result. The best over
 restarts is the first restart reaching the largest best (as Zhang's sequential loop keeps it).
 
 Batching: all rows (scenarios x restarts) go through the predictor together; stopped rows are
-dropped from the forward pass (the batch is re-selected only when the active set changes). The
-reference path (``restarts_batched=False``) runs every scenario alone, its restarts one after
-another, as Zhang's code does; both share :func:`_optimise`, so they differ only in batching.
+dropped from the forward pass (the batch is re-selected only when the active set changes) and
+theta is searched for all rows and candidates at once. The reference path
+(``restarts_batched=False``) runs as Zhang's code does: every scenario alone (without the batch's
+padding), its restarts one after another, theta tried one value after another
+(:func:`~trajrobust.attacks.feasibility.feasible_theta_loop`). Both share :func:`_optimise`, so
+they differ only in batching and in how the same theta rule is searched.
 """
 
 from __future__ import annotations
 
 from contextlib import contextmanager
-from dataclasses import dataclass, fields
-from typing import Iterator, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Callable, Iterator, Sequence
 
 import torch
 
 from trajrobust.api import Attack, Predictor
-from trajrobust.attacks.feasibility import FALLBACK_THETA, feasible_theta, raised_limits
+from trajrobust.attacks.feasibility import FALLBACK_THETA, feasible_theta, feasible_theta_loop, raised_limits
 from trajrobust.batch import Batch
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.hashing import stable_hash
@@ -115,17 +119,10 @@ def attack_success(attack: Attack, benign_metric: torch.Tensor, adv_metric: torc
     return (gain > tau) & torch.isfinite(gain)
 
 
-def subset_indices(scenario_ids: Sequence[str], subset: int | None, seed: int) -> list[int]:
-    """A fixed, seeded subset of ``subset`` scenarios, independent of the list's order (sorted)."""
-    if subset is None or subset >= len(scenario_ids):
-        return list(range(len(scenario_ids)))
-    keys = [stable_hash({"attack_subset": seed, "scenario": sid}) for sid in scenario_ids]
-    return sorted(sorted(range(len(scenario_ids)), key=lambda i: (keys[i], i))[:subset])
-
-
 def start_seed(seed: int, scenario_id: str, restart: int) -> int:
     """Seed of the generator of one restart's random start (63 bits of a stable hash)."""
-    return int(stable_hash({"seed": int(seed), "scenario": str(scenario_id), "restart": int(restart)}), 16) & (2**63 - 1)
+    key = {"seed": int(seed), "scenario": str(scenario_id), "restart": int(restart)}
+    return int(stable_hash(key), 16) & (2**63 - 1)
 
 
 def random_starts(scenario_ids: Sequence[str], restarts: Sequence[int], t_hist: int, eps: float, seed: int,
@@ -181,11 +178,37 @@ class _Rows:
     iterations: torch.Tensor  # (R,) long
 
 
+ThetaFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, float, torch.Tensor], torch.Tensor]
+
+
+def _theta_loop(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, eps: float,
+                lim: torch.Tensor) -> torch.Tensor:
+    """:func:`feasible_theta_loop` (Zhang's sequential search) row by row, for the reference path."""
+    h, d, t, L = hist.cpu().numpy(), delta.cpu().numpy(), dt.cpu().tolist(), lim.cpu().numpy()
+    out = [feasible_theta_loop(h[i], d[i], t[i], eps, L[i]) for i in range(h.shape[0])]
+    return torch.tensor(out, dtype=torch.float64, device=hist.device)
+
+
+def _own_size(one: Batch) -> Batch:
+    """A one-scenario batch without the padding of the batch it came from (what collate([s]) gives):
+    collate puts valid lanes and neighbours first, and for one scenario a flat lane index is the
+    node index, so edges stay valid."""
+    lanes = torch.nonzero(one.lane_mask[0]).flatten()
+    n_l = int(lanes.max()) + 1 if lanes.numel() else 0
+    nbrs = torch.nonzero(one.nbr_valid[0].any(-1)).flatten()
+    n_n = int(nbrs.max()) + 1 if nbrs.numel() else 0
+    return replace(one, lane_ctrs=one.lane_ctrs[:, :n_l], lane_vecs=one.lane_vecs[:, :n_l],
+                   lane_attr=one.lane_attr[:, :n_l], lane_mask=one.lane_mask[:, :n_l],
+                   nbr_hist=one.nbr_hist[:, :n_n], nbr_valid=one.nbr_valid[:, :n_n])
+
+
 def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Truth, attack: Attack,
-              budget: AttackBudget, lim: torch.Tensor, benign: torch.Tensor, delta0: torch.Tensor) -> _Rows:
+              budget: AttackBudget, lim: torch.Tensor, benign: torch.Tensor, delta0: torch.Tensor,
+              theta_fn: ThetaFn = feasible_theta) -> _Rows:
     """Gradient ascent for independent rows; row i attacks scenario ``scen[i]`` of ``batch``.
 
-    lim (R, 5) raised limits and benign (R,) objective per row; delta0 (R, Th, 2) random starts.
+    lim (R, 5) raised limits and benign (R,) objective per row; delta0 (R, Th, 2) random starts;
+    ``theta_fn`` the theta search (vectorised, or Zhang's loop for the reference path).
     """
     dtype = batch.hist.dtype
     hist = batch.hist[scen]
@@ -209,7 +232,7 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
             full = active.numel() == n_rows
         d = delta if full else delta[active]
         with torch.no_grad():
-            theta = feasible_theta(h_sub, d, dt_sub, budget.eps_m, lim_sub)
+            theta = theta_fn(h_sub, d, dt_sub, budget.eps_m, lim_sub)
         feasible = theta > 0
         th_use = torch.where(feasible, theta, torch.full_like(theta, FALLBACK_THETA)).to(dtype)
         d_req = d.detach().requires_grad_(True)
@@ -219,7 +242,9 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
             if obj.shape != (d.shape[0],):
                 raise ValueError(f"attack {attack.name!r}: objective returned shape {tuple(obj.shape)}, "
                                  f"expected ({d.shape[0]},)")
-            (grad,) = torch.autograd.grad(obj.sum(), d_req)
+            (grad,) = torch.autograd.grad(obj.sum(), d_req, allow_unused=True)
+        if grad is None:  # the prediction does not depend on the history at all
+            grad = torch.zeros_like(d)
         with torch.no_grad():
             counted = torch.where(feasible, obj.detach().double(), ben_sub)
             better = counted > best.objective[active]
@@ -229,8 +254,9 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
                 best.theta[idx] = theta[better]
                 best.adv_hist[idx] = x.detach()[better]
                 best.found[idx] = True
-            improved = counted > local_best[active]
-            local_best[active] = torch.where(improved, counted, local_best[active])
+            raw = obj.detach().double()  # what this restart optimises (at theta, or at 0.01)
+            improved = raw > local_best[active]
+            local_best[active] = torch.where(improved, raw, local_best[active])
             stall[active] = torch.where(improved, torch.zeros_like(stall[active]), stall[active] + 1)
             best.iterations[active] += 1
             g_sum = grad.abs().sum(dim=(1, 2)).double()
@@ -253,8 +279,9 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
 
     ``predictor(batch, hist)`` is the defense's whole inference path (differentiable in hist);
     ``truth`` defaults to :func:`truth_of` ``(batch)`` (benign). ``budget.subset`` is not applied
-    here: pick the scenarios first (:func:`subset_indices`). ``restarts_batched=False`` is the
-    reference path (one scenario at a time, restarts one after another) for ``bench perf attack``.
+    here: the caller picks the scenarios (``trajrobust.evaluate.attack_subset``).
+    ``restarts_batched=False`` is the reference path (one scenario at a time, restarts one after
+    another) for ``bench perf attack``.
     """
     attack = resolve_attack(attack)
     if not bool(batch.has_fut.all()):
@@ -276,15 +303,16 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
             rows = _optimise(predictor, batch, scen, truth, attack, budget, lim[scen], benign[scen], starts)
         else:
             benign, parts = [], []
-            for i in range(b):
-                one, t_one = batch.select([i]), truth.select(torch.tensor([i], device=dev))
+            for i in range(b):  # as Zhang's code: one scenario alone, its restarts in turn
+                one, t_one = _own_size(batch.select([i])), truth.select(torch.tensor([i], device=dev))
                 with torch.no_grad():
                     ben = attack.objective(predictor(one, one.hist).top(), t_one).double()
                 benign.append(ben)
                 zero = torch.zeros(1, dtype=torch.long, device=dev)
                 for k in range(r):
                     start = random_starts([batch.scenario_id[i]], [k], th, budget.eps_m, seed, dev)
-                    parts.append(_optimise(predictor, one, zero, t_one, attack, budget, lim[i:i + 1], ben, start))
+                    parts.append(_optimise(predictor, one, zero, t_one, attack, budget, lim[i:i + 1], ben, start,
+                                           theta_fn=_theta_loop))
             benign = torch.cat(benign)
             rows = _Rows(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Rows)})
     return _reduce(batch, rows, benign, b, r)

@@ -44,6 +44,8 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--splits", default=None, help="train,val,test folder names of a real dataset")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a defense option (repeatable), e.g. --option mixup_mode=ratio")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="override a preset field (repeatable), e.g. --set train.epochs=6 --set sizes.train=400")
     p.add_argument("--tau", type=float, default=0.5, help="attack success threshold in metres (default 0.5)")
     p.add_argument("--export", type=Path, default=None, help="write DIR/<attack>.npz arrays")
     p.add_argument("--no-track", action="store_true", help="do not log this run to MLflow")
@@ -71,7 +73,8 @@ def run_config_from_args(args: argparse.Namespace):
                      device=args.device, cache_dir=args.cache_dir, export_dir=args.export,
                      label_fraction=args.label_fraction, on_error=args.on_error,
                      split_names=tuple(args.splits.split(",")) if args.splits else None,
-                     defense_options=parse_options(args.option), success_tau_m=args.tau, progress=not args.quiet)
+                     defense_options=parse_options(args.option), success_tau_m=args.tau, progress=not args.quiet,
+                     overrides=list(args.overrides))
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -182,6 +185,9 @@ def _add_optional(sub, perf) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    quiet = getattr(args, "quiet", False) and "TQDM_DISABLE" not in os.environ
+    if quiet:
+        os.environ["TQDM_DISABLE"] = "1"  # every tqdm bar, dataset builders' included
     try:
         return int(args.func(args) or 0)
     except (KeyError, ValueError, FileNotFoundError, RuntimeError) as exc:
@@ -191,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench: error: {exc}", file=sys.stderr)
         print("(set TRAJROBUST_TRACEBACK=1 for the traceback)", file=sys.stderr)
         return 2
+    finally:
+        if quiet:
+            os.environ.pop("TQDM_DISABLE", None)
 
 
 if __name__ == "__main__":

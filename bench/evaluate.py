@@ -28,12 +28,14 @@ def truth_of(batch) -> Truth:
     return directions(batch.fut, batch.hist[:, -1], batch.heading, batch.hist[:, -2])
 
 
-def attack_subset(n: int, budget: AttackBudget, seed: int) -> np.ndarray:
-    """The fixed, seeded subset of scenario indices an evaluation attack runs on (sorted)."""
+def attack_subset(scenario_ids: list[str], budget: AttackBudget, seed: int) -> np.ndarray:
+    """The fixed, seeded subset of scenario positions an evaluation attack runs on (sorted;
+    chosen by hashed scenario id, so it does not depend on the split's order)."""
+    n = len(scenario_ids)
     if budget.subset is None or budget.subset >= n:
         return np.arange(n)
-    rng = np.random.default_rng(int(stable_hash({"attack_subset": seed, "n": n}), 16))
-    return np.sort(rng.choice(n, size=budget.subset, replace=False))
+    keys = [stable_hash({"attack_subset": seed, "scenario": sid}) for sid in scenario_ids]
+    return np.sort(np.array(sorted(range(n), key=lambda i: (keys[i], i))[:budget.subset], dtype=np.int64))
 
 
 def _groups(test_set: ScenarioSet, idx: np.ndarray) -> list[str]:
@@ -82,7 +84,7 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: str, bud
 
     attack = ATTACKS.get(attack_name)()
     usable = np.array([i for i, s in enumerate(test_set.scenarios) if s.has_future])
-    idx_all = usable[attack_subset(len(usable), budget, seed)]
+    idx_all = usable[attack_subset([test_set.scenarios[i].scenario_id for i in usable], budget, seed)]
     sub = ScenarioSet(**{**test_set.__dict__, "scenarios": [test_set.scenarios[i] for i in idx_all]})
     rows, arrays = [], {k: [] for k in ("scenario_id", "hist", "adv_hist", "fut", "pred_benign", "pred_adv", "theta")}
     t0 = time.time()

@@ -122,6 +122,41 @@ PAPER = Preset(
 PRESETS: dict[str, Preset] = {p.name: p for p in (SMOKE, QUICK, PAPER)}
 
 
+def apply_overrides(preset: Preset, items: list[str]) -> Preset:
+    """``["train.epochs=6", "sizes.train=400", "eval_attack.iterations=10"]`` -> a new preset.
+
+    Values are JSON (``null`` for None). The resolved preset is part of the run key, so an
+    overridden run never reuses a model trained under other settings.
+    """
+    import json
+
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"preset override needs KEY=VALUE, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        parts = key.split(".")
+        if parts[0] == "sizes" and len(parts) == 2:
+            preset = replace(preset, sizes={**preset.sizes, parts[1]: value})
+            continue
+        if len(parts) == 1 and hasattr(preset, parts[0]):
+            preset = replace(preset, **{parts[0]: value})
+            continue
+        if len(parts) == 2 and parts[0] in ("model", "train", "eval_attack", "train_attack"):
+            sub = getattr(preset, parts[0])
+            if not hasattr(sub, parts[1]):
+                raise ValueError(f"preset override {key!r}: {parts[0]} has no field {parts[1]!r}")
+            if isinstance(getattr(sub, parts[1]), tuple) and isinstance(value, list):
+                value = tuple(value)
+            preset = replace(preset, **{parts[0]: replace(sub, **{parts[1]: value})})
+            continue
+        raise ValueError(f"preset override {key!r}: unknown field")
+    return preset
+
+
 def get_preset(name: str) -> Preset:
     if name not in PRESETS:
         raise KeyError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")

@@ -24,7 +24,7 @@ from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_atta
 from trajrobust.model.factory import build_model
 from trajrobust.model.lanegcn import MODEL_CODE_VERSION, init_seed_everything, num_parameters
 from trajrobust.predictor import DefendedPredictor
-from trajrobust.presets import Preset, get_preset
+from trajrobust.presets import Preset, apply_overrides, get_preset
 from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
 from trajrobust.runkey import RunSpec, run_key
 from trajrobust.train import FitContext
@@ -72,6 +72,7 @@ class RunConfig:
     success_tau_m: float = 0.5
     progress: bool = True
     threads: int | None = None  # None = the preset's fixed torch thread count
+    overrides: list[str] = field(default_factory=list)  # preset overrides, e.g. ["train.epochs=6"]
 
 
 @dataclass
@@ -97,7 +98,7 @@ class Runner:
     def __init__(self, cfg: RunConfig):
         DATASETS.entry(cfg.dataset)
         self.cfg = cfg
-        self.preset: Preset = get_preset(cfg.preset)
+        self.preset: Preset = apply_overrides(get_preset(cfg.preset), cfg.overrides)
         torch.set_num_threads(cfg.threads or self.preset.torch_threads)
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():

@@ -33,7 +33,7 @@ import numpy as np
 from trajrobust.api import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.labels import headway_label, lateral_label
-from trajrobust.datasets.lanegraph import build_lane_graph, links_to_pairs, midline, turns_from_centerlines
+from trajrobust.datasets.lanegraph import build_lane_graph_flat, links_to_pairs, midline, turns_flat
 from trajrobust.datasets.raw import DatasetFormatError, FileResult, finite_or_error, first_duplicate
 from trajrobust.datasets.scenario import LaneGraph, Scenario
 
@@ -96,8 +96,9 @@ def _codes(col) -> tuple[np.ndarray, list[str]]:
     import pyarrow.compute as pc
 
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    if not pa.types.is_dictionary(arr.type):
-        arr = pc.dictionary_encode(arr)
+    if pa.types.is_dictionary(arr.type):  # chunks may carry different dictionaries: re-encode
+        arr = arr.cast(arr.type.value_type)
+    arr = pc.dictionary_encode(arr)
     return arr.indices.to_numpy(zero_copy_only=False).astype(np.int64), arr.dictionary.to_pylist()
 
 
@@ -137,7 +138,7 @@ def read_tracks(path: Path) -> dict[str, Any]:
         raise DatasetFormatError(path, i + 1, f"timestep {step[i]} outside 0..{n_ts - 1}", kind="bad value",
                                  row_kind="row")
     track, track_ids = _codes(table.column("track_id"))
-    focal_codes, focal_ids = _codes(table.column("focal_track_id"))
+    _, focal_ids = _codes(table.column("focal_track_id"))
     if len(focal_ids) != 1:
         raise DatasetFormatError(path, None, f"focal_track_id has {len(focal_ids)} values, expected one per file",
                                  kind="bad value")
@@ -154,8 +155,7 @@ def read_tracks(path: Path) -> dict[str, Any]:
     heading = np.full((n_tr, n_t), np.nan)
     heading[track, step] = floats["heading"]
     # per-track type and category from each track's first row
-    first_row = np.full(n_tr, -1, np.int64)
-    first_row[track[::-1]] = np.arange(len(track))[::-1]
+    first_row = np.unique(track, return_index=True)[1] if n_tr else np.zeros(0, np.int64)
     otype_codes, otype_names = _codes(table.column("object_type"))
     category = table.column("object_category").to_numpy().astype(np.int64)
     return {"pos": pos, "heading": heading, "track_ids": track_ids, "focal": track_ids.index(focal_ids[0]),
@@ -191,12 +191,12 @@ def _points(raw: Any, map_path: Path, lane: Any, key: str) -> np.ndarray:
     return pts
 
 
-def _polylines(lists: list[Any], labels: list[tuple[Any, str]], map_path: Path) -> list[np.ndarray]:
-    """Point lists ``[{x, y, z}, ...]`` -> (M, 2) arrays, converted in one pass; on a bad list the
-    per-list check names the lane and key."""
+def _polylines(lists: list[Any], labels: list[tuple[Any, str]], map_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Point lists ``[{x, y, z}, ...]`` -> concatenated (M, 2) points and the count per list,
+    converted in one pass; on a bad list the per-list check names the lane and key."""
     try:
         counts = np.array([len(pts) for pts in lists], np.int64)
-        flat = np.array([(p["x"], p["y"]) for pts in lists for p in pts], np.float64).reshape(-1, 2)
+        flat = np.array([v for pts in lists for p in pts for v in (p["x"], p["y"])], np.float64).reshape(-1, 2)
     except (KeyError, TypeError, ValueError):
         for pts, (lane, key) in zip(lists, labels):
             _points(pts, map_path, lane, key)
@@ -204,7 +204,7 @@ def _polylines(lists: list[Any], labels: list[tuple[Any, str]], map_path: Path) 
     if (counts < 2).any() or not np.isfinite(flat).all():
         for pts, (lane, key) in zip(lists, labels):
             _points(pts, map_path, lane, key)
-    return np.split(flat, np.cumsum(counts)[:-1])
+    return flat, counts
 
 
 def read_map(map_path: Path, num_scales: int) -> tuple[LaneGraph, dict[str, Any]]:
@@ -238,16 +238,19 @@ def read_map(map_path: Path, num_scales: int) -> tuple[LaneGraph, dict[str, Any]
             labels += [(lid, "left_lane_boundary"), (lid, "right_lane_boundary")]
         ids.append(lid)
         inter.append(bool(seg["is_intersection"]))
-    arrays = _polylines(lists, labels, map_path)
-    mid = set(pairs)
-    polylines, i = [], 0
-    while i < len(arrays):
-        if i in mid:
-            polylines.append(midline(arrays[i], arrays[i + 1]))
-            i += 2
-        else:
-            polylines.append(arrays[i])
-            i += 1
+    flat, counts = _polylines(lists, labels, map_path)
+    if pairs:  # some lanes have only boundaries: replace each boundary pair by its midline
+        offs = np.concatenate([[0], np.cumsum(counts)])
+        arrays = [flat[offs[i]:offs[i + 1]] for i in range(len(counts))]
+        mid, polylines, i = set(pairs), [], 0
+        while i < len(arrays):
+            if i in mid:
+                polylines.append(midline(arrays[i], arrays[i + 1]))
+                i += 2
+            else:
+                polylines.append(arrays[i])
+                i += 1
+        flat, counts = np.concatenate(polylines), np.array([len(p) for p in polylines], np.int64)
     n_centerline = len(segs) - len(pairs)
     try:
         lane_ids = np.array(ids, np.int64)
@@ -261,13 +264,15 @@ def read_map(map_path: Path, num_scales: int) -> tuple[LaneGraph, dict[str, Any]
         left_a = np.array(left, np.int64).reshape(-1, 2)
         right_a = np.array(right, np.int64).reshape(-1, 2)
     except (TypeError, ValueError) as exc:
-        raise DatasetFormatError(map_path, None, f"lane ids or links are not integers ({exc})", kind="bad map") from None
-    graph = build_lane_graph(
-        polylines, pre_pairs=links_to_pairs(lane_ids, pre_src, pre_dst),
+        raise DatasetFormatError(map_path, None, f"lane ids or links are not integers ({exc})",
+                                 kind="bad map") from None
+    graph = build_lane_graph_flat(
+        flat, counts, pre_pairs=links_to_pairs(lane_ids, pre_src, pre_dst),
         suc_pairs=links_to_pairs(lane_ids, suc_src, suc_dst),
         left_pairs=links_to_pairs(lane_ids, left_a[:, 0], left_a[:, 1]),
         right_pairs=links_to_pairs(lane_ids, right_a[:, 0], right_a[:, 1]),
-        turn=turns_from_centerlines(polylines, TURN_ANGLE_RAD), control=np.zeros(len(segs)), intersect=np.array(inter, np.float64),
+        turn=turns_flat(flat, counts, TURN_ANGLE_RAD), control=np.zeros(len(segs)),
+        intersect=np.array(inter, np.float64),
         num_scales=num_scales)
     return graph, {"lanes": len(segs), "lanes_with_centerline": n_centerline}
 

@@ -46,8 +46,9 @@ def load_split(name: str, split: str, opts: DatasetOptions, *, rebuild: bool = F
     npz_path, meta_path, key = cache_paths(name, split, opts)
     if not rebuild and npz_path.exists() and meta_path.exists():
         meta = json.loads(meta_path.read_text())
-        with np.load(npz_path, allow_pickle=False) as arrays:
-            scenarios = unpack_scenarios(arrays)
+        with np.load(npz_path, allow_pickle=False) as npz:
+            # read each array once: indexing an NpzFile re-reads the array from the zip every time
+            scenarios = unpack_scenarios(dict(npz))
         return ScenarioSet(dataset=name, split=split, scenarios=scenarios,
                            limits=PhysicalLimits.from_json(meta["limits"]), dt_s=meta["dt_s"],
                            t_hist=meta["t_hist"], t_fut=meta["t_fut"], has_map=meta["has_map"],

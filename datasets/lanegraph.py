@@ -52,8 +52,17 @@ def midline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
 def _side_edges(ctrs: np.ndarray, vecs: np.ndarray, first: np.ndarray, count: np.ndarray,
                 pairs: np.ndarray) -> np.ndarray:
     """Node edges [u, v]: v is the nearest node of lane j to node u of lane i, for pairs (i, j)."""
-    if pairs.shape[1] == 0:
-        return np.zeros((2, 0), np.int64)
+    return _side_edges_multi(ctrs, vecs, first, count, [pairs])[0]
+
+
+def _side_edges_multi(ctrs: np.ndarray, vecs: np.ndarray, first: np.ndarray, count: np.ndarray,
+                      pair_sets: list[np.ndarray]) -> list[np.ndarray]:
+    """:func:`_side_edges` for several relations (left, right) in one vectorised pass."""
+    sizes = [p.shape[1] for p in pair_sets]
+    if sum(sizes) == 0:
+        return [np.zeros((2, 0), np.int64) for _ in pair_sets]
+    pairs = np.concatenate(pair_sets, axis=1)
+    rel = np.repeat(np.arange(len(pair_sets)), sizes)
     # padded (pair, node of i, node of j) distance blocks: no per-pair loop, no sort; padding
     # points at an extra node far away so it is never the nearest
     n = ctrs.shape[0]
@@ -70,46 +79,52 @@ def _side_edges(ctrs: np.ndarray, vecs: np.ndarray, first: np.ndarray, count: np
     dist = np.sqrt(np.take_along_axis(d, best[..., None], axis=2)[..., 0][ok_u])
     uu = u[ok_u]
     vv = np.take_along_axis(v, best, axis=1)[ok_u]
-    if np.unique(uu).size != uu.size:  # a lane with several neighbours on one side: nearest overall
-        order = np.lexsort((dist, uu))
-        uu, vv, dist = uu[order], vv[order], dist[order]
-        keep = np.concatenate([[True], uu[1:] != uu[:-1]])
-        uu, vv, dist = uu[keep], vv[keep], dist[keep]
+    rr = np.broadcast_to(rel[:, None], ok_u.shape)[ok_u]
+    key = rr * (n + 1) + uu  # one candidate per (relation, u) unless a lane has several neighbours
+    order = np.argsort(key, kind="stable")
+    key, uu, vv, dist, rr = key[order], uu[order], vv[order], dist[order], rr[order]
+    if (key[1:] == key[:-1]).any():  # several neighbour lanes on one side: the nearest overall
+        o2 = np.lexsort((dist, key))
+        key, uu, vv, dist, rr = key[o2], uu[o2], vv[o2], dist[o2], rr[o2]
+        keep = np.concatenate([[True], key[1:] != key[:-1]])
+        uu, vv, dist, rr = uu[keep], vv[keep], dist[keep], rr[keep]
     t1 = np.arctan2(vecs[uu, 1], vecs[uu, 0])
     t2 = np.arctan2(vecs[vv, 1], vecs[vv, 0])
     dtheta = np.abs((t1 - t2 + np.pi) % (2 * np.pi) - np.pi)
     keep = (dist < CROSS_DIST_M) & (dtheta < CROSS_ANGLE_RAD)
-    order = np.argsort(uu[keep], kind="stable")
-    return np.stack([uu[keep][order], vv[keep][order]]).astype(np.int64)
+    uu, vv, rr = uu[keep], vv[keep], rr[keep]  # sorted by (relation, u)
+    return [np.stack([uu[rr == k], vv[rr == k]]).astype(np.int64) for k in range(len(pair_sets))]
 
 
-def turns_from_centerlines(polylines: list[np.ndarray], angle_rad: float) -> np.ndarray:
-    """(L, 2) one-hot [left, right]: a lane whose centreline turns by more than ``angle_rad`` in
-    total (sum of the heading changes between its segments, zero-length segments ignored)."""
-    out = np.zeros((len(polylines), 2))
-    if not polylines:
+def turns_flat(pts: np.ndarray, npts: np.ndarray, angle_rad: float) -> np.ndarray:
+    """(L, 2) one-hot [left, right] of lanes given as concatenated points ``pts`` with ``npts``
+    points per lane: a lane whose centreline turns by more than ``angle_rad`` in total (sum of the
+    heading changes between its segments, zero-length segments ignored)."""
+    num = len(npts)
+    out = np.zeros((num, 2))
+    if num == 0:
         return out
-    npts = np.array([len(p) for p in polylines])
-    pts = np.concatenate(polylines, axis=0)
+    lane_pt = np.repeat(np.arange(num), npts)
     vec = np.diff(pts, axis=0)
-    lane = np.repeat(np.arange(len(polylines)), npts)[:-1]
-    keep = (lane == np.repeat(np.arange(len(polylines)), npts)[1:]) & (np.hypot(vec[:, 0], vec[:, 1]) > 1e-6)
+    lane = lane_pt[:-1]
+    keep = (lane == lane_pt[1:]) & (np.abs(vec).sum(axis=1) > 1e-6)
     vec, lane = vec[keep], lane[keep]
     ang = np.arctan2(vec[:, 1], vec[:, 0])
     same = lane[1:] == lane[:-1]
     change = ((np.diff(ang) + np.pi) % (2 * np.pi) - np.pi)[same]
-    total = np.bincount(lane[1:][same], weights=change, minlength=len(polylines))
+    total = np.bincount(lane[1:][same], weights=change, minlength=num)
     out[total > angle_rad, 0] = 1.0
     out[total < -angle_rad, 1] = 1.0
     return out
 
 
-def _edge_keys(edges: np.ndarray) -> np.ndarray:
-    return np.unique(edges[0].astype(np.int64) << 32 | edges[1].astype(np.int64))
+def _edge_set(edges: np.ndarray) -> np.ndarray:
+    k = np.sort(edges[0].astype(np.int64) << 32 | edges[1].astype(np.int64))
+    return k[np.concatenate([[True], k[1:] != k[:-1]])] if k.size else k
 
 
 def _same_edges(a: np.ndarray, b: np.ndarray) -> bool:
-    ka, kb = _edge_keys(a), _edge_keys(b)
+    ka, kb = _edge_set(a), _edge_set(b)
     return ka.shape == kb.shape and bool((ka == kb).all())
 
 
@@ -135,22 +150,30 @@ def build_lane_graph(polylines: list[np.ndarray], pre_pairs: np.ndarray, suc_pai
     where j succeeds i; ``left_pairs``/``right_pairs`` [i, j] where j is i's left/right neighbour.
     ``turn`` (L, 2) one-hot [left, right], ``control`` and ``intersect`` (L,) are per lane.
     """
-    num_lanes = len(polylines)
+    pts = np.concatenate(polylines, axis=0) if polylines else np.zeros((0, 2))
+    return build_lane_graph_flat(pts, np.array([len(p) for p in polylines], np.int64), pre_pairs, suc_pairs,
+                                 left_pairs, right_pairs, turn, control, intersect, num_scales)
+
+
+def build_lane_graph_flat(pts: np.ndarray, npts: np.ndarray, pre_pairs: np.ndarray, suc_pairs: np.ndarray,
+                          left_pairs: np.ndarray, right_pairs: np.ndarray, turn: np.ndarray, control: np.ndarray,
+                          intersect: np.ndarray, num_scales: int) -> LaneGraph:
+    """:func:`build_lane_graph` on concatenated centreline points ``pts`` with ``npts`` per lane."""
+    num_lanes = len(npts)
     if num_lanes == 0:
         empty = np.zeros((2, 0), np.int64)
         return LaneGraph(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0),
                          [empty] * num_scales, [empty] * num_scales, empty, empty)
-    npts = np.array([len(p) for p in polylines], np.int64)
-    pts = np.concatenate(polylines, axis=0).astype(np.float64)
+    npts = np.asarray(npts, np.int64)
+    pts = np.asarray(pts, np.float64)
     count = npts - 1  # segments per lane
     first = np.cumsum(count) - count
-    # segment j of lane i runs from point (pt_first[i] + j) to the next point
-    pt_first = np.cumsum(npts) - npts
+    n = int(count.sum())
     lane_of = np.repeat(np.arange(num_lanes), count)
-    start_pt = pt_first[lane_of] + (np.arange(count.sum()) - first[lane_of])
+    # segment j of lane i runs from point (pt_first[i] + j) to the next point
+    start_pt = (np.cumsum(npts) - npts)[lane_of] + (np.arange(n) - first[lane_of])
     p0, p1 = pts[start_pt], pts[start_pt + 1]
     ctrs, vecs = 0.5 * (p0 + p1), p1 - p0
-    n = int(count.sum())
     last = first + count - 1
 
     seg = np.arange(n)
@@ -159,6 +182,7 @@ def build_lane_graph(polylines: list[np.ndarray], pre_pairs: np.ndarray, suc_pai
                            np.stack([last[suc_pairs[0]], first[suc_pairs[1]]])], axis=1)
     pre0 = np.concatenate([np.stack([inner + 1, inner]),
                            np.stack([first[pre_pairs[0]], last[pre_pairs[1]]])], axis=1)
+    left, right = _side_edges_multi(ctrs, vecs, first, count, [left_pairs, right_pairs])
     suc = dilate_edges(suc0, n, num_scales)
     pre = _transposed(suc) if _same_edges(pre0, suc0[::-1]) else dilate_edges(pre0, n, num_scales)
     return LaneGraph(
@@ -166,5 +190,4 @@ def build_lane_graph(polylines: list[np.ndarray], pre_pairs: np.ndarray, suc_pai
         turn=np.asarray(turn, np.float64)[lane_of], control=np.asarray(control, np.float64)[lane_of],
         intersect=np.asarray(intersect, np.float64)[lane_of],
         pre=pre, suc=suc,
-        left=_side_edges(ctrs, vecs, first, count, left_pairs),
-        right=_side_edges(ctrs, vecs, first, count, right_pairs))
+        left=left, right=right)

@@ -120,6 +120,7 @@ class ParseOutcome:
     dts: list[float]
     files_read: int
     files_total: int
+    workers: int = 1  # parsing processes used
 
 
 _WORKER: dict[str, Any] = {}
@@ -132,7 +133,29 @@ def _worker_init(fn: Callable, ctx: Any, on_error: str, init: Callable | None) -
 
 
 def _run_one(path: Path) -> FileResult:
-    return _guarded(_WORKER["fn"], path, _WORKER["ctx"], _WORKER["on_error"])
+    return _compact(_guarded(_WORKER["fn"], path, _WORKER["ctx"], _WORKER["on_error"]))
+
+
+def _compact(res: FileResult, restore: bool = False) -> FileResult:
+    """Shrink (or, with ``restore``, undo) the lane graphs of a worker's result, in place.
+
+    Results cross from the workers through a pipe and the dilated edge lists are most of their
+    bytes, so they travel as uint16 (int32 for graphs over 65535 nodes) and the 0/1 attributes as
+    float32; on arrival they are int64 and float64 again, exactly as parsed.
+    """
+    for sc in res.scenarios:
+        g = getattr(sc, "lanes", None)
+        if g is None:
+            continue
+        if restore:
+            it, ft = np.int64, np.float64
+        else:
+            it, ft = (np.uint16 if g.num_nodes <= np.iinfo(np.uint16).max else np.int32), np.float32
+        g.pre = [e.astype(it) for e in g.pre]
+        g.suc = [e.astype(it) for e in g.suc]
+        g.left, g.right = g.left.astype(it), g.right.astype(it)
+        g.turn, g.control, g.intersect = g.turn.astype(ft), g.control.astype(ft), g.intersect.astype(ft)
+    return res
 
 
 def _guarded(fn: Callable, path: Path, ctx: Any, on_error: str) -> FileResult:
@@ -169,7 +192,7 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
     workers = num_workers() if workers is None else max(1, workers)
     min_parallel = PARALLEL_MIN_FILES if min_parallel is None else min_parallel
     out = ParseOutcome([], Counter(), [], [], [], 0, len(files))
-    bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
+    bar = None
 
     def take(res: FileResult) -> bool:
         out.files_read += 1
@@ -186,21 +209,26 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
         init(ctx)
     try:
         if workers > 1 and len(files) > min_parallel:
-            # fork: workers inherit the imported modules and anything ``init`` already loaded here
+            out.workers = workers
+            # fork: workers inherit the imported modules and anything ``init`` already loaded here;
+            # the progress bar (and its monitor thread) starts after the fork
             method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
             with mp.get_context(method).Pool(workers, initializer=_worker_init,
                                              initargs=(fn, ctx, on_error, init)) as pool:
+                bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
                 chunk = max(1, min(16, len(files) // (workers * 8)))
                 for res in pool.imap(_run_one, files, chunksize=chunk):
-                    if take(res):
+                    if take(_compact(res, restore=True)):
                         pool.terminate()
                         break
         else:
+            bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
             for path in files:
                 if take(_guarded(fn, path, ctx, on_error)):
                     break
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
     if cap is not None:
         del out.scenarios[cap:]
     return out
@@ -209,7 +237,7 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
 def report_of(outcome: ParseOutcome, **extra: Any) -> dict[str, Any]:
     """The ``ScenarioSet.report`` of a parsed split (JSON-able)."""
     by_kind = Counter(s["kind"] for s in outcome.skipped)
-    return {"files_total": outcome.files_total, "files_read": outcome.files_read,
+    return {"files_total": outcome.files_total, "files_read": outcome.files_read, "workers": outcome.workers,
             "scenarios": len(outcome.scenarios), "skipped_files": outcome.skipped,
             "skipped_by_kind": dict(sorted(by_kind.items())), "unusable": dict(sorted(outcome.unusable.items())),
             **extra}
@@ -259,7 +287,8 @@ def finite_or_error(values: np.ndarray, path: Path, column: str, row_of: Callabl
     bad = ~np.isfinite(values)
     if bad.any():
         i = int(np.argmax(bad))
-        raise DatasetFormatError(path, row_of(i), f"column {column} is {values[i]!r} (NaN or inf is not allowed)",
+        raise DatasetFormatError(path, row_of(i),
+                                 f"column {column} is {float(values[i])!r} (NaN or inf is not allowed)",
                                  kind="NaN or inf", row_kind=row_kind)
 
 

@@ -185,7 +185,8 @@ def pack_scenarios(scenarios: list[Scenario]) -> dict[str, np.ndarray]:
     for rel in rels:
         edges = [_edges_of(g, rel) for g in lanes]
         out[f"edge_{rel}_count"] = np.array([e.shape[1] for e in edges], np.int64)
-        out[f"edge_{rel}"] = np.concatenate(edges, axis=1).astype(np.int64) if edges else np.zeros((2, 0), np.int64)
+        # int32 on disk (a third smaller cache); restored to int64 on unpack
+        out[f"edge_{rel}"] = np.concatenate(edges, axis=1).astype(np.int32) if edges else np.zeros((2, 0), np.int32)
     return out
 
 
@@ -208,7 +209,7 @@ def unpack_scenarios(arrays: dict[str, np.ndarray] | Any) -> list[Scenario]:
     lane_off = np.concatenate([[0], np.cumsum(arrays["lane_count"])])
     edge_off = {rel: np.concatenate([[0], np.cumsum(arrays[f"edge_{rel}_count"])]) for rel in rels}
     lane_arrays = {k: arrays["lane_" + k] for k in ("ctrs_m", "vecs_m", "turn", "control", "intersect")}
-    edge_arrays = {rel: arrays[f"edge_{rel}"] for rel in rels}
+    edge_arrays = {rel: arrays[f"edge_{rel}"].astype(np.int64) for rel in rels}
     has_lanes = arrays["has_lanes"]
     out, g_idx = [], 0
     for i in range(n):

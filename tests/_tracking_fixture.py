@@ -32,6 +32,7 @@ def fake_scenario(i: int, seed: int) -> Scenario:
     t = np.arange(50) * 0.1
     curve = rng.uniform(-0.3, 0.3) * t ** 2  # a little lateral drift so the model has something to learn
     xy = np.stack([np.cos(h) * v * t - np.sin(h) * curve, np.sin(h) * v * t + np.cos(h) * curve], -1) + 1000
+    xy = xy + rng.normal(0, 0.05, xy.shape)  # measurement noise: it makes the physical limits admit attacks
     nb = xy[None, :20] + rng.normal(0, 10, (5, 1, 2))
     n_lane = 60
     rot = np.array([[np.cos(h), np.sin(h)], [-np.sin(h), np.cos(h)]])
@@ -66,3 +67,25 @@ class TinyTracking(Dataset):
         limits = limits_from_tracks([np.concatenate([s.hist_xy_m, s.fut_xy_m]) for s in scen], [0.1] * n)
         return ScenarioSet(dataset=self.name, split=split, scenarios=scen, limits=limits, dt_s=0.1, t_hist=20,
                            t_fut=30, has_map=True)
+
+
+_TEMPLATE: list[str] = []
+
+
+def fresh_store(directory) -> str:
+    """A new, empty MLflow sqlite store in ``directory`` (its URI). MLflow's schema migrations take
+    seconds on a new database, so they run once per test process and the result is copied."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from trajrobust.tracking import store
+
+    if not _TEMPLATE:
+        tmpl = Path(tempfile.mkdtemp(prefix="trajrobust-mlflow-template-")) / "mlflow.db"
+        store.client(f"sqlite:///{tmpl}").search_experiments()  # creates and migrates the database
+        _TEMPLATE.append(str(tmpl))
+    target = Path(directory) / "mlflow.db"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(_TEMPLATE[0], target)
+    return f"sqlite:///{target}"

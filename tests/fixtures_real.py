@@ -279,7 +279,7 @@ def av2_corrupt(sc: Av2Scenario, kind: str) -> int | None:
                          pa.array(["no-such-track"] * t.num_rows))
     elif kind == "float_timestamps":  # valid: AV2 start/end_timestamp may be float64
         for name in ("start_timestamp", "end_timestamp"):
-            t = t.set_column(t.column_names.index(name), name, pc.cast(t.column(name), pa.float64()))
+            t = t.set_column(t.column_names.index(name), name, pc.cast(t.column(name), pa.float64(), safe=False))
     else:
         raise ValueError(kind)
     pq.write_table(t, sc.parquet)
@@ -340,7 +340,7 @@ def write_av1_csv(path: Path, ts: np.ndarray, tracks: dict[str, dict[str, Any]],
             hit = np.nonzero(tr["frames"] == f)[0]
             if hit.size:
                 x, y = tr["xy"][hit[0]]
-                lines.append(f"{t!r},{tid},{tr['type']},{float(x)!r},{float(y)!r},{city}")
+                lines.append(f"{float(t)!r},{tid},{tr['type']},{float(x)!r},{float(y)!r},{city}")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
 
@@ -486,3 +486,24 @@ def apollo_corrupt(path: Path, kind: str) -> int:
         lines[line - 1] = " ".join(cells)
     path.write_bytes("\r\n".join(lines).encode())
     return line
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python tests/fixtures_real.py av2 DIR [--n 200] [--split train]``: a root of real-size
+    Argoverse 2 fixture scenarios (about 60 tracks x 110 steps, 150 lane segments), e.g. for
+    ``bench perf data --dataset argoverse2 --root DIR``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("dataset", choices=["av2"])
+    ap.add_argument("root", type=Path)
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    write_av2_root(args.root, args.split, args.n, seed=args.seed)
+    print(f"wrote {args.n} Argoverse 2 fixture scenarios under {args.root / args.split}")
+
+
+if __name__ == "__main__":
+    main()

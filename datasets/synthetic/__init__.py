@@ -1,1 +1,6 @@
-"""placeholder"""
+"""The embedded synthetic world (METHOD.md section 6): importing this package registers the
+``synthetic`` dataset (:class:`~trajrobust.datasets.synthetic.dataset.SyntheticDataset`)."""
+
+from trajrobust.datasets.synthetic.dataset import SyntheticDataset
+
+__all__ = ["SyntheticDataset"]

@@ -41,15 +41,23 @@ def resample(pts: np.ndarray, step: float) -> np.ndarray:
 
 def tangents(pts: np.ndarray) -> np.ndarray:
     """Unit tangents (P, 2) by central differences (one-sided at the ends)."""
-    d = np.gradient(pts, axis=0)
+    d = np.empty_like(pts)
+    d[1:-1] = pts[2:] - pts[:-2]
+    d[0], d[-1] = pts[1] - pts[0], pts[-1] - pts[-2]
     return d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
 
 
 def curvature(pts: np.ndarray) -> np.ndarray:
-    """Signed curvature (P,) (positive = turning left) of a finely sampled polyline."""
-    heading = np.unwrap(np.arctan2(*np.gradient(pts, axis=0).T[::-1]))
-    cum = arc_length(pts)
-    return np.gradient(heading, cum, edge_order=1) if len(pts) > 2 else np.zeros(len(pts))
+    """Signed curvature (P,) (positive = turning left): turning angle per metre at each vertex."""
+    out = np.zeros(len(pts))
+    if len(pts) < 3:
+        return out
+    d = np.diff(pts, axis=0)
+    seg = np.hypot(d[:, 0], d[:, 1])
+    turn = wrap_angle(np.diff(np.arctan2(d[:, 1], d[:, 0])))
+    out[1:-1] = turn / np.maximum(0.5 * (seg[1:] + seg[:-1]), 1e-9)
+    out[0], out[-1] = out[1], out[-2]
+    return out
 
 
 def integrate_curvature(kappa: np.ndarray, ds: float, origin: np.ndarray, theta0: float) -> tuple[np.ndarray, np.ndarray]:
@@ -63,24 +71,29 @@ def integrate_curvature(kappa: np.ndarray, ds: float, origin: np.ndarray, theta0
 
 
 def hermite(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, step: float = 0.25) -> np.ndarray:
-    """Cubic Hermite curve from pose (p0, h0) to pose (p1, h1), finely sampled.
+    """Cubic curve from pose (p0, h0) to pose (p1, h1), finely sampled.
 
-    Tangent lengths follow the circular-arc rule 4/3 tan(phi/4) R (phi = heading change), so a
-    symmetric 90-degree turn is close to a quarter circle and a straight connector is a line.
+    Where the two tangent lines meet ahead of p0 and behind p1 (a turn), each Bezier handle is the
+    distance to that corner times the circular-arc factor (4/3) tan(phi/4) / tan(phi/2) (phi = the
+    heading change): a circular arc for a symmetric turn, and a smooth curve with its curvature
+    spread out when one leg is longer. Otherwise (straight on, lane shifts) handles are chord / 3.
     """
+    u0, u1 = unit(h0), unit(h1)
     chord = float(np.hypot(*(p1 - p0)))
     phi = abs(float(wrap_angle(h1 - h0)))
-    if phi < 1e-3:
-        tlen = chord
-    else:
-        radius = chord / (2 * np.sin(phi / 2))
-        tlen = 3 * (4.0 / 3.0) * np.tan(phi / 4) * radius  # Hermite tangent = 3 x Bezier handle
-    m0, m1 = unit(h0) * tlen, unit(h1) * tlen
+    a_len = b_len = chord / 3
+    det = u0[0] * (-u1[1]) - u0[1] * (-u1[0])
+    if phi > 0.2 and abs(det) > 1e-6:
+        # p0 + a u0 = p1 - b u1  ->  [u0, u1] [a, b]^T = p1 - p0
+        a, b = np.linalg.solve(np.array([[u0[0], u1[0]], [u0[1], u1[1]]]), p1 - p0)
+        if a > 0 and b > 0:
+            k = (4.0 / 3.0) * np.tan(phi / 4) / np.tan(phi / 2)
+            # bounded, so a nearly straight connector does not put its whole bend at one end
+            a_len, b_len = np.clip(k * a, 0.2 * chord, 0.5 * chord), np.clip(k * b, 0.2 * chord, 0.5 * chord)
+    c0, c1 = p0 + a_len * u0, p1 - b_len * u1
     n = max(8, int(np.ceil(chord * 1.6 / step)))
     t = np.linspace(0.0, 1.0, n)[:, None]
-    h00, h10 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t
-    h01, h11 = -2 * t**3 + 3 * t**2, t**3 - t**2
-    return h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
+    return ((1 - t) ** 3) * p0 + 3 * ((1 - t) ** 2) * t * c0 + 3 * (1 - t) * t ** 2 * c1 + t ** 3 * p1
 
 
 def self_clearance_ok(pts: np.ndarray, min_arc_m: float = 60.0, min_gap_m: float = 30.0) -> bool:

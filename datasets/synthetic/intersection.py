@@ -57,14 +57,16 @@ def intersection_map(rng: np.random.Generator) -> RoadMap:
     if not four:
         slots.remove(int(rng.integers(4)))
     base = rng.uniform(-np.pi, np.pi)
-    theta = {a: base + a * np.pi / 2 + rng.uniform(-0.12, 0.12) for a in slots}
+    theta = {a: base + a * np.pi / 2 + rng.uniform(-0.08, 0.08) for a in slots}
     centre = rng.uniform(-800.0, 800.0, size=2)
     w = float(rng.uniform(3.2, 3.7))
     median = float(rng.uniform(0.5, 2.0))
-    n_in = {a: int(rng.choice([2, 3])) for a in slots}
+    # three incoming lanes only where a left-turn lane exists: then at most two lanes go straight,
+    # one per outgoing lane, so no two connectors of an arm ever share an outgoing lane
+    n_in = {a: int(rng.choice([2, 3])) if (a - 1) % 4 in slots else 2 for a in slots}
     n_out = 2
     half = median / 2 + w * max(max(n_in.values()), n_out)
-    r_stop = half + float(rng.uniform(4.0, 8.0))
+    r_stop = half + float(rng.uniform(6.0, 10.0))
     green = int(rng.choice(slots))
     m = RoadMap(kind="intersection", lanes=[], lane_width_m=w, speed_limit=float(rng.uniform(11.0, 17.0)),
                 meta={"arms": len(slots), "green_arm": green, "r_stop_m": r_stop})
@@ -132,6 +134,10 @@ def intersection_map(rng: np.random.Generator) -> RoadMap:
             lane.need = tuple(need)  # type: ignore[assignment]
             lane.default_move = MOVE_STRAIGHT if MOVE_STRAIGHT in moves[k] else min(moves[k])
         m.meta.setdefault("lane_moves", {})[str(a)] = [sorted(mm) for mm in moves]
+    for a in slots:
+        dst = [m.lanes[c].next_move[0] for i in ins[a] for c, _ in m.lanes[i].succ]
+        if len(dst) != len(set(dst)):
+            raise AssertionError(f"synthetic intersection: two connectors of arm {a} share an outgoing lane")
     m.meta["in_lanes"] = {str(a): v for a, v in ins.items()}
     m.meta["out_lanes"] = {str(a): v for a, v in outs.items()}
     return m

@@ -15,17 +15,19 @@ where a prediction target may be.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from trajrobust.datasets.synthetic.geometry import (arc_length, curvature, hermite, integrate_curvature, left_normal,
-                                                    resample, self_clearance_ok, tangents, unit)
+                                                    resample, self_clearance_ok, tangents)
 
 # Movements at a branch, the column order of Lane.next_move / Lane.need.
 MOVE_STRAIGHT, MOVE_LEFT, MOVE_RIGHT = 0, 1, 2
 TURN_NONE, TURN_LEFT, TURN_RIGHT = 0, 1, 2
 A_LAT_REF = 2.5  # m/s^2: lateral acceleration the lanes' curve speed limits assume
 GRID_M = 1.0  # reference spacing of lane points
+VLIM_WINDOW_M = 5.0  # the simulation samples curve limits ahead every 5 m; each sample covers 5 m
 
 
 @dataclass
@@ -57,23 +59,40 @@ class Lane:
         """Length in reference metres (the simulation's lane coordinate)."""
         return (len(self.pts) - 1) * self.ds
 
+    # Derived arrays, computed once: ``pts`` must not change after a builder has finished the map.
+    @cached_property
     def fac(self) -> np.ndarray:
         """Metric metres per reference metre at each point."""
-        d = np.gradient(self.pts, axis=0)
-        return np.hypot(d[:, 0], d[:, 1]) / self.ds
+        d = np.diff(self.pts, axis=0)
+        seg = np.hypot(d[:, 0], d[:, 1])
+        return np.concatenate([seg[:1], 0.5 * (seg[1:] + seg[:-1]), seg[-1:]]) / self.ds
 
+    @cached_property
     def vlim(self) -> np.ndarray:
         """Curve speed limit (m/s) at each point for lateral acceleration A_LAT_REF."""
-        kappa = np.abs(curvature(self.pts)) if len(self.pts) > 2 else np.zeros(len(self.pts))
+        kappa = np.abs(curvature(self.pts))
         # a short running max keeps the limit from dipping between grid points
-        k = np.maximum.reduce([kappa, np.roll(kappa, 1), np.roll(kappa, -1)])
+        k = kappa.copy()
+        k[1:] = np.maximum(k[1:], kappa[:-1])
+        k[:-1] = np.maximum(k[:-1], kappa[1:])
         return np.minimum(np.sqrt(A_LAT_REF / np.maximum(k, 1e-4)), 60.0)
 
+    @cached_property
+    def vlim_ahead(self) -> np.ndarray:
+        """Lowest curve speed limit over the next VLIM_WINDOW_M of the lane, at each point."""
+        n = max(1, int(round(VLIM_WINDOW_M / self.ds)))
+        vl = self.vlim
+        padded = np.concatenate([vl, np.full(n, vl[-1])])
+        return np.min(np.lib.stride_tricks.sliding_window_view(padded, n + 1)[: len(vl)], axis=1)
+
+    @cached_property
     def tangents(self) -> np.ndarray:
         return tangents(self.pts)
 
-    def metric_length(self) -> float:
-        return float(arc_length(self.pts)[-1])
+    @cached_property
+    def arc(self) -> np.ndarray:
+        """Cumulative metric arc length (P,)."""
+        return arc_length(self.pts)
 
 
 @dataclass
@@ -162,10 +181,11 @@ def road_map(rng: np.random.Generator, kind: str) -> RoadMap:
         median = float(rng.uniform(0.5, 3.0))
         opp = carriageway(ref, n_opp, w, road=1, first_id=len(m.lanes), d_left_edge=n * w / 2 + median + n_opp * w)
         # driving the other way: reverse the points, and the rightmost of the list is their leftmost
+        first = len(m.lanes)
         for k, lane in enumerate(reversed(opp)):
             lane.pts = lane.pts[::-1].copy()
-            lane.left = len(m.lanes) + k - 1 if k > 0 else -1
-            lane.right = len(m.lanes) + k + 1 if k < n_opp - 1 else -1
+            lane.left = first + k - 1 if k > 0 else -1
+            lane.right = first + k + 1 if k < n_opp - 1 else -1
             lane.lc_lo, lane.lc_hi = 0.0, lane.length
             lane.zone_lo, lane.zone_hi = ZONE_BEHIND_M, lane.length - ZONE_AHEAD_M
             m.add(lane)
@@ -190,7 +210,7 @@ def merge_map(rng: np.random.Generator) -> RoadMap:
         m.add(lane)
     ka = int(rng.uniform(150.0, 200.0) / GRID_M)
     kb = ka + int(rng.uniform(90.0, 150.0) / GRID_M)
-    acc_full = carriageway(ref, n + 1, w, road=0, first_id=0)[n]  # one lane further right
+    acc_full = carriageway(ref, n + 1, w, road=0, first_id=0, d_left_edge=n * w / 2)[n]  # one lane further right
     acc = Lane(pts=acc_full.pts[ka:kb + 1].copy(), road=0, off=ka * GRID_M, left=n - 1,
                need=(1, 1, 1), lc_target_ok=False)
     acc.lc_lo, acc.lc_hi = 5.0, acc.length - 3.0
@@ -200,9 +220,11 @@ def merge_map(rng: np.random.Generator) -> RoadMap:
     # ramp: from a point off to the right, joining the acceleration lane's start tangentially
     t_a = tangents(acc.pts)[0]
     ramp_len = rng.uniform(70.0, 110.0)
-    p0 = acc.pts[0] - t_a * ramp_len - left_normal(t_a) * rng.uniform(12.0, 25.0)
+    side = rng.uniform(12.0, 25.0)
+    p0 = acc.pts[0] - t_a * ramp_len - left_normal(t_a) * side
     h_a = float(np.arctan2(t_a[1], t_a[0]))
-    h0 = h_a + rng.uniform(0.15, 0.35)  # heading in towards the road
+    # heading in towards the road, aimed so the ramp bends halfway (no S-bend at its end)
+    h0 = h_a + float(np.arctan2(side, rng.uniform(0.45, 0.6) * ramp_len))
     ramp = free_lane(hermite(p0, h0, acc.pts[0], h_a), road=2, next_move=(acc_id,) * 3, succ=[(acc_id, 0.0)])
     ramp_id = m.add(ramp)
     # taper: from the acceleration lane's end into the rightmost main lane

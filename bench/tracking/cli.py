@@ -1,0 +1,130 @@
+"""The ``bench matrix``, ``bench tables`` and ``bench leaderboard`` commands (docs/TRACKING.md).
+
+    bench matrix --dataset synthetic --preset smoke [--seeds 0,1] [--executor process --jobs 2]
+    bench tables --out results/smoke [--dataset synthetic] [--preset smoke]
+    bench leaderboard [--dataset synthetic] [--preset smoke]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Callable
+
+
+def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
+    """Register the three commands on ``bench``'s subparsers; ``common`` adds --device etc."""
+    p = sub.add_parser("matrix", help="run (or resume) the grid of defenses x train attacks x seeds",
+                       description="Run every cell of the grid that the store does not hold yet (docs/TRACKING.md).")
+    p.add_argument("--dataset", default="synthetic", help="a registered dataset (bench list datasets)")
+    p.add_argument("--root", type=Path, default=None, help="the dataset's folder (real datasets)")
+    p.add_argument("--defenses", default="all",
+                   help="NAME[,NAME...] | all (the paper's nine and ssat-benign, the SSAT family's 'without AT')")
+    p.add_argument("--train-attacks", default="all", help="NAME[,NAME...] | all (ade, lateral, longitudinal)")
+    p.add_argument("--test-attacks", default="all", help="NAME[,NAME...] | all (ade, lateral, longitudinal)")
+    p.add_argument("--preset", default="quick", help="smoke | quick | paper (or a preset a plugin registered)")
+    p.add_argument("--seeds", default="0", help="0 | 0,1,2 | 0-4")
+    p.add_argument("--executor", default="sequential", choices=["sequential", "process", "submitit"])
+    p.add_argument("--jobs", type=int, default=1, help="parallel workers (process, submitit)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per cell (default: the preset's torch_threads), the same for every executor")
+    p.add_argument("--label-fraction", type=float, default=None, help="share of semantic labels used in training")
+    p.add_argument("--on-error", default="raise", choices=["raise", "skip"], help="malformed dataset files")
+    p.add_argument("--splits", default=None, help="train,val,test folder names of a real dataset")
+    p.add_argument("--tau", type=float, default=0.5, help="attack success threshold in metres (default 0.5)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="override a preset field for every cell (repeatable), e.g. --set train.epochs=6; "
+                        "tables name the result PRESET[FIELD=VALUE,...]")
+    p.add_argument("--plan", action="store_true", help="only list the cells and their state in the store")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("submitit (--executor submitit)")
+    g.add_argument("--submitit-folder", type=Path, default=None, help="job logs (default <cache-dir>/submitit)")
+    g.add_argument("--timeout-min", type=int, default=720, help="per-cell job time limit in minutes")
+    g.add_argument("--slurm-partition", default=None)
+    g.add_argument("--gpus-per-node", type=int, default=0, help="GPUs per cell job (use with --device cuda)")
+    common(p)
+    p.set_defaults(func=cmd_matrix)
+
+    p = sub.add_parser("tables", help="the paper's tables, figures and the leaderboard, from the store only")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--dataset", action="append", default=None,
+                   help="dataset(s) to include (repeat or comma list; default every dataset in the store)")
+    p.add_argument("--preset", default=None,
+                   help="preset to report, e.g. smoke or smoke[train.epochs=6] (default: the only one in the store)")
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the leaderboard's CIs")
+    common(p)
+    p.set_defaults(func=cmd_tables)
+
+    p = sub.add_parser("leaderboard", help="print the leaderboard (robust error, mitigation, CIs) from the store")
+    p.add_argument("--dataset", action="append", default=None, help="dataset(s) (default every one in the store)")
+    p.add_argument("--preset", default=None, help="preset (default: the only one in the store)")
+    p.add_argument("--bootstrap", type=int, default=1000)
+    p.add_argument("--json", action="store_true", help="print the JSON entries instead of the table")
+    common(p)
+    p.set_defaults(func=cmd_leaderboard)
+
+
+def _datasets(values: list[str] | None) -> list[str] | None:
+    if not values:
+        return None
+    return [d.strip() for v in values for d in v.split(",") if d.strip()]
+
+
+def cmd_matrix(args: argparse.Namespace) -> int:
+    from trajrobust.registry import ATTACKS, DEFENSES
+    from trajrobust.runner import parse_test_attacks
+    from trajrobust.tracking import matrix as M
+
+    mc = M.MatrixConfig(
+        dataset=args.dataset, root=args.root,
+        defenses=M.parse_list(args.defenses, M.ALL_DEFENSES, "defense", DEFENSES.names()),
+        train_attacks=M.parse_list(args.train_attacks, M.PAPER_TRAIN_ATTACKS, "attack", ATTACKS.names()),
+        test_attacks=parse_test_attacks(args.test_attacks), preset=args.preset, seeds=M.parse_seeds(args.seeds),
+        device=args.device, cache_dir=args.cache_dir, tracking_uri=args.tracking_uri, executor=args.executor,
+        jobs=args.jobs, threads=args.threads, label_fraction=args.label_fraction, on_error=args.on_error,
+        split_names=tuple(args.splits.split(",")) if args.splits else None, success_tau_m=args.tau,
+        overrides=list(args.overrides), progress=not args.quiet, submitit_folder=args.submitit_folder, timeout_min=args.timeout_min,
+        slurm_partition=args.slurm_partition, gpus_per_node=args.gpus_per_node)
+    from trajrobust.presets import apply_overrides, get_preset
+
+    apply_overrides(get_preset(mc.preset), mc.overrides)  # unknown names and fields fail here, before any work
+    if args.plan:
+        from tabulate import tabulate
+
+        from trajrobust.tracking import store
+
+        uri = store.resolve_uri(mc.tracking_uri)
+        planned, _ = M.plan(mc, uri, store.ensure_experiment(uri, mc.dataset))
+        print(tabulate([[p.cell.seed, p.cell.defense, p.cell.train_attack, p.status, p.result_key, p.run_id or ""]
+                        for p in planned], headers=["seed", "defense", "train attack", "state", "result key", "run"]))
+        return 0
+    report = M.run_matrix(mc)
+    print(report.summary())
+    return 1 if report.failed else 0
+
+
+def cmd_tables(args: argparse.Namespace) -> int:
+    from trajrobust.tracking.tables import write_all
+
+    paths = write_all(args.out, tracking_uri=args.tracking_uri, datasets=_datasets(args.dataset), preset=args.preset,
+                      bootstrap=args.bootstrap)
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
+def cmd_leaderboard(args: argparse.Namespace) -> int:
+    import json
+
+    from trajrobust.tracking.leaderboard import build_entries, render_markdown
+    from trajrobust.tracking.tables import load_report_data
+
+    data = load_report_data(args.tracking_uri, _datasets(args.dataset), args.preset)
+    entries = build_entries(data, bootstrap=args.bootstrap)
+    if args.json:
+        json.dump(entries, sys.stdout, indent=1, sort_keys=True)
+        print()
+    else:
+        print(render_markdown(entries, data.provenance_line()))
+    return 0

@@ -1,0 +1,180 @@
+"""The paper's Figures 2 and 3 from the store (matplotlib, Agg backend), each with the CSV of the
+numbers it draws.
+
+- ``fig2.png`` / ``fig2.csv``: benign vs adversarial history of the target and the predictions
+  they cause, one panel per attack (rows: datasets), for the ``original`` model at the lowest seed.
+  The scenario shown is, among the logged handful (:data:`schema.EXPORT_SCENARIOS`, the same for
+  every defense), the one whose prediction the attack moved most (mean distance between the
+  benign and the attacked prediction); positions are relative to the last benign observed point.
+- ``fig3.png`` / ``fig3.csv``: bars of Original / Standard AT / SSAT under each test attack (the
+  table metric of that attack), one panel per train attack (rows: datasets); error bars are the
+  standard deviation over seeds; a missing value is drawn as no bar and labelled "missing".
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trajrobust.io import atomic_write_bytes, atomic_write_text
+from trajrobust.tracking import schema as S
+from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, TRAIN_ATTACKS3, ReportData, cell, fmt_csv
+
+FIG3_METHODS = ("original", "standard-at", "ssat")
+SERIES = ("hist", "adv_hist", "fut", "pred_benign", "pred_adv")
+STYLE = {"hist": dict(color="tab:blue", lw=2, label="benign history"),
+         "adv_hist": dict(color="tab:red", lw=2, label="adversarial history"),
+         "fut": dict(color="black", lw=1.5, ls=":", label="ground truth"),
+         "pred_benign": dict(color="tab:blue", lw=1.5, ls="--", label="prediction (benign)"),
+         "pred_adv": dict(color="tab:red", lw=1.5, ls="--", label="prediction (attacked)")}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _csv(fields: list[str], rows: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow(r)
+    return buf.getvalue()
+
+
+def _save(fig, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def pick_scenario(arrays: dict[str, np.ndarray]) -> int | None:
+    """Index of the exported scenario whose prediction the attack moved most (ties: first by id)."""
+    if len(arrays.get("scenario_id", [])) == 0:
+        return None
+    shift = np.linalg.norm(arrays["pred_adv"] - arrays["pred_benign"], axis=-1).mean(-1)
+    order = np.lexsort((arrays["scenario_id"], -np.round(shift, 9)))
+    return int(order[0])
+
+
+def fig2(data: ReportData, out: Path) -> list[Path]:
+    plt = _plt()
+    datasets = data.datasets
+    fig, axes = plt.subplots(len(datasets) or 1, len(ATTACKS3), figsize=(4.2 * len(ATTACKS3), 3.8 * max(1, len(datasets))),
+                             squeeze=False)
+    rows: list[dict[str, Any]] = []
+    for i, ds in enumerate(datasets or ["(none)"]):
+        seeds = data.seeds(ds) if datasets else []
+        for j, attack in enumerate(ATTACKS3):
+            ax = axes[i][j]
+            ax.set_title(f"{ds}: {attack} attack", fontsize=10)
+            run = data.run_for(ds, "original", "none", seeds[0], attack) if seeds else None
+            arrays = _export(data, run, attack)
+            k = pick_scenario(arrays) if arrays else None
+            if k is None:
+                ax.text(0.5, 0.5, "missing", ha="center", va="center", transform=ax.transAxes)
+                ax.set_xticks([]), ax.set_yticks([])
+                continue
+            origin = arrays["hist"][k][-1]
+            sid = str(arrays["scenario_id"][k])
+            for name in SERIES:
+                xy = arrays[name][k] - origin
+                if name in ("fut", "pred_benign", "pred_adv"):  # start the futures at their history's end
+                    start = (arrays["adv_hist"] if name == "pred_adv" else arrays["hist"])[k][-1] - origin
+                    xy_draw = np.concatenate([start[None], xy])
+                else:
+                    xy_draw = xy
+                ax.plot(xy_draw[:, 0], xy_draw[:, 1], **STYLE[name])
+                for t, (x, y) in enumerate(xy):
+                    rows.append({"dataset": ds, "attack": attack, "seed": seeds[0], "scenario_id": sid,
+                                 "series": name, "t": t, "x_m": fmt_csv(float(x)), "y_m": fmt_csv(float(y))})
+            theta = float(arrays["theta"][k]) if "theta" in arrays else float("nan")
+            ax.set_xlabel(f"x (m)   scenario {sid}, theta={theta:.2f}", fontsize=8)
+            ax.set_ylabel("y (m)")
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.grid(alpha=0.3)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    if not handles:
+        for ax in axes.flat:
+            handles, labels = ax.get_legend_handles_labels()
+            if handles:
+                break
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=5, fontsize=8, frameon=False)
+    fig.suptitle("Figure 2: benign vs adversarial history and the predictions they cause (original model)", fontsize=11)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    png = out / "fig2.png"
+    _save(fig, png)
+    plt.close(fig)
+    path = out / "fig2.csv"
+    atomic_write_text(path, _csv(["dataset", "attack", "seed", "scenario_id", "series", "t", "x_m", "y_m"],
+                                 rows))
+    return [png, path]
+
+
+def _export(data: ReportData, run_id: str | None, attack: str) -> dict[str, np.ndarray] | None:
+    if run_id is None:
+        return None
+    from trajrobust.tracking import store
+
+    return store.download_export(data.uri, run_id, attack)
+
+
+def fig3(data: ReportData, out: Path) -> list[Path]:
+    plt = _plt()
+    datasets = data.datasets or ["(none)"]
+    fig, axes = plt.subplots(len(datasets), len(TRAIN_ATTACKS3), figsize=(4.4 * len(TRAIN_ATTACKS3), 3.4 * len(datasets)),
+                             squeeze=False)
+    rows: list[dict[str, Any]] = []
+    width = 0.26
+    colors = {"original": "tab:gray", "standard-at": "tab:orange", "ssat": "tab:green"}
+    for i, ds in enumerate(datasets):
+        for j, ta in enumerate(TRAIN_ATTACKS3):
+            ax = axes[i][j]
+            for m, method in enumerate(FIG3_METHODS):
+                xs, means, stds = [], [], []
+                for a_i, attack in enumerate(ATTACKS3):
+                    st = (cell(data, ds, method, S.table_value_metric(attack),
+                               train_attack=None if method == "original" else ta) if data.datasets else None)
+                    x = a_i + (m - 1) * width
+                    rows.append({"dataset": ds, "train_attack": ta, "test_attack": attack,
+                                 "method": METHOD_NAMES[method], "defense": method,
+                                 "metric": S.TABLE_METRIC[attack], "n_seeds": st.n if st else 0,
+                                 "mean": fmt_csv(st.mean if st else None), "std": fmt_csv(st.std if st else None)})
+                    if st is None or st.missing:
+                        ax.text(x, 0, "missing", rotation=90, ha="center", va="bottom", fontsize=7)
+                        continue
+                    xs.append(x)
+                    means.append(st.mean)
+                    stds.append(st.std or 0.0)
+                ax.bar(xs, means, width, yerr=stds, color=colors[method], label=METHOD_NAMES[method], capsize=2)
+            ax.set_xticks(range(len(ATTACKS3)), [f"{a} attack" for a in ATTACKS3], fontsize=8)
+            ax.set_title(f"{ds}: trained under the {ta} attack", fontsize=10)
+            ax.set_ylabel("error under attack (m)")
+            ax.axhline(0, color="black", lw=0.5)
+            ax.grid(axis="y", alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle("Figure 3: Original / Standard AT / SSAT under each test attack", fontsize=11)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    png = out / "fig3.png"
+    _save(fig, png)
+    plt.close(fig)
+    path = out / "fig3.csv"
+    atomic_write_text(path, _csv(["dataset", "train_attack", "test_attack", "method", "defense", "metric", "n_seeds",
+                                  "mean", "std"], rows))
+    return [png, path]
+
+
+def write_figures(data: ReportData, out: str | Path) -> list[Path]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return fig2(data, out) + fig3(data, out)

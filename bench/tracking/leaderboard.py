@@ -1,0 +1,273 @@
+"""The leaderboard: one JSON entry per (dataset, preset, defense), rendered to Markdown and HTML.
+
+As RobustBench keeps the paper's ``reported`` number beside its own re-evaluation, an entry keeps
+the SSAT paper's Table 2 values beside ours where the paper has the same dataset (``reported``,
+else null). Defenses are ranked by robust error (METHOD.md section 7): the mean over the paper's
+three attacks of the defense's Table 2 cells (for defenses trained under an attack, each cell is
+the mean over the three train attacks). Mitigation = 1 - robust error / the original model's, in
+percent. With several seeds each seed's value comes first, then mean and standard deviation.
+
+Confidence intervals (ours): a paired bootstrap over the attacked scenarios. Every defense is
+attacked on the same seeded subset, so each resample draws one set of scenario indices per seed
+and applies it to every defense and attack; robust error is linear in the per-scenario values, so
+a resample's robust error is the mean over the drawn scenarios of each scenario's mean over
+attacks (and train attacks). 95% intervals are the 2.5 and 97.5 percentiles of ``bootstrap``
+resamples drawn from ``numpy.random.default_rng([bootstrap_seed, seed])``; as for the point
+estimates, each resample's robust error and mitigation are computed per seed, then averaged.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trajrobust.io import atomic_write_json, atomic_write_text
+from trajrobust.tracking import schema as S
+from trajrobust.tracking.tables import (ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, Stat,
+                                        load_paper_tables, per_seed, table2_metric)
+
+EXCLUDE = ("ssat-benign",)  # a helper model, not a defense
+ORDER = ("original", "train-smoothing", "test-smoothing", "heuristic-aug", "data-aug", "standard-at", "ssat",
+         "mixup-ssat", "unsup-ssat")
+COLUMNS = (("ade_attack", "ade"), ("lateral_attack", "lateral"), ("longitudinal_attack", "longitudinal"),
+           ("benign_ade", "benign"))
+
+
+def _order(defenses: list[str]) -> list[str]:
+    known = [d for d in ORDER if d in defenses]
+    return known + sorted(d for d in defenses if d not in ORDER and d not in EXCLUDE)
+
+
+def _stat_json(st: Stat) -> dict[str, Any]:
+    return {"mean": _r(st.mean), "std": _r(st.std), "n_seeds": st.n, "per_seed": [_r(v) for v in st.per_seed]}
+
+
+def _r(x: float | None) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else round(float(x), 6)
+
+
+def _uses(defense: str) -> bool:
+    from trajrobust.registry import DEFENSES
+
+    return defense in DEFENSES and bool(DEFENSES.get(defense).uses_train_attack)
+
+
+def _per_scenario(data: ReportData, ds: str, defense: str, seed: int) -> dict[str, float] | None:
+    """scenario id -> that scenario's robust error (mean over attacks and train attacks), or None
+    when a needed record is missing."""
+    parts = []
+    for attack in ATTACKS3:
+        col = "adv_" + S.TABLE_METRIC[attack]
+        per_ta = []
+        for ta in (TRAIN_ATTACKS3 if _uses(defense) else ("none",)):
+            run = data.run_for(ds, defense, ta, seed, attack)
+            if run is None:
+                return None
+            rec = data.records(run)
+            rec = rec[rec["attack"] == attack]
+            per_ta.append(dict(zip(rec["scenario_id"].astype(str), rec[col].astype(float))))
+        ids = set.intersection(*(set(p) for p in per_ta))
+        parts.append({i: float(np.mean([p[i] for p in per_ta])) for i in ids})
+    ids = set.intersection(*(set(p) for p in parts))
+    return {i: float(np.mean([p[i] for p in parts])) for i in ids}
+
+
+def _bootstrap(data: ReportData, ds: str, defenses: list[str], seeds: list[int], resamples: int,
+               bootstrap_seed: int) -> tuple[dict[str, dict[int, np.ndarray]], dict[int, int]]:
+    """defense -> seed -> robust error per resample; the resampled scenarios are shared by every
+    defense of a seed (paired)."""
+    per: dict[str, dict[int, dict[str, float]]] = {}
+    for d in defenses:
+        per[d] = {}
+        for s in seeds:
+            v = _per_scenario(data, ds, d, s)
+            if v is not None:
+                per[d][s] = v
+    out: dict[str, dict[int, np.ndarray]] = {d: {} for d in defenses}
+    sizes: dict[int, int] = {}
+    for s in seeds:
+        have = [d for d in defenses if s in per[d]]
+        if not have:
+            continue
+        ids = sorted(set.intersection(*(set(per[d][s]) for d in have)))
+        if not ids:
+            continue
+        sizes[s] = len(ids)
+        idx = np.random.default_rng([bootstrap_seed, s]).integers(0, len(ids), size=(resamples, len(ids)))
+        for d in have:
+            r = np.array([per[d][s][i] for i in ids])
+            out[d][s] = r[idx].mean(axis=1)
+    return out, sizes
+
+
+def _over_seeds(per_seed_samples: dict[int, np.ndarray], seeds: list[int]) -> np.ndarray | None:
+    """Mean over the seeds of per-seed resamples (None unless every seed is there), as the point
+    estimate averages per-seed values."""
+    if not seeds or any(s not in per_seed_samples for s in seeds):
+        return None
+    return np.mean([per_seed_samples[s] for s in seeds], axis=0)
+
+
+def _ci(samples: np.ndarray | None) -> list[float] | None:
+    if samples is None or len(samples) == 0:
+        return None
+    lo, hi = np.percentile(samples, [2.5, 97.5])
+    return [_r(float(lo)), _r(float(hi))]
+
+
+def _reported(paper, ds: str, defense: str) -> dict[str, Any] | None:
+    name = METHOD_NAMES.get(defense)
+    t2 = paper[(paper["table"] == "table2") & (paper["dataset"] == ds)]
+    mine = t2[t2["method"] == name]
+    if mine.empty:
+        return None
+    vals = {c: (float(mine[mine["test_attack"] == ("none" if col == "benign" else col)]["value"].iloc[0])
+                if len(mine[mine["test_attack"] == ("none" if col == "benign" else col)]) else None)
+            for c, col in COLUMNS}
+    re = None if any(vals[c] is None for c, _ in COLUMNS[:3]) else float(np.mean([vals[c] for c, _ in COLUMNS[:3]]))
+    orig = t2[t2["method"] == "Original"]
+    ore = [float(orig[orig["test_attack"] == a]["value"].iloc[0]) for a in ATTACKS3
+           if len(orig[orig["test_attack"] == a])]
+    mit = None if re is None or len(ore) != 3 else 100.0 * (1.0 - re / float(np.mean(ore)))
+    return {"source": "SSAT paper, Table 2", "dataset": ds, **{k: _r(v) for k, v in vals.items()},
+            "robust_error": _r(re), "mitigation_pct": _r(mit)}
+
+
+def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: int = 0) -> list[dict[str, Any]]:
+    """The leaderboard entries of every dataset in ``data``, ranked within each dataset."""
+    paper = load_paper_tables()
+    entries: list[dict[str, Any]] = []
+    for ds in data.datasets:
+        defenses = _order(data.defenses(ds))
+        seeds = data.seeds(ds)
+        cols = {d: {c: per_seed(data, ds, d, table2_metric(col)) for c, col in COLUMNS} for d in defenses}
+        re_seed = {d: {s: (None if any(cols[d][c][s] is None for c, _ in COLUMNS[:3])
+                           else float(np.mean([cols[d][c][s] for c, _ in COLUMNS[:3]]))) for s in seeds}
+                   for d in defenses}
+        orig = re_seed.get("original", {})
+        mit_seed = {d: {s: (None if re_seed[d][s] is None or orig.get(s) in (None, 0.0)
+                            else 100.0 * (1.0 - re_seed[d][s] / orig[s])) for s in seeds} for d in defenses}
+        boot, sizes = _bootstrap(data, ds, defenses, seeds, bootstrap, bootstrap_seed) if bootstrap > 0 else ({}, {})
+        ob = boot.get("original", {})
+        group = []
+        for d in defenses:
+            mine = boot.get(d, {})
+            # the seeds with a point estimate; their resamples exist whenever the records do
+            used = [s for s in seeds if re_seed[d][s] is not None]
+            b = _over_seeds(mine, used)
+            used_m = [s for s in used if mit_seed[d][s] is not None]
+            mit_b = _over_seeds({s: 100.0 * (1.0 - mine[s] / ob[s]) for s in used_m if s in mine and s in ob}, used_m)
+            re = Stat.of(re_seed[d].values())
+            group.append({
+                "dataset": ds, "preset": data.preset, "defense": d, "name": METHOD_NAMES.get(d, d), "seeds": seeds,
+                "metrics": {c: _stat_json(Stat.of(cols[d][c].values())) for c, _ in COLUMNS},
+                "robust_error": {**_stat_json(re), "ci95": _ci(b)},
+                "mitigation_pct": {**_stat_json(Stat.of(mit_seed[d].values())), "ci95": _ci(mit_b)},
+                "reported": _reported(paper, ds, d),
+                "bootstrap": {"resamples": bootstrap, "seed": bootstrap_seed,
+                              "scenarios_per_seed": {str(s): n for s, n in sorted(sizes.items())}},
+                "metric_schema": S.SCHEMA,
+            })
+        ranked = sorted(group, key=lambda e: (e["robust_error"]["mean"] is None, e["robust_error"]["mean"] or 0.0,
+                                              e["defense"]))
+        for i, e in enumerate(ranked):
+            e["rank"] = i + 1 if e["robust_error"]["mean"] is not None else None
+        entries += ranked
+    return entries
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering
+
+def _num(x: float | None, digits: int = 2) -> str:
+    return MISSING if x is None else f"{x:.{digits}f}"
+
+
+def _with_ci(st: dict[str, Any], digits: int = 2) -> str:
+    if st["mean"] is None:
+        return MISSING
+    s = _num(st["mean"], digits) + (f" ± {_num(st['std'], digits)}" if st.get("std") is not None else "")
+    if st.get("ci95"):
+        s += f" [{_num(st['ci95'][0], digits)}, {_num(st['ci95'][1], digits)}]"
+    return s
+
+
+HEADER = ["Rank", "Defense", "Robust error (m) [95% CI]", "Mitigation vs Original (%) [95% CI]", "ADE atk", "Lat atk",
+          "Lon atk", "Benign ADE", "Paper: robust error", "Paper: mitigation (%)"]
+
+
+def _rows(entries: list[dict[str, Any]]) -> list[list[str]]:
+    rows = []
+    for e in entries:
+        m, rep = e["metrics"], e["reported"] or {}
+        rows.append([str(e["rank"]) if e["rank"] else MISSING, e["name"], _with_ci(e["robust_error"]),
+                     _with_ci(e["mitigation_pct"], 1) if e["defense"] != "original" else "(reference)",
+                     _num(m["ade_attack"]["mean"]), _num(m["lateral_attack"]["mean"]),
+                     _num(m["longitudinal_attack"]["mean"]), _num(m["benign_ade"]["mean"]),
+                     _num(rep.get("robust_error")), _num(rep.get("mitigation_pct"), 1)])
+    return rows
+
+
+NOTE = ("Ranked by robust error: the mean over the ADE, lateral and longitudinal attacks of the defense's Table 2 "
+        "cells (lower is more robust). Mitigation = 1 - robust error / Original's. 95% CIs: paired bootstrap over the "
+        "attacked scenarios. The paper's columns are the SSAT paper's own Table 2 numbers for the same dataset "
+        "(reference only; empty where the paper has no such dataset).")
+
+
+def render_markdown(entries: list[dict[str, Any]], provenance: str = "") -> str:
+    out = ["# Leaderboard", "", NOTE, ""]
+    for ds in dict.fromkeys(e["dataset"] for e in entries):
+        group = [e for e in entries if e["dataset"] == ds]
+        out += [f"## {ds} (preset {group[0]['preset']})", "", "| " + " | ".join(HEADER) + " |",
+                "|" + "---|" * len(HEADER)]
+        out += ["| " + " | ".join(r) + " |" for r in _rows(group)]
+        out.append("")
+    if not entries:
+        out += ["(no finished runs in the store)", ""]
+    if provenance:
+        out += [f"_{provenance}_", ""]
+    return "\n".join(out)
+
+
+def render_html(entries: list[dict[str, Any]], provenance: str = "") -> str:
+    """A static, self-contained page (inline CSS, no scripts, no external resources)."""
+    css = ("body{font-family:system-ui,sans-serif;margin:2em;color:#222}table{border-collapse:collapse;margin:1em 0}"
+           "th,td{border:1px solid #ccc;padding:.35em .6em;text-align:right}th{background:#f3f3f3}"
+           "td:nth-child(2),th:nth-child(2){text-align:left}tr.orig td{background:#fafafa;font-style:italic}"
+           "p.note,p.prov{max-width:60em;color:#555;font-size:.9em}")
+    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', "<title>trajrobust leaderboard</title>",
+             f"<style>{css}</style></head><body>", "<h1>trajrobust leaderboard</h1>",
+             f'<p class="note">{html.escape(NOTE)}</p>']
+    for ds in dict.fromkeys(e["dataset"] for e in entries):
+        group = [e for e in entries if e["dataset"] == ds]
+        parts.append(f"<h2>{html.escape(ds)} (preset {html.escape(group[0]['preset'])})</h2>")
+        parts.append("<table><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in HEADER) + "</tr></thead><tbody>")
+        for e, r in zip(group, _rows(group)):
+            cls = ' class="orig"' if e["defense"] == "original" else ""
+            parts.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>")
+        parts.append("</tbody></table>")
+    if not entries:
+        parts.append("<p>(no finished runs in the store)</p>")
+    if provenance:
+        parts.append(f'<p class="prov">{html.escape(provenance)}</p>')
+    parts.append("</body></html>")
+    return "\n".join(parts) + "\n"
+
+
+def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance: str = "") -> list[Path]:
+    """``out/leaderboard/<dataset>/<preset>/<defense>.json``, ``leaderboard.md``, ``leaderboard.html``."""
+    out = Path(out)
+    paths = []
+    for e in entries:
+        p = out / "leaderboard" / e["dataset"] / e["preset"] / f"{e['defense']}.json"
+        atomic_write_json(p, e)
+        paths.append(p)
+    for name, text in (("leaderboard.md", render_markdown(entries, provenance)),
+                       ("leaderboard.html", render_html(entries, provenance))):
+        atomic_write_text(out / name, text)
+        paths.append(out / name)
+    return paths

@@ -1,0 +1,578 @@
+"""MLflow logging of benchmark runs, the queries tables read, and the liveness of running cells.
+
+The store is MLflow's: ``sqlite:///mlflow.db`` in the working directory unless ``--tracking-uri``
+or ``MLFLOW_TRACKING_URI`` says otherwise (``http://HOST:PORT`` for an ``mlflow server`` shared by
+several machines). One experiment per dataset, ``trajrobust-<dataset>``; one MLflow run per
+*cell*, i.e. one trained model evaluated on all its test attacks, with per-attack metrics named by
+:mod:`trajrobust.tracking.schema`.
+
+Liveness (for ``bench matrix`` resumption): a worker holds an exclusive ``flock`` on the cell's
+lock file (``<cache>/locks/cells/<result key>.lock``) for as long as the cell runs, and a thread
+refreshes the run's ``trajrobust.heartbeat`` tag every :func:`heartbeat_interval` seconds. The
+kernel drops an ``flock`` when its process dies, however it dies (SIGKILL included), so a RUNNING
+run whose lock file on this host can be locked is dead, not a guess. A run from another host whose
+lock file is not visible here (or whose file system does not share locks) is dead when its
+heartbeat is older than :func:`heartbeat_stale` seconds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import functools
+import io
+import json
+import logging
+import os
+import platform
+import socket
+import subprocess
+import tempfile
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pandas as pd
+
+from trajrobust.tracking import schema as S
+
+DEFAULT_URI = "sqlite:///mlflow.db"
+KIND_CELL = "cell"
+KIND_MATRIX = "matrix"
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------------------------
+# Store and experiments
+
+def quiet_mlflow() -> None:
+    """Keep MLflow's and alembic's INFO lines (database creation, migrations) out of our output,
+    and MLflow's usage telemetry off (set the variables yourself to override)."""
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")  # read when mlflow configures its loggers
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")  # no usage reports from a benchmark run
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    for name in ("mlflow", "alembic", "alembic.runtime.migration", "sqlalchemy"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def resolve_uri(uri: str | None = None) -> str:
+    """The tracking URI to use; a relative sqlite path becomes absolute so workers started
+    elsewhere (spawned processes, submitit jobs) write to the same file."""
+    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_URI
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        rel = uri[len("sqlite:///"):]
+        if rel and rel != ":memory:":
+            uri = "sqlite:///" + str(Path(rel).resolve())
+    return uri
+
+
+def sqlite_path(uri: str) -> Path | None:
+    if uri.startswith("sqlite:///"):
+        return Path(uri[len("sqlite:///"):])  # "sqlite:////abs" -> "/abs", "sqlite:///rel" -> "rel"
+    return None
+
+
+@functools.lru_cache(maxsize=8)
+def client(uri: str):
+    """An ``MlflowClient`` for ``uri`` (one per process and URI)."""
+    quiet_mlflow()
+    from mlflow.tracking import MlflowClient
+
+    c = MlflowClient(tracking_uri=uri)
+    quiet_mlflow()  # mlflow configures its loggers on import
+    return c
+
+
+def experiment_name(dataset: str) -> str:
+    return f"trajrobust-{dataset}"
+
+
+def ensure_experiment(uri: str, dataset: str) -> str:
+    """The id of the dataset's experiment, creating the store and the experiment when missing.
+
+    Call this once in the parent before starting workers: several processes creating a fresh
+    sqlite store at once make MLflow's migrations collide.
+    """
+    uri = resolve_uri(uri)
+    path = sqlite_path(uri)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    c = client(uri)
+    name = experiment_name(dataset)
+    exp = c.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    artifact_location = None
+    if path is not None:  # keep artifacts beside the database, not in ./mlruns of whatever cwd
+        artifact_location = (path.parent / "mlartifacts" / name).resolve().as_uri()
+    try:
+        return c.create_experiment(name, artifact_location=artifact_location)
+    except Exception:  # created meanwhile by another process
+        exp = c.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+def experiments(uri: str) -> dict[str, str]:
+    """dataset -> experiment id of every ``trajrobust-<dataset>`` experiment in the store."""
+    c = client(resolve_uri(uri))
+    out = {}
+    for exp in c.search_experiments(max_results=1000):
+        if exp.name.startswith("trajrobust-"):
+            out[exp.name[len("trajrobust-"):]] = exp.experiment_id
+    return dict(sorted(out.items()))
+
+
+def _retry(fn, *args, attempts: int = 8, **kw):
+    """sqlite answers 'database is locked' while another process writes; wait and retry."""
+    for i in range(attempts):
+        try:
+            return fn(*args, **kw)
+        except Exception as exc:  # MlflowException wraps sqlalchemy's OperationalError
+            if "locked" not in str(exc).lower() or i == attempts - 1:
+                raise
+            time.sleep(0.2 * 2 ** i)
+    raise AssertionError("unreachable")
+
+
+# ---------------------------------------------------------------------------------------------
+# Provenance
+
+@functools.lru_cache(maxsize=1)
+def git_info() -> dict[str, str]:
+    """Commit and dirty flag of the checkout the package runs from (empty when it is no checkout)."""
+    import trajrobust
+
+    root = Path(trajrobust.__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return {}
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=20).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    return {"git_commit": commit, "git_dirty": "true" if dirty else "false"}
+
+
+@functools.lru_cache(maxsize=1)
+def versions() -> dict[str, str]:
+    from importlib import metadata
+
+    import torch
+
+    def v(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "unknown"
+
+    return {"version": v("trajrobust"), "torch_version": torch.__version__, "mlflow_version": v("mlflow"),
+            "numpy_version": np.__version__, "python_version": platform.python_version()}
+
+
+def environment_tags(device: str) -> dict[str, str]:
+    tags = {S.tag(k): val for k, val in {**git_info(), **versions()}.items()}
+    tags.update({S.tag("device"): str(device), S.tag("host"): socket.gethostname(), S.tag("pid"): str(os.getpid()),
+                 S.tag("metric_schema"): S.SCHEMA})
+    return tags
+
+
+def plugin_tags(dataset: str, defenses: list[str], attacks: list[str]) -> dict[str, str]:
+    """``trajrobust.plugin.<kind>.<name>`` = the registry's source of each entry a run used."""
+    from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
+
+    out = {S.tag(f"plugin.dataset.{dataset}"): DATASETS.source(dataset)}
+    for d in defenses:
+        out[S.tag(f"plugin.defense.{d}")] = DEFENSES.source(d)
+    for a in attacks:
+        if a != "none":
+            out[S.tag(f"plugin.attack.{a}")] = ATTACKS.source(a)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Locks and heartbeats
+
+class FileLock:
+    """An exclusive ``flock`` on ``path`` (released by the kernel when the holder dies)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._fd: int | None = None
+
+    def acquire(self, blocking: bool = True, timeout: float | None = None) -> bool:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking and deadline is None else fcntl.LOCK_NB))
+                break
+            except OSError as exc:
+                if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                    os.close(fd)
+                    raise
+                if deadline is None or time.monotonic() >= deadline:
+                    os.close(fd)
+                    return False
+                time.sleep(0.05)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{socket.gethostname()} {os.getpid()}\n".encode())
+        self._fd = fd
+        return True
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "FileLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+
+def lock_is_held(path: str | os.PathLike) -> bool:
+    """Whether some open file (any process, this one included) holds an ``flock`` on ``path``."""
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except FileNotFoundError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            return True
+        raise
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
+
+
+def cell_lock_path(cache_dir: str | os.PathLike, dataset: str, result_key: str) -> Path:
+    return Path(cache_dir).resolve() / "locks" / "cells" / f"{dataset}-{result_key}.lock"
+
+
+def model_lock_path(cache_dir: str | os.PathLike, model_key: str) -> Path:
+    return Path(cache_dir).resolve() / "locks" / "models" / f"{model_key}.lock"
+
+
+def heartbeat_interval() -> float:
+    return float(os.environ.get("TRAJROBUST_HEARTBEAT_S", "30"))
+
+
+def heartbeat_stale() -> float:
+    return float(os.environ.get("TRAJROBUST_HEARTBEAT_STALE_S", str(10 * heartbeat_interval())))
+
+
+class Heartbeat:
+    """Refreshes ``trajrobust.heartbeat`` on a run from a daemon thread while the block runs."""
+
+    def __init__(self, uri: str, run_id: str, interval: float | None = None):
+        self.uri, self.run_id = uri, run_id
+        self.interval = heartbeat_interval() if interval is None else interval
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True, name=f"heartbeat-{run_id[:8]}")
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.interval):
+            with contextlib.suppress(Exception):  # a missed beat only makes the run look older
+                client(self.uri).set_tag(self.run_id, S.tag("heartbeat"), f"{time.time():.3f}")
+
+    def __enter__(self) -> "Heartbeat":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+def run_is_alive(run: Any, now: float | None = None) -> bool:
+    """Whether a RUNNING run's process is still working on it (see the module docstring)."""
+    tags = run.data.tags
+    lock = tags.get(S.tag("lock"))
+    host = tags.get(S.tag("host"))
+    if lock and Path(lock).exists():
+        if lock_is_held(lock):
+            return True
+        if host == socket.gethostname():
+            return False  # the kernel released its flock: the process is gone
+    beat = float(tags.get(S.tag("heartbeat")) or run.info.start_time / 1000.0)
+    return ((now or time.time()) - beat) < heartbeat_stale()
+
+
+def mark_dead(uri: str, run: Any, why: str) -> None:
+    c = client(uri)
+    _retry(c.set_tag, run.info.run_id, S.tag("dead"), why)
+    _retry(c.set_terminated, run.info.run_id, "KILLED")
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing runs
+
+def preset_label(preset: str, overrides: list[str] | None = None) -> str:
+    """The preset as tables name it: ``smoke``, or ``smoke[train.epochs=6]`` with ``--set`` overrides
+    (an overridden preset is another configuration, never mixed with the plain one)."""
+    return f"{preset}[{','.join(overrides)}]" if overrides else str(preset)
+
+
+def run_params(result_or_spec: Any, cfg: Any, test_attacks: list[str], result_key: str, model_key: str) -> dict[str, str]:
+    spec = result_or_spec
+    label = preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or []))
+    return {"dataset": spec.dataset, "preset": label, "seed": str(spec.seed), "defense": spec.defense,
+            "train_attack": spec.train_attack, "test_attacks": ",".join(test_attacks) or "none",
+            "result_key": result_key, "model_key": model_key, "label_fraction": str(spec.label_fraction),
+            "success_tau_m": str(spec.success_tau_m), "device": str(cfg.device)}
+
+
+def cell_tags(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, model_key: str,
+              lock: Path | None = None) -> dict[str, str]:
+    tags = environment_tags(cfg.device)
+    tags.update(plugin_tags(spec.dataset, [spec.defense], test_attacks))
+    tags.update({S.tag("kind"): KIND_CELL, S.tag("result_key"): result_key, S.tag("model_key"): model_key,
+                 S.tag("heartbeat"): f"{time.time():.3f}"})
+    if lock is not None:
+        tags[S.tag("lock")] = str(lock)
+    return tags
+
+
+def start_run(uri: str, experiment_id: str, *, run_name: str, params: dict[str, str], tags: dict[str, str]) -> str:
+    """A RUNNING MLflow run with its params and tags; returns its id."""
+    from mlflow.entities import Param, RunTag
+
+    c = client(uri)
+    run = _retry(c.create_run, experiment_id, run_name=run_name, tags=tags)
+    _retry(c.log_batch, run.info.run_id, params=[Param(k, str(v)) for k, v in params.items()])
+    return run.info.run_id
+
+
+def _attack_extras(records: pd.DataFrame, attacks: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per attack, the summary plus what the schema logs beyond it (own-metric means, seconds)."""
+    out = {}
+    for name, a in attacks.items():
+        a = dict(a)
+        rec = records[records["attack"] == name]
+        if len(rec):
+            a["attack_metric"] = float(rec["attack_metric_adv"].mean())
+            a["benign_attack_metric"] = float(rec["attack_metric_benign"].mean())
+        a["seconds"] = float(a.get("seconds_per_scenario", 0.0)) * float(a.get("scenarios", 0))
+        out[name] = a
+    return out
+
+
+def export_subset(arrays: dict[str, np.ndarray], n: int = S.EXPORT_SCENARIOS, seed: int = S.EXPORT_SEED) -> dict[str, np.ndarray]:
+    """The export arrays of a fixed seeded handful of scenarios, chosen by id so that every defense
+    (which all see the same attacked subset) logs the same scenarios, ordered by id."""
+    ids = np.asarray(arrays.get("scenario_id", np.zeros(0, dtype=np.str_)))
+    if len(ids) == 0:
+        return {k: np.asarray(v) for k, v in arrays.items()}
+    sorted_ids = np.sort(ids)
+    rng = np.random.default_rng(seed)
+    chosen = set(sorted_ids[np.sort(rng.choice(len(ids), size=min(n, len(ids)), replace=False))])
+    rows = np.array(sorted((i for i in range(len(ids)) if ids[i] in chosen), key=lambda i: ids[i]), dtype=np.int64)
+    out = {}
+    for k, v in arrays.items():
+        v = np.asarray(v)
+        out[k] = v[rows] if v.ndim >= 1 and len(v) == len(ids) else v
+    return out
+
+
+def _config_json(result: Any) -> dict[str, Any]:
+    from dataclasses import asdict, replace
+
+    cfg = replace(result.config, defense=result.spec.defense if result.spec else result.config.defense,
+                  train_attack=result.train_attack)
+    return {"run_config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
+            "spec": asdict(result.spec) if result.spec is not None else None, "model_key": result.model_key,
+            "result_key": result.result_key, "limits": result.limits, "num_parameters": result.num_parameters}
+
+
+def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any]] | None = None) -> None:
+    """Log a :class:`trajrobust.runner.RunResult`'s metrics and artifacts and end the run FINISHED."""
+    from mlflow.entities import Metric, Param
+
+    c = client(uri)
+    now = int(time.time() * 1000)
+    extra = {S.run_metric("wall_seconds"): float(result.wall_seconds),
+             S.run_metric("train_seconds"): float(result.train_seconds),
+             S.run_metric("num_parameters"): float(result.num_parameters)}
+    values = S.result_metrics(result.benign, _attack_extras(result.records, result.attacks), extra)
+    metrics = [Metric(k, v, now, 0) for k, v in sorted(values.items())]
+    metrics += [Metric(k, v, now, step) for k, v, step in S.step_metrics(epoch_log or [])]
+    for i in range(0, len(metrics), 900):  # MLflow takes at most 1000 metrics per batch
+        _retry(c.log_batch, run_id, metrics=metrics[i:i + 900])
+    _retry(c.log_batch, run_id, params=[Param("num_parameters", str(result.num_parameters))])
+    with tempfile.TemporaryDirectory(prefix="trajrobust-artifacts-") as tmp:
+        d = Path(tmp)
+        (d / "config.json").write_text(json.dumps(_config_json(result), indent=1, sort_keys=True, default=str))
+        (d / "epoch_log.json").write_text(json.dumps(epoch_log or [], indent=1, default=float))
+        result.records.to_parquet(d / "records.parquet", index=False)
+        if result.exports:
+            (d / "exports").mkdir()
+            for name, arrays in sorted(result.exports.items()):
+                buf = io.BytesIO()
+                np.savez(buf, **export_subset(arrays))
+                (d / "exports" / f"{name}.npz").write_bytes(buf.getvalue())
+        _retry(c.log_artifacts, run_id, str(d))
+    _retry(c.set_terminated, run_id, "FINISHED")
+
+
+def fail_run(uri: str, run_id: str, error: BaseException | str) -> None:
+    text = error if isinstance(error, str) else "".join(traceback.format_exception(error))
+    c = client(uri)
+    with contextlib.suppress(Exception):
+        _retry(c.set_tag, run_id, S.tag("error"), text[-4900:])
+    _retry(c.set_terminated, run_id, "FAILED")
+
+
+def run_name_of(defense: str, train_attack: str, seed: int) -> str:
+    return f"{defense}/{train_attack}/seed{seed}"
+
+
+def log_run(result: Any, tracking_uri: str | None = None, epoch_log: list[dict[str, Any]] | None = None) -> str:
+    """Log one finished ``bench run`` as a cell run; returns the MLflow run id."""
+    uri = resolve_uri(tracking_uri)
+    spec = result.spec
+    exp = ensure_experiment(uri, spec.dataset)
+    tests = list(result.attacks)
+    run_id = start_run(uri, exp, run_name=run_name_of(spec.defense, spec.train_attack, spec.seed),
+                       params=run_params(spec, result.config, tests, result.result_key, result.model_key),
+                       tags=cell_tags(spec, result.config, tests, result.result_key, result.model_key))
+    try:
+        finish_run(uri, run_id, result, epoch_log)
+    except BaseException as exc:
+        fail_run(uri, run_id, exc)
+        raise
+    return run_id
+
+
+# ---------------------------------------------------------------------------------------------
+# Queries
+
+def _search(uri: str, experiment_ids: list[str], filter_string: str) -> list[Any]:
+    c = client(uri)
+    out, token = [], None
+    while True:
+        page = _retry(c.search_runs, experiment_ids, filter_string=filter_string, max_results=1000,
+                      page_token=token)
+        out += list(page)
+        token = page.token
+        if not token:
+            return out
+
+
+def find_cell_runs(uri: str, experiment_id: str, result_key: str) -> list[Any]:
+    """Every cell run (any status) with this result key."""
+    return _search(uri, [experiment_id], f"tags.`{S.tag('result_key')}` = '{result_key}'")
+
+
+def cell_status(uri: str, runs: list[Any]) -> str:
+    """``finished`` | ``running`` (alive) | ``dead`` (RUNNING, owner gone) | ``failed`` | ``missing``."""
+    statuses = [r.info.status for r in runs]
+    if "FINISHED" in statuses:
+        return "finished"
+    running = [r for r in runs if r.info.status == "RUNNING"]
+    if any(run_is_alive(r) for r in running):
+        return "running"
+    if running:
+        return "dead"
+    return "failed" if runs else "missing"
+
+
+def latest(runs: list[Any]) -> Any:
+    """The most recent run (end time, then start time, then id: deterministic)."""
+    return max(runs, key=lambda r: (r.info.end_time or 0, r.info.start_time or 0, r.info.run_id))
+
+
+def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None = None) -> pd.DataFrame:
+    """One row per FINISHED cell run: run info, params and every schema metric as a column.
+
+    Columns: ``run_id dataset preset seed defense train_attack test_attacks result_key model_key
+    start_time end_time`` then the metric names. Sorted deterministically.
+    """
+    uri = resolve_uri(uri)
+    exps = experiments(uri)
+    if datasets:
+        exps = {d: e for d, e in exps.items() if d in datasets}
+    if not exps:
+        return pd.DataFrame(columns=["run_id", "dataset", "preset", "seed", "defense", "train_attack"])
+    filt = f"attributes.status = 'FINISHED' and tags.`{S.tag('kind')}` = '{KIND_CELL}'"
+    if preset:
+        filt += f" and params.preset = '{preset}'"
+    rows = []
+    for run in _search(uri, list(exps.values()), filt):
+        p = run.data.params
+        row = {"run_id": run.info.run_id, "dataset": p.get("dataset"), "preset": p.get("preset"),
+               "seed": int(p.get("seed", 0)), "defense": p.get("defense"), "train_attack": p.get("train_attack"),
+               "test_attacks": p.get("test_attacks"), "result_key": p.get("result_key"),
+               "model_key": p.get("model_key"), "start_time": run.info.start_time, "end_time": run.info.end_time}
+        row.update({S.tag(k): run.data.tags.get(S.tag(k), "") for k in ("git_commit", "git_dirty", "version",
+                                                                          "torch_version", "mlflow_version",
+                                                                          "python_version", "device")})
+        row.update(run.data.metrics)
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    if df.empty:
+        return pd.DataFrame(columns=["run_id", "dataset", "preset", "seed", "defense", "train_attack"])
+    return df.sort_values(["dataset", "preset", "defense", "train_attack", "seed", "end_time", "run_id"],
+                          kind="mergesort").reset_index(drop=True)
+
+
+def load_matrix_runs(uri: str, datasets: list[str] | None = None, preset: str | None = None) -> list[dict[str, Any]]:
+    """The ``bench matrix`` invocations that ran to their end (FINISHED, or FAILED when a cell
+    failed): status, params and metrics, oldest first."""
+    uri = resolve_uri(uri)
+    exps = experiments(uri)
+    if datasets:
+        exps = {d: e for d, e in exps.items() if d in datasets}
+    if not exps:
+        return []
+    filt = f"tags.`{S.tag('kind')}` = '{KIND_MATRIX}'"
+    if preset:
+        filt += f" and params.preset = '{preset}'"
+    runs = [r for r in _search(uri, list(exps.values()), filt) if r.info.status in ("FINISHED", "FAILED")]
+    runs.sort(key=lambda r: (r.info.start_time or 0, r.info.run_id))
+    return [{"run_id": r.info.run_id, "status": r.info.status, "start_time": r.info.start_time,
+             "end_time": r.info.end_time, **r.data.params, **r.data.metrics} for r in runs]
+
+
+def download_records(uri: str, run_id: str) -> pd.DataFrame:
+    """A cell's per-scenario records (``records.parquet``)."""
+    c = client(resolve_uri(uri))
+    with tempfile.TemporaryDirectory(prefix="trajrobust-records-") as tmp:
+        path = c.download_artifacts(run_id, "records.parquet", tmp)
+        return pd.read_parquet(path)
+
+
+def download_export(uri: str, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
+    """A cell's logged export arrays for ``attack`` (None when the run has none)."""
+    c = client(resolve_uri(uri))
+    with tempfile.TemporaryDirectory(prefix="trajrobust-export-") as tmp:
+        try:
+            path = c.download_artifacts(run_id, f"exports/{attack}.npz", tmp)
+        except Exception:
+            return None
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+
+
+@contextlib.contextmanager
+def model_lock(cache_dir: str | os.PathLike, model_key: str) -> Iterator[None]:
+    """Held while a model is trained or loaded, so two workers never train the same model at once."""
+    with FileLock(model_lock_path(cache_dir, model_key)):
+        yield

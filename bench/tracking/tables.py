@@ -1,0 +1,494 @@
+"""``bench tables``: the paper's Tables 1-5 (METHOD.md section 7) from the MLflow store only.
+
+Writes ``DIR/table1..table5`` as ``.md``, ``.tex`` and ``.csv``, ``DIR/meta.json`` (provenance:
+commits, preset, seeds, date, wall times, versions), ``DIR/paper_reference.md`` (the paper's own
+numbers, labelled, never mixed into ours), ``DIR/fig2.png`` and ``DIR/fig3.png`` with their CSVs
+(:mod:`trajrobust.tracking.figures`) and the leaderboard (:mod:`trajrobust.tracking.leaderboard`).
+
+Layouts:
+- Table 1: ``original`` per dataset; ADE / Lateral / Longitudinal attack, each "benign / attack"
+  (both on the attacked subset).
+- Table 2: the eight defense rows (all but Unsup-SSAT) x {ADE attack: ADE, Lateral attack: lateral,
+  Longitudinal attack: longitudinal, Benign: ADE} per dataset; for defenses trained under an attack
+  a cell is the mean over the three train attacks, and missing when any of them is missing.
+- Tables 3, 4, 5 (train attack ade, lateral, longitudinal): Standard AT, SSAT, Unsup-SSAT per
+  dataset; cells "without AT -> with AT", without AT = ``original`` for Standard AT and the shared
+  benign AAE model ``ssat-benign`` for SSAT and Unsup-SSAT.
+
+With several seeds every cell is computed per seed first, then mean and sample standard deviation
+(ddof=1) over the seeds that have it (``n_seeds`` in the CSVs). A missing cell is "—" in Markdown
+and TeX and an empty ``mean`` in the CSV; nothing is filled in. The CSVs are tidy (one row per
+number), sorted in a fixed order, numbers with six decimals, no provenance, so the same store
+contents always give the same bytes.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import pandas as pd
+
+from trajrobust.io import atomic_write_json, atomic_write_text
+from trajrobust.tracking import schema as S
+from trajrobust.tracking import store
+
+ATTACKS3 = ("ade", "lateral", "longitudinal")
+TRAIN_ATTACKS3 = ("ade", "lateral", "longitudinal")
+METHOD_NAMES = {"original": "Original", "train-smoothing": "Train-time Smo.", "test-smoothing": "Test-time Smo.",
+                "heuristic-aug": "Heuristic Aug.", "data-aug": "Data-driven Aug.", "standard-at": "Standard AT",
+                "ssat": "SSAT", "mixup-ssat": "Mixup-SSAT", "unsup-ssat": "Unsup-SSAT",
+                "ssat-benign": "SSAT benign model"}
+TABLE2_ROWS = ("original", "train-smoothing", "test-smoothing", "heuristic-aug", "data-aug", "standard-at", "ssat",
+               "mixup-ssat")
+AT_ROWS = ("standard-at", "ssat", "unsup-ssat")
+WITHOUT_AT = {"standard-at": "original", "ssat": "ssat-benign", "unsup-ssat": "ssat-benign",
+              "mixup-ssat": "ssat-benign"}
+AT_TABLES = {"table3": "ade", "table4": "lateral", "table5": "longitudinal"}
+ATTACK_HEAD = {"ade": "ADE attack", "lateral": "Lateral attack", "longitudinal": "Longitudinal attack"}
+METRIC_HEAD = {"ade": "ADE", "lateral": "Lateral", "longitudinal": "Longitudinal"}
+MISSING = "—"
+CSV_FIELDS = ("table", "dataset", "method", "defense", "train_attack", "test_attack", "metric", "kind", "n_seeds",
+              "mean", "std")
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics
+
+@dataclass(frozen=True)
+class Stat:
+    """A cell: mean and sample std over seeds (std None for one seed); n = 0 means missing."""
+
+    mean: float | None
+    std: float | None
+    n: int
+    per_seed: tuple[float, ...] = ()
+
+    @staticmethod
+    def of(values: Iterable[float | None]) -> "Stat":
+        vals = [float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+        if not vals:
+            return Stat(None, None, 0)
+        return Stat(float(np.mean(vals)), float(np.std(vals, ddof=1)) if len(vals) > 1 else None, len(vals),
+                    tuple(vals))
+
+    @property
+    def missing(self) -> bool:
+        return self.n == 0
+
+    def text(self, digits: int = 2, pm: str = " ± ") -> str:
+        if self.missing:
+            return MISSING
+        s = f"{self.mean:.{digits}f}"
+        return s + (f"{pm}{self.std:.{digits}f}" if self.std is not None else "")
+
+
+def fmt_csv(x: float | None) -> str:
+    return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.6f}"
+
+
+# ---------------------------------------------------------------------------------------------
+# What the store holds
+
+@dataclass
+class ReportData:
+    """The FINISHED cells of one preset, one entry per (dataset, defense, train attack, seed)."""
+
+    uri: str
+    preset: str
+    cells: pd.DataFrame  # the chosen run per cell, metrics merged over runs of the same model
+    runs: pd.DataFrame  # every finished cell run of the preset (for records of extra attacks)
+    matrix_runs: list[dict[str, Any]] = field(default_factory=list)
+    _records: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+    @property
+    def datasets(self) -> list[str]:
+        return sorted(self.cells["dataset"].unique()) if len(self.cells) else []
+
+    def seeds(self, dataset: str | None = None) -> list[int]:
+        df = self.cells if dataset is None else self.cells[self.cells["dataset"] == dataset]
+        return sorted(int(s) for s in df["seed"].unique()) if len(df) else []
+
+    def defenses(self, dataset: str) -> list[str]:
+        return sorted(self.cells.loc[self.cells["dataset"] == dataset, "defense"].unique())
+
+    def _row(self, dataset: str, defense: str, train_attack: str, seed: int) -> pd.Series | None:
+        key = (dataset, defense, train_attack, int(seed))
+        idx = self._index.get(key)
+        return None if idx is None else self.cells.iloc[idx]
+
+    def __post_init__(self) -> None:
+        self._index = {(r.dataset, r.defense, r.train_attack, int(r.seed)): i
+                       for i, r in enumerate(self.cells[["dataset", "defense", "train_attack", "seed"]].itertuples())}
+
+    def value(self, dataset: str, defense: str, train_attack: str, seed: int, metric: str) -> float | None:
+        row = self._row(dataset, defense, train_attack, seed)
+        if row is None or metric not in row.index:
+            return None
+        v = row[metric]
+        return None if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
+
+    def run_for(self, dataset: str, defense: str, train_attack: str, seed: int, attack: str | None = None) -> str | None:
+        """The run id whose records hold ``attack`` (the latest run of the chosen model that tested it)."""
+        row = self._row(dataset, defense, train_attack, seed)
+        if row is None:
+            return None
+        if attack is None:
+            return str(row["run_id"])
+        same = self.runs[(self.runs["model_key"] == row["model_key"]) & (self.runs["dataset"] == dataset)]
+        for r in same.sort_values(["end_time", "run_id"], ascending=False).itertuples():
+            if attack in str(r.test_attacks).split(","):
+                return str(r.run_id)
+        return None
+
+    def records(self, run_id: str) -> pd.DataFrame:
+        if run_id not in self._records:
+            self._records[run_id] = store.download_records(self.uri, run_id)
+        return self._records[run_id]
+
+    # -- provenance ---------------------------------------------------------------------------
+    def provenance(self) -> dict[str, Any]:
+        df = self.cells
+
+        def distinct(col: str) -> list[str]:
+            return sorted({str(v) for v in df[col].dropna() if str(v)}) if col in df else []
+
+        latest_matrix: dict[str, dict[str, Any]] = {}
+        for m in self.matrix_runs:
+            latest_matrix[m.get("dataset", "?")] = m
+        matrix = {ds: {"wall_seconds": m.get(S.run_metric("wall_seconds")), "cells": m.get(S.run_metric("cells_total")),
+                       "ran": m.get(S.run_metric("cells_ran")), "reused": m.get(S.run_metric("cells_reused")),
+                       "status": m.get("status"), "executor": m.get("executor"), "jobs": m.get("jobs"), "torch_threads": m.get("torch_threads"),
+                       "started": _iso(m.get("start_time")), "run_id": m.get("run_id")}
+                  for ds, m in sorted(latest_matrix.items())}
+        walls = [v["wall_seconds"] for v in matrix.values() if v["wall_seconds"] is not None]
+        cell_wall = df[S.run_metric("wall_seconds")].dropna().sum() if S.run_metric("wall_seconds") in df else 0.0
+        return {
+            "generated_at": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "preset": self.preset, "datasets": self.datasets, "seeds": {d: self.seeds(d) for d in self.datasets},
+            "commits": distinct(S.tag("git_commit")), "git_dirty": "true" in distinct(S.tag("git_dirty")),
+            "versions": {k: distinct(S.tag(k)) for k in ("version", "torch_version", "mlflow_version",
+                                                         "python_version")},
+            "devices": distinct(S.tag("device")), "runs": int(len(df)),
+            "first_run": _iso(df["start_time"].min()) if len(df) else None,
+            "last_run": _iso(df["end_time"].max()) if len(df) else None,
+            "wall_seconds": float(sum(walls)) if walls else None, "matrix": matrix,
+            "cells_wall_seconds": float(cell_wall), "metric_schema": S.SCHEMA,
+            "tables_code": store.git_info(), "tracking_uri": self.uri,
+        }
+
+    def provenance_line(self, prov: dict[str, Any] | None = None) -> str:
+        p = prov or self.provenance()
+        commits = ", ".join(c[:10] for c in p["commits"]) or "unknown commit"
+        wall = f"{p['wall_seconds']:.0f} s" if p["wall_seconds"] is not None else "unknown"
+        seeds = "; ".join(f"{d}: {','.join(map(str, s))}" for d, s in p["seeds"].items()) or "none"
+        v = p["versions"]
+        return (f"Provenance: commit {commits}{' (uncommitted changes)' if p['git_dirty'] else ''}, "
+                f"preset {p['preset']}, seeds {seeds}, {p['runs']} runs up to {p['last_run']}, matrix wall time {wall}, "
+                f"trajrobust {'/'.join(v['version']) or '?'}, torch {'/'.join(v['torch_version']) or '?'}, "
+                f"mlflow {'/'.join(v['mlflow_version']) or '?'}; generated {p['generated_at']} (meta.json).")
+
+
+def _iso(ms: Any) -> str | None:
+    if ms is None or (isinstance(ms, float) and math.isnan(ms)):
+        return None
+    return _dt.datetime.fromtimestamp(float(ms) / 1000, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _select(runs: pd.DataFrame) -> pd.DataFrame:
+    """Per (dataset, defense, train attack, seed): the latest run, its metrics completed by older
+    runs of the same trained model (e.g. a ``bench run`` that tested one more attack)."""
+    if runs.empty:
+        return runs
+    keys = ["dataset", "defense", "train_attack", "seed"]
+    runs = runs.sort_values(["end_time", "run_id"], ascending=False, kind="mergesort")
+    chosen = runs.drop_duplicates(keys, keep="first")[keys + ["model_key"]]
+    same = runs.merge(chosen, on=keys + ["model_key"], how="inner")
+    merged = same.groupby(keys, sort=True, dropna=False).first().reset_index()  # first non-null per column
+    return merged.sort_values(keys, kind="mergesort").reset_index(drop=True)
+
+
+def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None,
+                     preset: str | None = None) -> ReportData:
+    """Read the store: the finished cells of ``preset`` (default: the only preset present)."""
+    uri = store.resolve_uri(tracking_uri)
+    path = store.sqlite_path(uri)
+    if path is not None and not path.exists():
+        raise FileNotFoundError(f"no MLflow store at {path} (run bench matrix first, or pass --tracking-uri)")
+    runs = store.load_cells(uri, datasets, None)
+    if datasets:
+        unknown = sorted(set(datasets) - set(runs["dataset"].unique() if len(runs) else []))
+        if unknown:
+            raise ValueError(f"the store {uri} has no finished runs of dataset(s) {', '.join(unknown)}")
+    presets = sorted(runs["preset"].dropna().unique()) if len(runs) else []
+    if preset is None:
+        if len(presets) > 1:
+            raise ValueError(f"the store holds several presets ({', '.join(presets)}); choose one with --preset")
+        if not presets:
+            raise ValueError(f"the store {uri} holds no finished runs")
+        preset = presets[0]
+    elif preset not in presets:
+        raise ValueError(f"the store {uri} has no finished runs of preset {preset!r} (it has: {', '.join(presets) or 'none'})")
+    runs = runs[runs["preset"] == preset].reset_index(drop=True)
+    cells = _select(runs)
+    return ReportData(uri=uri, preset=preset, cells=cells, runs=runs,
+                      matrix_runs=store.load_matrix_runs(uri, datasets, preset))
+
+
+# ---------------------------------------------------------------------------------------------
+# Cells
+
+def per_seed(data: ReportData, dataset: str, defense: str, metric: str, train_attack: str | None = None) -> dict[int, float | None]:
+    """Seed -> the value of one table cell: for defenses trained under an attack and
+    ``train_attack`` None, the mean over the three train attacks (None when any is missing)."""
+    from trajrobust.registry import DEFENSES
+
+    uses = defense in DEFENSES and DEFENSES.get(defense).uses_train_attack
+    out: dict[int, float | None] = {}
+    for seed in data.seeds(dataset):
+        if not uses:
+            out[seed] = data.value(dataset, defense, "none", seed, metric)
+        elif train_attack is not None:
+            out[seed] = data.value(dataset, defense, train_attack, seed, metric)
+        else:
+            vals = [data.value(dataset, defense, ta, seed, metric) for ta in TRAIN_ATTACKS3]
+            out[seed] = None if any(v is None for v in vals) else float(np.mean(vals))
+    return out
+
+
+def cell(data: ReportData, dataset: str, defense: str, metric: str, train_attack: str | None = None) -> Stat:
+    return Stat.of(per_seed(data, dataset, defense, metric, train_attack).values())
+
+
+def table2_metric(column: str) -> str:
+    return S.benign_metric("ade") if column == "benign" else S.table_value_metric(column)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering helpers
+
+@dataclass
+class Table:
+    name: str
+    title: str
+    header: list[str]
+    rows: list[list[str]]
+    csv_rows: list[dict[str, Any]]
+    tex_header: str | None = None  # a multi-column header line for TeX
+    note: str = ""
+
+    def markdown(self, provenance: str) -> str:
+        out = [f"# {self.title}", ""]
+        if self.note:
+            out += [self.note, ""]
+        out.append("| " + " | ".join(self.header) + " |")
+        out.append("|" + "|".join("---" for _ in self.header) + "|")
+        for r in self.rows:
+            out.append("| " + " | ".join(r) + " |")
+        out += ["", f"_{provenance}_", ""]
+        return "\n".join(out)
+
+    def tex(self, provenance: str) -> str:
+        cols = "l" * 2 if self.header[:2] == ["Dataset", "Method"] else "l"
+        spec = cols + "c" * (len(self.header) - len(cols))
+        lines = [f"% {self.title}", f"% {provenance}", "\\begin{table}[t]", "\\centering",
+                 f"\\caption{{{_tex(self.title)}}}", f"\\begin{{tabular}}{{{spec}}}", "\\toprule"]
+        if self.tex_header:
+            lines.append(self.tex_header)
+        lines.append(" & ".join(_tex(h) for h in self.header) + " \\\\")
+        lines.append("\\midrule")
+        for r in self.rows:
+            lines.append(" & ".join(_tex(c) for c in r) + " \\\\")
+        lines += ["\\bottomrule", "\\end{tabular}", "\\end{table}", ""]
+        return "\n".join(lines)
+
+    def csv(self) -> str:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(CSV_FIELDS), lineterminator="\n")
+        w.writeheader()
+        for r in self.csv_rows:
+            w.writerow({k: r.get(k, "") for k in CSV_FIELDS})
+        return buf.getvalue()
+
+
+def _tex(s: str) -> str:
+    s = str(s)
+    for a, b in (("\\", "\\textbackslash{}"), ("&", "\\&"), ("%", "\\%"), ("_", "\\_"), ("#", "\\#")):
+        s = s.replace(a, b)
+    return s.replace("±", "$\\pm$").replace("→", "$\\rightarrow$").replace(MISSING, "--")
+
+
+def _csv_row(table: str, dataset: str, defense: str, train_attack: str, test_attack: str, metric: str, kind: str,
+             st: Stat) -> dict[str, Any]:
+    return {"table": table, "dataset": dataset, "method": METHOD_NAMES.get(defense, defense), "defense": defense,
+            "train_attack": train_attack, "test_attack": test_attack, "metric": metric, "kind": kind,
+            "n_seeds": st.n, "mean": fmt_csv(st.mean), "std": fmt_csv(st.std)}
+
+
+# ---------------------------------------------------------------------------------------------
+# The tables
+
+def table1(data: ReportData) -> Table:
+    header = ["Dataset", "Method"] + [f"{METRIC_HEAD[a]} (benign / attack)" for a in ATTACKS3]
+    rows, csv_rows = [], []
+    for ds in data.datasets:
+        row = [ds, "Original"]
+        for a in ATTACKS3:
+            m = S.TABLE_METRIC[a]
+            b = cell(data, ds, "original", S.table_benign_metric(a))
+            v = cell(data, ds, "original", S.table_value_metric(a))
+            row.append(f"{b.text()} / {v.text()}")
+            csv_rows.append(_csv_row("table1", ds, "original", "none", a, m, "benign", b))
+            csv_rows.append(_csv_row("table1", ds, "original", "none", a, m, "attack", v))
+        rows.append(row)
+    return Table("table1", "Table 1: the original model, benign / under attack (metres)", header, rows, csv_rows,
+                 note=f"Each cell: benign / attacked, on the same attacked scenarios, {MISSING} = not in the store.")
+
+
+def table2(data: ReportData) -> Table:
+    cols = [("ade", "ADE attack"), ("lateral", "Lat. attack"), ("longitudinal", "Lon. attack"), ("benign", "Benign")]
+    multi = len(data.datasets) > 1
+    header = ["Method"] + [f"{ds}: {h}" if multi else h for ds in data.datasets for _, h in cols]
+    tex_header = " & " + " & ".join(f"\\multicolumn{{4}}{{c}}{{{_tex(ds)}}}" for ds in data.datasets) + " \\\\"
+    rows, csv_rows = [], []
+    for d in TABLE2_ROWS:
+        row = [METHOD_NAMES[d]]
+        for ds in data.datasets:
+            for c, _ in cols:
+                st = cell(data, ds, d, table2_metric(c))
+                row.append(st.text())
+                metric = "ade" if c == "benign" else S.TABLE_METRIC[c]
+                csv_rows.append(_csv_row("table2", ds, d, "mean" if _uses(d) else "none", "none" if c == "benign" else c,
+                                         metric, "value", st))
+        rows.append(row)
+    return Table("table2", "Table 2: defenses under the three attacks and on benign data (metres)", header, rows,
+                 csv_rows, tex_header=tex_header,
+                 note=("ADE attack: ADE; Lat. attack: lateral deviation to the right; Lon. attack: longitudinal "
+                       "deviation forward; Benign: ADE on the test split. Defenses trained under an attack: mean "
+                       f"over the three train attacks. {MISSING} = not in the store."))
+
+
+def table_at(data: ReportData, name: str) -> Table:
+    ta = AT_TABLES[name]
+    header = ["Dataset", "Method"] + [ATTACK_HEAD[a] for a in ATTACKS3]
+    rows, csv_rows = [], []
+    for ds in data.datasets:
+        for d in AT_ROWS:
+            row = [ds, METHOD_NAMES[d]]
+            for a in ATTACKS3:
+                metric = S.table_value_metric(a)
+                before = cell(data, ds, WITHOUT_AT[d], metric)
+                after = cell(data, ds, d, metric, train_attack=ta)
+                row.append(f"{before.text()} → {after.text()}")
+                csv_rows.append(_csv_row(name, ds, d, ta, a, S.TABLE_METRIC[a], "without_at", before))
+                csv_rows.append(_csv_row(name, ds, d, ta, a, S.TABLE_METRIC[a], "with_at", after))
+            rows.append(row)
+    n = int(name[-1])
+    return Table(name, f"Table {n}: adversarial training under the {ta} attack, without AT → with AT (metres)",
+                 header, rows, csv_rows,
+                 note=("Without AT: the defense's own benign model (`original` for Standard AT, the shared benign "
+                       f"AAE model `ssat-benign` for SSAT and Unsup-SSAT). {MISSING} = not in the store."))
+
+
+def _uses(defense: str) -> bool:
+    from trajrobust.registry import DEFENSES
+
+    return defense in DEFENSES and bool(DEFENSES.get(defense).uses_train_attack)
+
+
+def all_tables(data: ReportData) -> list[Table]:
+    return [table1(data), table2(data)] + [table_at(data, n) for n in AT_TABLES]
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's numbers (reference only)
+
+def paper_tables_path() -> Path:
+    return Path(__file__).with_name("paper_tables.csv")
+
+
+def load_paper_tables() -> pd.DataFrame:
+    """The paper's numbers as transcribed in ``paper_tables.csv`` (package copy of the spec's)."""
+    return pd.read_csv(paper_tables_path(), dtype={"train_attack": str}, keep_default_na=False)
+
+
+def _num(x: Any) -> str:
+    return MISSING if x in ("", None) else f"{float(x):g}"
+
+
+def paper_reference_markdown() -> str:
+    p = load_paper_tables()
+    out = ["# Published numbers of the SSAT paper (reference only)", "",
+           "These are the paper's own numbers as printed (transcribed in `paper_tables.csv`), **not results of "
+           "this benchmark**; our tables are `table1.md` ... `table5.md`. The paper's tables disagree with each "
+           "other in places (METHOD.md section 7): they are shown as printed, never reconciled.", ""]
+    t1 = p[p["table"] == "table1"]
+    out += ["## Table 1 (paper): benign / attack, dataset not named in the paper", "",
+            "| Method | ADE | Lateral | Longitudinal |", "|---|---|---|---|"]
+    for method in dict.fromkeys(t1["method"]):
+        r = t1[t1["method"] == method].set_index("test_attack")
+        out.append(f"| {method} | " + " | ".join(f"{_num(r.loc[a, 'value_before'])} / {_num(r.loc[a, 'value'])}"
+                                                  if a in r.index else MISSING for a in ATTACKS3) + " |")
+    t2 = p[p["table"] == "table2"]
+    datasets = list(dict.fromkeys(t2["dataset"]))
+    cols = [("ade", "ADE atk"), ("lateral", "Lat atk"), ("longitudinal", "Lon atk"), ("none", "Benign")]
+    out += ["", "## Table 2 (paper)", "",
+            "| Method | " + " | ".join(f"{ds}: {h}" for ds in datasets for _, h in cols) + " |",
+            "|" + "---|" * (1 + len(datasets) * len(cols))]
+    for method in dict.fromkeys(t2["method"]):
+        r = t2[t2["method"] == method]
+        vals = []
+        for ds in datasets:
+            for c, _ in cols:
+                v = r[(r["dataset"] == ds) & (r["test_attack"] == c)]["value"]
+                vals.append(_num(v.iloc[0]) if len(v) else MISSING)
+        out.append(f"| {method} | " + " | ".join(vals) + " |")
+    for name, ta in AT_TABLES.items():
+        t = p[p["table"] == name]
+        out += ["", f"## Table {name[-1]} (paper): train attack {ta}, without AT → with AT", "",
+                "| Dataset | Method | ADE attack | Lateral attack | Longitudinal attack |", "|---|---|---|---|---|"]
+        for (ds, method), r in t.groupby(["dataset", "method"], sort=False):
+            r = r.set_index("test_attack")
+            out.append(f"| {ds} | {method} | " + " | ".join(
+                f"{_num(r.loc[a, 'value_before'])} → {_num(r.loc[a, 'value'])}" if a in r.index else MISSING
+                for a in ATTACKS3) + " |")
+    out.append("")
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# Everything
+
+def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets: list[str] | None = None,
+              preset: str | None = None, bootstrap: int = 1000) -> list[Path]:
+    """Write the tables, figures, leaderboard, reference tables and meta.json; returns the paths."""
+    from trajrobust.tracking import figures, leaderboard
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_report_data(tracking_uri, datasets, preset)
+    prov = data.provenance()
+    line = data.provenance_line(prov)
+    written: list[Path] = []
+    for t in all_tables(data):
+        for ext, text in (("md", t.markdown(line)), ("tex", t.tex(line)), ("csv", t.csv())):
+            path = out / f"{t.name}.{ext}"
+            atomic_write_text(path, text)
+            written.append(path)
+    path = out / "paper_reference.md"
+    atomic_write_text(path, paper_reference_markdown())
+    written.append(path)
+    written += figures.write_figures(data, out)
+    entries = leaderboard.build_entries(data, bootstrap=bootstrap)
+    written += leaderboard.write_leaderboard(entries, out, line)
+    prov["files"] = sorted(str(p.relative_to(out)) for p in written) + ["meta.json"]
+    atomic_write_json(out / "meta.json", prov)
+    written.append(out / "meta.json")
+    return written
+

@@ -1,0 +1,249 @@
+"""`bench matrix`: the grid, resumption (finished reused, failed rerun, dead detected by its lock,
+live left alone), a real SIGKILL mid-way, and the same numbers from every executor."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+import _tracking_fixture
+from trajrobust.tracking import matrix as M
+from trajrobust.tracking import store
+
+TESTS = Path(__file__).resolve().parent
+DS = "tiny-tracking"
+DEFENSES = ["original", "test-smoothing", "standard-at", "ssat-benign", "ssat"]
+TRAIN = ["ade", "lateral"]
+GRID = 1 + 1 + 2 + 1 + 2  # original, test-smoothing, standard-at x2, ssat-benign, ssat x2
+TIMING = ("seconds", "seconds_per_scenario", "wall_seconds", "train_seconds", "epoch_seconds")
+
+
+def config(d: Path, uri: str, **kw) -> M.MatrixConfig:
+    base = M.MatrixConfig(dataset=DS, defenses=list(DEFENSES), train_attacks=list(TRAIN),
+                          test_attacks=["ade", "lateral", "longitudinal"], preset="tiny", seeds=[0],
+                          cache_dir=d / "cache", tracking_uri=uri, progress=False)
+    return replace(base, **kw)
+
+
+def cell_runs(uri: str) -> list:
+    uri = store.resolve_uri(uri)
+    exps = store.experiments(uri)
+    if DS not in exps:
+        return []
+    return [r for r in store._search(uri, [exps[DS]], "tags.`trajrobust.kind` = 'cell'")]
+
+
+def numbers(uri: str) -> dict[str, dict[str, float]]:
+    """result key -> every schema metric except timings (of the FINISHED runs)."""
+    out = {}
+    for r in cell_runs(uri):
+        if r.info.status == "FINISHED":
+            out[r.data.tags["trajrobust.result_key"]] = {
+                k: v for k, v in r.data.metrics.items() if k.rsplit("/", 1)[-1] not in TIMING}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The grid
+
+def test_grid_expansion_and_dependency_order():
+    cells = M.expand_grid(list(M.ALL_DEFENSES), list(M.PAPER_TRAIN_ATTACKS), [0, 1])
+    assert len(cells) == 2 * (6 + 4 * 3)  # six defenses without a train attack, four trained under three
+    assert M.Cell(0, "original", "none") in cells and M.Cell(1, "ssat", "longitudinal") in cells
+    assert not any(c.defense == "test-smoothing" and c.train_attack != "none" for c in cells)
+    assert len(set(cells)) == len(cells)
+    assert M.level("original") == 0 and M.level("ssat-benign") == 1 and M.level("standard-at") == 1
+    assert M.level("ssat") == M.level("mixup-ssat") == M.level("unsup-ssat") == 2
+    assert M.closure("unsup-ssat") == ["original", "ssat-benign"]
+    assert M.parse_seeds("0-2,5") == [0, 1, 2, 5] and M.parse_seeds("3") == [3]
+    with pytest.raises(ValueError, match="not a seed"):
+        M.parse_seeds("x")
+    assert M.parse_list("all", M.ALL_DEFENSES, "defense", list(M.ALL_DEFENSES)) == list(M.ALL_DEFENSES)
+    with pytest.raises(ValueError, match="unknown defense 'nope'"):
+        M.parse_list("original,nope", M.ALL_DEFENSES, "defense", list(M.ALL_DEFENSES))
+
+
+# ---------------------------------------------------------------------------------------------
+# Sequential run and resumption
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    torch.set_num_threads(1)
+    d = tmp_path_factory.mktemp("seq")
+    uri = _tracking_fixture.fresh_store(d)
+    t0 = time.time()
+    report = M.run_matrix(config(d, uri), echo=lambda s: None)
+    return SimpleNamespace(dir=d, uri=uri, report=report, seconds=time.time() - t0, numbers=numbers(uri))
+
+
+def test_sequential_runs_every_cell_once(seq):
+    assert (seq.report.ran, seq.report.reused, seq.report.failed) == (GRID, 0, [])
+    runs = cell_runs(seq.uri)
+    keys = [r.data.tags["trajrobust.result_key"] for r in runs]
+    assert len(runs) == GRID and len(set(keys)) == GRID
+    assert all(r.info.status == "FINISHED" for r in runs)
+    # the matrix invocation itself is recorded with its wall time and counts
+    mruns = store.load_matrix_runs(seq.uri, [DS], "tiny")
+    assert mruns[0]["v1/run/cells_ran"] == GRID and mruns[0]["v1/run/wall_seconds"] > 0
+
+
+def test_rerun_reuses_and_a_failed_cell_runs_again(seq, capsys):
+    from trajrobust.cli import main
+
+    args = ["matrix", "--dataset", DS, "--preset", "tiny", "--defenses", ",".join(DEFENSES), "--train-attacks",
+            ",".join(TRAIN), "--tracking-uri", seq.uri, "--cache-dir", str(seq.dir / "cache"), "--quiet"]
+    assert main(args) == 0
+    assert f"matrix: {GRID} cells: ran 0, reused {GRID}, failed 0" in capsys.readouterr().out
+    victim = next(r for r in cell_runs(seq.uri) if r.data.params.get("defense") == "standard-at")
+    store.client(store.resolve_uri(seq.uri)).set_terminated(victim.info.run_id, "FAILED")
+    assert main(args) == 0
+    assert f"ran 1, reused {GRID - 1}, failed 0" in capsys.readouterr().out
+    same = [r for r in cell_runs(seq.uri)
+            if r.data.tags["trajrobust.result_key"] == victim.data.tags["trajrobust.result_key"]]
+    assert sorted(r.info.status for r in same) == ["FAILED", "FINISHED"]
+    rerun = next(r for r in same if r.info.status == "FINISHED")
+    for k, v in victim.data.metrics.items():  # the same model (cached, so no training logs) gives the same numbers
+        if k.rsplit("/", 1)[-1] not in TIMING and not k.startswith("v1/train."):
+            assert rerun.data.metrics[k] == v, k
+
+
+HOLDER = """
+import sys, time
+from trajrobust.tracking.store import FileLock
+lock = FileLock(sys.argv[1]); assert lock.acquire()
+print("held", flush=True)
+time.sleep(120)
+"""
+
+
+def test_a_live_running_cell_is_left_alone_and_a_dead_one_rerun(seq):
+    mc = config(seq.dir, seq.uri, defenses=["standard-at"], train_attacks=["longitudinal"])
+    uri = store.resolve_uri(seq.uri)
+    exp = store.ensure_experiment(uri, DS)
+    (cell,), _ = M.plan(mc, uri, exp)
+    assert cell.status == "missing"
+    lock = store.cell_lock_path(mc.cache_dir, DS, cell.result_key)
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(lock)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        # a run of another worker, alive: its lock is held (its heartbeat is an hour old: no matter)
+        run_id = store.start_run(uri, exp, run_name="other worker", params={"result_key": cell.result_key},
+                                 tags={"trajrobust.kind": "cell", "trajrobust.result_key": cell.result_key,
+                                       "trajrobust.lock": str(lock), "trajrobust.host": os.uname().nodename,
+                                       "trajrobust.heartbeat": f"{time.time() - 3600:.3f}"})
+        report = M.run_matrix(mc, echo=lambda s: None)
+        assert (report.ran, report.reused, report.busy) == (0, 0, 1)
+        assert store.client(uri).get_run(run_id).info.status == "RUNNING"
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    report = M.run_matrix(mc, echo=lambda s: None)  # its worker is gone now
+    assert (report.ran, report.reused, report.busy) == (1, 0, 0)
+    old = store.client(uri).get_run(run_id)
+    assert old.info.status == "KILLED" and "trajrobust.dead" in old.data.tags
+
+
+def test_tables_from_a_matrix(seq, tmp_path):
+    from trajrobust.cli import main
+
+    out = tmp_path / "out"
+    assert main(["tables", "--out", str(out), "--tracking-uri", seq.uri, "--bootstrap", "50"]) == 0
+    for n in range(1, 6):
+        assert (out / f"table{n}.md").exists() and (out / f"table{n}.csv").exists()
+    assert (out / "fig2.png").exists() and (out / "fig3.png").exists() and (out / "leaderboard.html").exists()
+    orig = next(r for r in cell_runs(seq.uri) if r.data.params.get("defense") == "original")
+    t2 = (out / "table2.csv").read_text().splitlines()
+    row = next(ln for ln in t2 if ln.startswith("table2,tiny-tracking,Original,original,none,lateral,"))
+    assert float(row.split(",")[9]) == pytest.approx(orig.data.metrics["v1/lateral/lateral"], abs=1e-6)
+    # Train-time smoothing was not in this grid: missing, not filled in
+    assert "| Train-time Smo. | — | — | — | — |" in (out / "table2.md").read_text()
+    f2 = (out / "fig2.csv").read_text()
+    assert ",ade,0," in f2 and ",lateral,0," in f2
+
+
+# ---------------------------------------------------------------------------------------------
+# Executors give the same numbers
+
+def test_process_executor_gives_the_same_numbers(seq, tmp_path):
+    uri = _tracking_fixture.fresh_store(tmp_path)
+    t0 = time.time()
+    report = M.run_matrix(config(tmp_path, uri, executor="process", jobs=2), echo=lambda s: None)
+    seconds = time.time() - t0
+    assert (report.ran, report.failed) == (GRID, [])
+    got = numbers(uri)
+    assert set(got) <= set(seq.numbers) and len(got) == GRID
+    for key, metrics in got.items():
+        assert metrics == seq.numbers[key], key
+    print(f"tiny grid of {GRID} cells: sequential {seq.seconds:.1f}s, process --jobs 2 {seconds:.1f}s")
+
+
+def test_submitit_local_fallback_runs_the_grid(seq, tmp_path):
+    pytest.importorskip("submitit", reason="submitit is not installed (pip install 'trajrobust[cluster]')")
+    uri = _tracking_fixture.fresh_store(tmp_path)
+    notes = []
+    mc = config(tmp_path, uri, executor="submitit", jobs=2, defenses=["original", "test-smoothing"])
+    report = M.run_matrix(mc, echo=notes.append)
+    assert (report.ran, report.failed) == (2, []), report.failed
+    assert any("no Slurm" in n for n in notes)
+    for key, metrics in numbers(uri).items():
+        assert metrics == seq.numbers[key], key
+
+
+# ---------------------------------------------------------------------------------------------
+# A real SIGKILL mid-way
+
+RUN_BENCH = ("import sys; sys.path.insert(0, sys.argv.pop(1)); import _tracking_fixture; "
+             "from trajrobust.cli import main; sys.exit(main(sys.argv[1:]))")
+
+
+def test_sigkill_mid_matrix_then_rerun_completes_without_duplicates(tmp_path):
+    uri = _tracking_fixture.fresh_store(tmp_path)
+    args = ["matrix", "--dataset", DS, "--preset", "tiny", "--defenses", ",".join(DEFENSES), "--train-attacks",
+            ",".join(TRAIN), "--tracking-uri", uri, "--cache-dir", str(tmp_path / "cache"), "--quiet"]
+    env = {**os.environ, "TRAJROBUST_HEARTBEAT_S": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", RUN_BENCH, str(TESTS), *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.time() + 120
+    killed_while = None
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            runs = cell_runs(uri)
+            finished = [r for r in runs if r.info.status == "FINISHED"]
+            running = [r for r in runs if r.info.status == "RUNNING"]
+            if len(finished) >= 2 and running:
+                os.killpg(proc.pid, signal.SIGKILL)
+                killed_while = running[0].info.run_id
+                break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None and killed_while is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    out = proc.stdout.read().decode()
+    assert killed_while is not None, f"the matrix was not caught mid-way (rc {proc.returncode}):\n{out[-2000:]}"
+    assert proc.returncode == -signal.SIGKILL
+    before = {r.data.tags["trajrobust.result_key"] for r in cell_runs(uri) if r.info.status == "FINISHED"}
+    assert 2 <= len(before) < GRID
+
+    # the rerun, as a user would: the same command
+    rerun = subprocess.run([sys.executable, "-c", RUN_BENCH, str(TESTS), *args], capture_output=True, text=True,
+                           timeout=300)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    assert f"ran {GRID - len(before)}, reused {len(before)}, failed 0" in rerun.stdout
+    runs = cell_runs(uri)
+    finished = [r.data.tags["trajrobust.result_key"] for r in runs if r.info.status == "FINISHED"]
+    mc = config(tmp_path, uri)
+    planned, _ = M.plan(mc, store.resolve_uri(uri), store.ensure_experiment(uri, DS))
+    assert sorted(finished) == sorted(p.result_key for p in planned)  # none lost, none twice
+    dead = store.client(store.resolve_uri(uri)).get_run(killed_while)
+    assert dead.info.status == "KILLED" and "trajrobust.dead" in dead.data.tags
+    assert "INFO" not in rerun.stderr  # MLflow stays quiet
