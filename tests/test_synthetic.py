@@ -208,9 +208,12 @@ def test_deterministic_per_seed_and_split():
 
 
 def test_every_split_carries_the_train_limits():
+    from trajrobust.datasets.synthetic import dataset as ds_module
+
     ds = SyntheticDataset()
     opts = DatasetOptions(seed=5, sizes={"train": 20, "val": 6, "test": 6})
     train = ds.build("train", opts)
+    ds_module._LIMITS.clear()  # val/test regenerate the train scenes' tracks instead of reusing them
     assert ds.build("val", opts).limits == train.limits == ds.build("test", opts).limits
     pct = DatasetOptions(seed=5, sizes={"train": 20, "val": 6}, limits_percentile=99.0)
     assert ds.build("val", pct).limits.speed < train.limits.speed

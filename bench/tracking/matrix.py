@@ -15,9 +15,9 @@ matrices never run one cell twice. Trained models are cached by model key and tr
 its last epoch checkpoint, so a killed matrix restarted with the same arguments loses nothing and
 redoes nothing finished.
 
-Order. ``original`` is every defense's starting point and ``ssat-benign`` that of the SSAT family,
-so cells run in dependency levels (``original``; then ``ssat-benign`` and the rest; then ``ssat``,
-``mixup-ssat``, ``unsup-ssat``). A dependency missing from the grid and from the model cache is
+Order. ``original`` is every defense's starting point and ``ssat-benign`` that of the SSAT family:
+a cell starts once the cells (same seed) that train the models it starts from have ended, and
+independent cells run side by side. A dependency missing from the grid and from the model cache is
 trained first as a training-only task, so a model is never trained nested inside another cell's
 training (whose random state would then differ between executors). A per-model-key ``flock``
 around loading and training makes sure no two workers train the same model at once.
@@ -416,9 +416,9 @@ def _threads(mc: MatrixConfig) -> int:
     return int(mc.threads or apply_overrides(get_preset(mc.preset), list(mc.overrides)).torch_threads)
 
 
-def _phases(mc: MatrixConfig, planned: list[PlannedCell], runners: dict[int, Any], uri: str,
-            experiment_id: str) -> list[list[Task]]:
-    """Tasks grouped by dependency level; missing dependencies become training-only tasks."""
+def _tasks(mc: MatrixConfig, planned: list[PlannedCell], runners: dict[int, Any], uri: str,
+           experiment_id: str) -> list[Task]:
+    """The cells to run, plus training-only tasks for dependencies neither in the grid nor cached."""
     from trajrobust.runkey import run_key
 
     todo = [p for p in planned if p.status in ("missing", "failed", "dead")]
@@ -437,46 +437,102 @@ def _phases(mc: MatrixConfig, planned: list[PlannedCell], runners: dict[int, Any
         key = run_key(runners[seed].spec(dep, "none"), "model")
         if not (Path(runners[seed].cache_dir) / "models" / key / "model.safetensors").exists():
             tasks.append(Task("train", dep, "none", seed, config[seed], [], uri, experiment_id, "", **extra))
-    by_level: dict[int, list[Task]] = {}
-    for t in tasks:
-        by_level.setdefault(level(t.defense), []).append(t)
-    return [sorted(by_level[k], key=lambda t: (t.mode != "train", t.seed, t.defense, t.train_attack))
-            for k in sorted(by_level)]
+    # dependencies first; within a level training-only tasks first, then by seed and name
+    return sorted(tasks, key=lambda t: (level(t.defense), t.mode != "train", t.seed, t.defense, t.train_attack))
 
 
-# ---------------------------------------------------------------------------------------------
-# Executors: each takes a phase's tasks and a callback per finished task
+def _provides(t: Task) -> tuple[int, str] | None:
+    """The (seed, defense) model other cells start from that this task trains (defenses keyed
+    with train attack ``none`` only)."""
+    return (t.seed, t.defense) if t.train_attack == "none" else None
 
-def _execute_sequential(tasks: list[Task], done: Callable[[dict[str, Any]], None], mc: MatrixConfig) -> None:
-    for t in tasks:
-        done(run_task(t))
+
+def _schedule(tasks: list[Task], executor: Any, done: Callable[[dict[str, Any]], None]) -> None:
+    """Run ``tasks`` on ``executor`` as soon as the models they start from are trained.
+
+    A task waits while a task that trains one of its dependencies (same seed) is pending or
+    running, so a dependency is never trained nested inside another cell (whose random state
+    would then depend on the executor), and independent cells run side by side.
+    """
+    pending = list(tasks)
+    running: dict[Any, Task] = {}
+    while pending or running:
+        unfinished = {_provides(t) for t in pending} | {_provides(t) for t in running.values()}
+        for t in list(pending):
+            if len(running) >= executor.capacity:
+                break
+            if any((t.seed, d) in unfinished for d in closure(t.defense)):
+                continue
+            pending.remove(t)
+            running[executor.submit(t)] = t
+        if not running:  # cannot happen with a dependency DAG; guard against a stuck loop
+            raise RuntimeError(f"bench matrix: no task can start; waiting: {[x.cell.name for x in pending]}")
+        for handle, res in executor.wait_any(list(running)):
+            running.pop(handle)
+            done(res)
+
+
+def _failed(t: Task, error: str) -> dict[str, Any]:
+    return {"cell": asdict(t.cell), "mode": t.mode, "result_key": t.result_key, "status": "failed", "error": error}
+
+
+class _Sequential:
+    """Runs each task in this process when it is submitted."""
+
+    capacity = 1
+
+    def __init__(self) -> None:
+        self._results: dict[int, dict[str, Any]] = {}
+        self._n = 0
+
+    def submit(self, task: Task) -> int:
+        self._n += 1
+        self._results[self._n] = run_task(task)
+        return self._n
+
+    def wait_any(self, handles: list[int]) -> list[tuple[int, dict[str, Any]]]:
+        return [(h, self._results.pop(h)) for h in handles]
+
+    def close(self) -> None:
+        pass
 
 
 class _ProcessPool:
+    """``--jobs`` spawned worker processes (each keeps its loaded splits and models between tasks)."""
+
     def __init__(self, jobs: int):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
+        self.capacity = jobs
         self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"))
+        self._tasks: dict[Any, Task] = {}
 
-    def __call__(self, tasks: list[Task], done: Callable[[dict[str, Any]], None], mc: MatrixConfig) -> None:
-        from concurrent.futures import as_completed
+    def submit(self, task: Task):
+        f = self.pool.submit(run_task, asdict(task))
+        self._tasks[f] = task
+        return f
 
-        futures = {self.pool.submit(run_task, asdict(t)): t for t in tasks}
-        for f in as_completed(futures):
+    def wait_any(self, handles: list) -> list[tuple[Any, dict[str, Any]]]:
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        finished, _ = wait(handles, return_when=FIRST_COMPLETED)
+        out = []
+        for f in finished:
+            t = self._tasks.pop(f)
             try:
-                done(f.result())
+                out.append((f, f.result()))
             except Exception as exc:  # the worker process itself died
-                t = futures[f]
-                done({"cell": asdict(t.cell), "mode": t.mode, "status": "failed",
-                      "error": f"worker process failed: {type(exc).__name__}: {exc}"})
+                out.append((f, _failed(t, f"worker process failed: {type(exc).__name__}: {exc}")))
+        return out
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 class _Submitit:
-    """submitit's AutoExecutor: Slurm when it is there, local processes otherwise."""
+    """submitit's AutoExecutor: Slurm when it is there, local processes otherwise; one job per task,
+    at most ``--jobs`` at a time."""
 
     def __init__(self, mc: MatrixConfig, threads: int):
         try:
@@ -495,28 +551,28 @@ class _Submitit:
         params.update(mc.slurm_extra)
         self.executor.update_parameters(**params)
         self.cluster = self.executor.cluster
-        self.jobs = max(1, int(mc.jobs))
+        self.capacity = max(1, int(mc.jobs))
+        self._tasks: dict[Any, Task] = {}
 
-    def __call__(self, tasks: list[Task], done: Callable[[dict[str, Any]], None], mc: MatrixConfig) -> None:
-        pending = list(tasks)
-        running: list[tuple[Any, Task]] = []
-        while pending or running:
-            while pending and len(running) < self.jobs:
-                t = pending.pop(0)
-                running.append((self.executor.submit(run_task, asdict(t)), t))
-            still = []
-            for job, t in running:
-                if not job.done():
-                    still.append((job, t))
-                    continue
-                try:
-                    done(job.result())
-                except Exception as exc:  # the job itself died (timeout, node failure, ...)
-                    done({"cell": asdict(t.cell), "mode": t.mode, "status": "failed",
-                          "error": f"submitit job {job.job_id} failed: {type(exc).__name__}: {exc}"})
-            running = still
-            if running:
-                time.sleep(0.5)
+    def submit(self, task: Task):
+        job = self.executor.submit(run_task, asdict(task))
+        self._tasks[job] = task
+        return job
+
+    def wait_any(self, handles: list) -> list[tuple[Any, dict[str, Any]]]:
+        while True:
+            finished = [j for j in handles if j.done()]
+            if finished:
+                break
+            time.sleep(0.5)
+        out = []
+        for job in finished:
+            t = self._tasks.pop(job)
+            try:
+                out.append((job, job.result()))
+            except Exception as exc:  # the job itself died (timeout, node failure, ...)
+                out.append((job, _failed(t, f"submitit job {job.job_id} failed: {type(exc).__name__}: {exc}")))
+        return out
 
     def close(self) -> None:
         pass
@@ -541,11 +597,8 @@ def run_matrix(mc: MatrixConfig, *, echo: Callable[[str], None] = print) -> Matr
     report = MatrixReport(cells=planned)
     report.reused = sum(p.status == "finished" for p in planned)
     report.busy = sum(p.status == "running" for p in planned)
-    phases = _phases(mc, planned, runners, uri, experiment_id)
-    n_cells = sum(t.mode == "cell" for ph in phases for t in ph)
+    tasks = _tasks(mc, planned, runners, uri, experiment_id)
     threads = _threads(mc)
-    matrix_run, matrix_lock = _start_matrix_run(mc, uri, experiment_id, threads, len(planned))
-    report.run_id = matrix_run
     executor: Any
     if mc.executor == "process":
         executor = _ProcessPool(max(1, int(mc.jobs)))
@@ -554,7 +607,9 @@ def run_matrix(mc: MatrixConfig, *, echo: Callable[[str], None] = print) -> Matr
         if executor.cluster != "slurm":
             echo(f"submitit: no Slurm here, running the cells as local processes ({executor.cluster} executor)")
     else:
-        executor = None
+        executor = _Sequential()
+    matrix_run, matrix_lock = _start_matrix_run(mc, uri, experiment_id, threads, len(planned))
+    report.run_id = matrix_run
     bar = tqdm(total=len(planned), initial=report.reused + report.busy, desc=f"matrix {mc.dataset}/{mc.preset}",
                unit="cell", disable=not mc.progress, dynamic_ncols=True)
 
@@ -580,18 +635,13 @@ def run_matrix(mc: MatrixConfig, *, echo: Callable[[str], None] = print) -> Matr
     ok = False
     try:
         with store.Heartbeat(uri, matrix_run):
-            for tasks in phases:
-                if mc.executor == "sequential":
-                    _execute_sequential(tasks, done, mc)
-                else:
-                    executor(tasks, done, mc)
+            _schedule(tasks, executor, done)
         ok = True
     finally:
         bar.close()
-        if executor is not None:
-            executor.close()
+        executor.close()
         report.wall_seconds = time.time() - t0
-        _finish_matrix_run(uri, matrix_run, report, ok and not report.failed, n_cells)
+        _finish_matrix_run(uri, matrix_run, report, ok and not report.failed)
         matrix_lock.release()
     return report
 
@@ -611,7 +661,7 @@ def _start_matrix_run(mc: MatrixConfig, uri: str, experiment_id: str, threads: i
     return run_id, lock
 
 
-def _finish_matrix_run(uri: str, run_id: str, report: MatrixReport, ok: bool, n_cells: int) -> None:
+def _finish_matrix_run(uri: str, run_id: str, report: MatrixReport, ok: bool) -> None:
     from mlflow.entities import Metric
 
     c = store.client(uri)

@@ -79,11 +79,11 @@ class SyntheticDataset(Dataset):
         n = self.size(split, opts)
         n_lim = self.limits_scenes(opts)
         with tqdm(total=n, desc=f"synthetic {split}", disable=n < PROGRESS_FROM, leave=False) as bar:
-            scenarios, tracks, found = generate(opts.seed, split, n, self.extract_options(opts), bar)
+            scenarios, tracks, found = generate(opts.seed, split, n, self.extract_options(opts), bar,
+                                                keep_tracks=n_lim if split == "train" else 0)
         key = (int(opts.seed), n_lim, opts.limits_percentile)
         if split == "train" and key not in _LIMITS:
-            _LIMITS[key] = limits_of([t for per_scene in tracks[:n_lim] for t in per_scene], n_lim,
-                                     opts.limits_percentile)
+            _LIMITS[key] = limits_of([t for per_scene in tracks for t in per_scene], n_lim, opts.limits_percentile)
         limits = train_limits(*key)  # val/test: the same first train scenes, regenerated
         return ScenarioSet(dataset=self.name, split=split, scenarios=scenarios, limits=limits, dt_s=self.dt_s,
                            t_hist=self.t_hist, t_fut=self.t_fut, has_map=True, report=_report(scenarios, found))

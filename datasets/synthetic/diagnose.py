@@ -10,6 +10,8 @@ over the 3 s horizon of two baselines, overall and per manoeuvre group:
   under the target, at the constant-velocity speed, keeping its lateral offset from the
   centreline; at branches it takes the path that ends nearest the true end point (an oracle for
   the route only). Its ratio to ``cv`` shows how much the map is worth.
+- ``lane_straight``: the same, but at branches it takes the straightest path (no oracle): what
+  following the map is worth without inferring intent.
 """
 
 from __future__ import annotations
@@ -51,7 +53,10 @@ def _paths(g: LaneGraph, start: int, length_m: float, max_paths: int = 32) -> li
 
 
 def lane_follow_forecast(sc: Scenario, oracle_branch: bool = True) -> np.ndarray:
-    """Follow the lane under the target at the constant-velocity speed (see the module docstring)."""
+    """Follow the lane under the target at the constant-velocity speed (see the module docstring).
+
+    At branches: the path ending nearest the true end point (``oracle_branch``), else the one whose
+    end heading is closest to the current heading."""
     g, hist, dt, tf = sc.lanes, sc.hist_xy_m, sc.dt_s, sc.t_fut
     cv = cv_forecast(hist, tf, dt)
     if g is None or g.num_nodes == 0:
@@ -91,11 +96,13 @@ def lane_follow_forecast(sc: Scenario, oracle_branch: bool = True) -> np.ndarray
         if (over > 0).any():
             tail = d[-1] / max(float(np.hypot(*d[-1])), 1e-9)
             pts = pts + np.maximum(over, 0.0)[:, None] * tail
-        err = float(np.hypot(*(pts[-1] - sc.fut_xy_m[-1]))) if oracle_branch else 0.0
+        if oracle_branch:
+            err = float(np.hypot(*(pts[-1] - sc.fut_xy_m[-1])))
+        else:
+            end = g.vecs_m[path[-1]]
+            err = -float(end @ u) / max(float(np.hypot(*end)), 1e-9)
         if err < best_err:
             best, best_err = pts, err
-        if not oracle_branch:
-            break
     return best
 
 
@@ -110,6 +117,7 @@ def summarise(scenarios: list[Scenario]) -> dict:
     labels = np.array([s.lat_label for s in scenarios])
     cv = np.array([ade(cv_forecast(s.hist_xy_m, s.t_fut, s.dt_s), s.fut_xy_m) for s in scenarios])
     lane = np.array([ade(lane_follow_forecast(s), s.fut_xy_m) for s in scenarios])
+    straight = np.array([ade(lane_follow_forecast(s, oracle_branch=False), s.fut_xy_m) for s in scenarios])
     tracks = np.stack([np.concatenate([s.hist_xy_m, s.fut_xy_m]) for s in scenarios])
     prof = motion_profile(tracks, scenarios[0].dt_s)
     acc = np.hypot(prof["lon_acc"], prof["lat_acc"])
@@ -128,9 +136,11 @@ def summarise(scenarios: list[Scenario]) -> dict:
                          for m in sorted(set(mans))},
         "speed_max": float(prof["speed"].max()), "speed_p99": float(np.percentile(prof["speed"], 99)),
         "acc_p99": float(np.percentile(acc, 99)), "acc_share_over_8": float(np.mean(acc > 8.0)),
-        "ade_cv": float(cv.mean()), "ade_lane": float(lane.mean()), "ratio_lane_cv": float(lane.mean() / cv.mean()),
+        "ade_cv": float(cv.mean()), "ade_lane": float(lane.mean()), "ade_lane_straight": float(straight.mean()),
+        "ratio_lane_cv": float(lane.mean() / cv.mean()), "ratio_lane_straight_cv": float(straight.mean() / cv.mean()),
         "by_group": {gname: {"share": float(np.mean(groups == gname)), "ade_cv": float(cv[groups == gname].mean()),
-                             "ade_lane": float(lane[groups == gname].mean())}
+                             "ade_lane": float(lane[groups == gname].mean()),
+                             "ade_lane_straight": float(straight[groups == gname].mean())}
                      for gname in sorted(set(groups))},
         "nodes_mean": float(np.mean([s.lanes.num_nodes for s in scenarios])),
         "neighbours_mean": float(np.mean([s.nbr_valid.shape[0] for s in scenarios])),

@@ -57,8 +57,8 @@ def simulate_scenes(seed: int, split: str, indices: Iterable[int]
                     ) -> Iterator[tuple[list[int], list[np.random.Generator], list[RoadMap], list[Population], SimRecord]]:
     """Chunks of (indices, their random streams, maps, populations, simulation record).
 
-    Scenes with similar vehicle counts share a chunk (the pairwise arrays are padded to the
-    largest), so chunks come in no particular index order; results do not depend on it.
+    Scenes with similar vehicle counts share a chunk (every scene gets as many vehicle slots as
+    the largest), so chunks come in no particular index order; results do not depend on it.
     """
     for group in _chunks(list(indices), GROUP):
         rngs = {i: scene_rng(seed, split, i) for i in group}
@@ -69,10 +69,11 @@ def simulate_scenes(seed: int, split: str, indices: Iterable[int]
             yield chunk, [rngs[i] for i in chunk], roads, pops, simulate(roads, pops, STEPS)
 
 
-def generate(seed: int, split: str, n: int, opts: ExtractOptions, progress=None
-             ) -> tuple[list[Scenario], list[np.ndarray], dict[str, int]]:  # tracks: (V_full, 50, 2) per scene
-    """``n`` scenarios of ``split``, per scene the noisy 50-frame tracks of every vehicle on the map
-    throughout (for physical limits), and how often the target choice fell back."""
+def generate(seed: int, split: str, n: int, opts: ExtractOptions, progress=None, keep_tracks: int = 0
+             ) -> tuple[list[Scenario], list[np.ndarray], dict[str, int]]:
+    """``n`` scenarios of ``split``; for the first ``keep_tracks`` scenes the noisy 50-frame tracks
+    of every vehicle on the map throughout ((V_full, 50, 2) per scene, for physical limits); and
+    how often the target choice fell back."""
     scenarios: dict[int, Scenario] = {}
     tracks: dict[int, np.ndarray] = {}
     found: dict[str, int] = {}
@@ -83,12 +84,13 @@ def generate(seed: int, split: str, n: int, opts: ExtractOptions, progress=None
                                            opts, dilate=False)
             graphs.append(sc.lanes)
             scenarios[idx] = sc
-            tracks[idx] = truth.noisy[truth.full]
+            if idx < keep_tracks:
+                tracks[idx] = truth.noisy[truth.full]
             found[sel["found"]] = found.get(sel["found"], 0) + 1
         dilate_many(graphs, opts.num_scales)
         if progress is not None:
             progress.update(len(chunk))
-    return [scenarios[i] for i in range(n)], [tracks[i] for i in range(n)], found
+    return [scenarios[i] for i in range(n)], [tracks[i] for i in range(min(n, keep_tracks))], found
 
 
 def track_sample(seed: int, split: str, n: int) -> list[np.ndarray]:

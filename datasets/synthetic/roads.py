@@ -27,7 +27,7 @@ MOVE_STRAIGHT, MOVE_LEFT, MOVE_RIGHT = 0, 1, 2
 TURN_NONE, TURN_LEFT, TURN_RIGHT = 0, 1, 2
 A_LAT_REF = 2.5  # m/s^2: lateral acceleration the lanes' curve speed limits assume
 GRID_M = 1.0  # reference spacing of lane points
-VLIM_WINDOW_M = 5.0  # the simulation samples curve limits ahead every 5 m; each sample covers 5 m
+B_PLAN_REF = 1.2  # m/s^2: planning deceleration for curves of a driver accepting A_LAT_REF
 
 
 @dataclass
@@ -78,12 +78,11 @@ class Lane:
         return np.minimum(np.sqrt(A_LAT_REF / np.maximum(k, 1e-4)), 60.0)
 
     @cached_property
-    def vlim_ahead(self) -> np.ndarray:
-        """Lowest curve speed limit over the next VLIM_WINDOW_M of the lane, at each point."""
-        n = max(1, int(round(VLIM_WINDOW_M / self.ds)))
-        vl = self.vlim
-        padded = np.concatenate([vl, np.full(n, vl[-1])])
-        return np.min(np.lib.stride_tricks.sliding_window_view(padded, n + 1)[: len(vl)], axis=1)
+    def speed_envelope_sq(self) -> np.ndarray:
+        """Squared speed (m^2/s^2) from which a driver braking at B_PLAN_REF still meets every curve
+        limit ahead on this lane: min over points q >= p of vlim_q^2 + 2 B (arc_q - arc_p)."""
+        key = self.vlim ** 2 + 2 * B_PLAN_REF * self.arc
+        return np.minimum.accumulate(key[::-1])[::-1] - 2 * B_PLAN_REF * self.arc
 
     @cached_property
     def tangents(self) -> np.ndarray:

@@ -2,13 +2,18 @@
 
 Longitudinal motion is the Intelligent Driver Model (Treiber, Hennecke, Helbing 2000):
 ``a = a_max [1 - (v/v0)^4 - (s*/s)^2]``, ``s* = s0 + v T + v dv / (2 sqrt(a_max b))``, with the
-leader searched along the vehicle's route (its lane and the lanes its next movements lead to) and
-virtual stationary leaders at red stop lines and lane ends. Curves and turns are anticipated: the
-speed allowed now is ``min_k sqrt(v_k^2 + 2 b d_k)`` over points d_k ahead with curve speeds
-``v_k = sqrt(a_lat / kappa)`` and the driver's planning deceleration b (0.6 of its comfortable one),
+IDM evaluated against every constraint on the vehicle's route (the leader on its lane, the
+rearmost vehicles on the next two lanes its movement leads to, the leader on a lane it is leaving,
+virtual stationary obstacles at red stop lines and lane ends) and the strictest one taken.
+
+Curves and turns are anticipated: the speed allowed now is ``min_q sqrt(v_q^2 + 2 b d_q)`` over
+every point q ahead on the route, with curve speeds ``v_q = sqrt(a_lat / kappa_q)`` and planning
+deceleration ``b = B_PLAN_REF a_lat / A_LAT_REF`` (a driver who takes curves faster also brakes for
+them later; this coupling makes the envelope one precomputed table per lane, scaled per driver),
 and the driver tracks it with a proportional controller, so vehicles visibly slow before turns and
-curves, smoothly. Positions between lane points are Catmull-Rom interpolated, so lateral
-acceleration on tight connectors has no kinks at the points.
+curves, smoothly. Positions
+between lane points are Catmull-Rom interpolated, so lateral acceleration on tight connectors has
+no kinks at the points.
 
 Lane changes follow a quintic lateral profile (zero lateral speed and acceleration at both ends)
 over the driver's duration. They start only into free gaps: the new leader and the new follower
@@ -32,12 +37,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from trajrobust.datasets.synthetic.population import Population
-from trajrobust.datasets.synthetic.roads import A_LAT_REF, VLIM_WINDOW_M, RoadMap
+from trajrobust.datasets.synthetic.roads import A_LAT_REF, B_PLAN_REF, RoadMap
 
 DT_S = 0.1
-LOOKAHEAD_M = np.arange(0.0, 101.0, VLIM_WINDOW_M)  # where curve limits are checked (each covers 5 m)
 CURVE_GAIN = 2.5  # 1/s: how firmly a driver tracks the speed a curve ahead allows
-MAX_DECEL, LC_CONFLICT_M, LC_COOLDOWN = 8.0, 40.0, 30
+MAX_DECEL = 8.0  # m/s^2, emergency braking bound
+LC_CONFLICT_M = 40.0  # two lane changes may not start into the same lane closer than this
+LC_COOLDOWN = 30  # steps between the end of a lane change and the next (10 when the route needs one)
 
 
 def quintic(tau: np.ndarray) -> np.ndarray:
@@ -67,7 +73,7 @@ class LaneTable:
     local: np.ndarray  # index within its scene
     pts: np.ndarray  # (NP, 2)
     fac: np.ndarray  # (NP,)
-    vlim: np.ndarray  # (NP,) lowest curve speed limit over the next 5 m
+    env: np.ndarray  # (NP,) squared curve-speed envelope of the lane from each point (Lane.speed_envelope_sq)
     tan: np.ndarray  # (NP, 2)
     max_local: int
 
@@ -99,7 +105,7 @@ class LaneTable:
             local=np.array([i for _, i, _ in lanes], np.int64),
             pts=np.concatenate([lane.pts for _, _, lane in lanes]),
             fac=np.concatenate([lane.fac for _, _, lane in lanes]),
-            vlim=np.concatenate([lane.vlim_ahead for _, _, lane in lanes]),
+            env=np.concatenate([lane.speed_envelope_sq for _, _, lane in lanes]),
             tan=np.concatenate([lane.tangents for _, _, lane in lanes]),
             max_local=max(len(r.lanes) for r in roads),
         ), base
@@ -287,7 +293,6 @@ def simulate(roads: list[RoadMap], pops: list[Population], steps: int) -> SimRec
     lc_end = np.full(N, -10 ** 6, np.int64)
     idx_all = np.arange(N)
     a_lat_scale = np.sqrt(P["a_lat"] / A_LAT_REF)
-    b_plan = 0.6 * P["b_comf"]
     n_lanes = len(lt.npts)
 
     rec = {k: np.zeros((steps, N), dt) for k, dt in (("speed", float), ("active", bool), ("lane", np.int64),
@@ -362,14 +367,13 @@ def simulate(roads: list[RoadMap], pops: list[Population], steps: int) -> SimRec
         v_lead = v_obst[bind, idx_all]
         use_stop = (bind == 4) & np.isfinite(stop)
         has_lead = is_veh[bind, idx_all]
-        # ---- curve and turn anticipation along the route
-        look = s[:, None] + LOOKAHEAD_M[None, :] / fac_i[:, None]  # (N, K) reference metres ahead
-        in1 = (look >= len0[:, None]) & (r1 >= 0)[:, None]
-        in2 = (look >= (len0 + len1)[:, None]) & (r2 >= 0)[:, None]
-        l_look = np.where(in2, r2[:, None], np.where(in1, r1[:, None], r0[:, None]))
-        s_look = look - np.where(in2, (len0 + len1)[:, None], np.where(in1, len0[:, None], 0.0))
-        vl = lt.vlim[lt.nearest(l_look, s_look)] * a_lat_scale[:, None]
-        v_allow = np.sqrt(vl ** 2 + 2 * b_plan[:, None] * LOOKAHEAD_M[None, :]).min(axis=1)
+        # ---- curve and turn anticipation along the route (the envelope of the lane, and of the
+        # next two lanes from their starts, less the distance to them)
+        env = lt.env[near]
+        for r, d_ref in ((r1, len0 - s), (r2, len0 + len1 - s)):
+            env = np.minimum(env, np.where(r >= 0, lt.env[lt.start[np.maximum(r, 0)]] + 2 * B_PLAN_REF * d_ref * fac_i,
+                                           np.inf))
+        v_allow = a_lat_scale * np.sqrt(np.maximum(env, 0.0))
         acc = np.minimum(acc, np.maximum(CURVE_GAIN * (v_allow - v), -5.0))
         acc = np.clip(acc, -MAX_DECEL, P["a_max"])
 
