@@ -53,7 +53,8 @@ class AttackResult:
 
     ``adv_hist`` is exactly the history the model saw when it produced ``objective`` (the batch's
     dtype); ``delta = adv_hist - hist`` in float64. Where no perturbation beat the benign history,
-    ``adv_hist`` equals ``batch.hist``, ``theta`` is 0 and ``restart`` is -1.
+    ``adv_hist`` equals ``batch.hist``, ``theta`` is 0 and ``restart`` is -1. Scenarios without a
+    future (``batch.has_fut`` False) are not attacked: benign history, NaN objectives.
     """
 
     adv_hist: torch.Tensor  # (B, Th, 2) benign hist + theta * delta of the best feasible perturbation
@@ -284,12 +285,11 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
     another) for ``bench perf attack``.
     """
     attack = resolve_attack(attack)
-    if not bool(batch.has_fut.all()):
-        bad = [sid for sid, ok in zip(batch.scenario_id, batch.has_fut.tolist()) if not ok]
-        raise ValueError(f"attack {attack.name!r} needs the true future; scenarios without one: {bad[:5]}")
     if budget.restarts < 1 or budget.iterations < 0:
         raise ValueError(f"attack budget needs restarts >= 1 and iterations >= 0, got {budget}")
     truth = truth_of(batch) if truth is None else truth
+    if not bool(batch.has_fut.all()):  # no objective without a future: attack the others only
+        return _without_future(predictor, batch, attack, budget, limits, seed, truth, restarts_batched)
     b, r, th = batch.size, int(budget.restarts), batch.hist.shape[1]
     dev = batch.hist.device
     lim = raised_limits(batch.hist, batch.dt, limits)  # (B, 5)
@@ -316,6 +316,27 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
             benign = torch.cat(benign)
             rows = _Rows(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Rows)})
     return _reduce(batch, rows, benign, b, r)
+
+
+def _without_future(predictor: Predictor, batch: Batch, attack: Attack, budget: AttackBudget,
+                    limits: PhysicalLimits, seed: int, truth: Truth, restarts_batched: bool) -> AttackResult:
+    """Scenarios without a future keep their benign history (theta 0, restart -1, 0 iterations)
+    and NaN objectives; the others are attacked as usual."""
+    dev = batch.hist.device
+    keep = torch.nonzero(batch.has_fut).flatten()
+    b, th = batch.size, batch.hist.shape[1]
+    nan = torch.full((b,), float("nan"), dtype=torch.float64, device=dev)
+    out = AttackResult(adv_hist=batch.hist.clone(), delta=torch.zeros((b, th, 2), dtype=torch.float64, device=dev),
+                       theta=torch.zeros(b, dtype=torch.float64, device=dev), objective=nan.clone(),
+                       benign_objective=nan.clone(), iterations=torch.zeros(b, dtype=torch.long, device=dev),
+                       limited=torch.zeros(b, dtype=torch.bool, device=dev),
+                       restart=torch.full((b,), -1, dtype=torch.long, device=dev))
+    if keep.numel():
+        part = run_attack(predictor, batch.select(keep), attack, budget, limits, seed=seed, truth=truth.select(keep),
+                          restarts_batched=restarts_batched)
+        for f in fields(AttackResult):
+            getattr(out, f.name)[keep] = getattr(part, f.name)
+    return out
 
 
 def _reduce(batch: Batch, rows: _Rows, benign: torch.Tensor, b: int, r: int) -> AttackResult:

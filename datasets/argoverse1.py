@@ -378,6 +378,7 @@ class Argoverse1(FileDataset):
     t_fut = T_FUT
     splits = ("train", "val", "test_obs", "forecasting_sample")
     no_future_splits = ("test_obs",)
+    default_splits = ("train", "val", "val")  # run roles train/val/test: test_obs has no future
     layout = ("<root>/{train,val,test_obs,forecasting_sample}/data/<sequence id>.csv, optional "
               "<root>/map_files/pruned_argoverse_{MIA_10316,PIT_10314}_vector_map.xml")
 

@@ -336,6 +336,7 @@ class Argoverse2(FileDataset):
     t_fut = len(FUT_STEPS)
     splits = ("train", "val", "test")
     no_future_splits = ("test",)
+    default_splits = ("train", "val", "val")  # run roles train/val/test: test has no future
     layout = ("<root>/{train,val,test}/<scenario_id>/scenario_<scenario_id>.parquet and "
               "log_map_archive_<scenario_id>.json beside it")
 

@@ -250,11 +250,16 @@ def test_float32_batch_bound_and_limits_hold_exactly():
         assert float((v[k] - 1e-9 * lim[:, i]).max()) <= 0, k
 
 
-def test_scenarios_without_future_are_rejected(predictor):
-    sc = tiny_scenarios(2)
+def test_scenarios_without_future_are_left_benign(predictor):
+    sc = tiny_scenarios(3)
+    full = run_attack(predictor, cast_batch(collate(sc), torch.float64), "ade", SMALL, TEST_LIMITS, seed=0)
     sc[1].fut_xy_m[:] = float("nan")
-    with pytest.raises(ValueError, match="needs the true future"):
-        run_attack(predictor, cast_batch(collate(sc), torch.float64), "ade", SMALL, TEST_LIMITS, seed=0)
+    batch = cast_batch(collate(sc), torch.float64)
+    res = run_attack(predictor, batch, "ade", SMALL, TEST_LIMITS, seed=0)
+    assert torch.equal(res.adv_hist[1], batch.hist[1]) and int(res.restart[1]) == -1 and int(res.iterations[1]) == 0
+    assert bool(torch.isnan(res.objective[1])) and bool(torch.isnan(res.benign_objective[1]))
+    # the others are attacked exactly as without the futureless neighbour in the batch
+    torch.testing.assert_close(res.objective[[0, 2]], full.objective[[0, 2]], rtol=0, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------
