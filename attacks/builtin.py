@@ -5,5 +5,3 @@ The paper's three are ``ade``, ``lateral``, ``longitudinal``; ``fde``, ``lateral
 """
 
 from trajrobust.attacks import ade, fde, lateral, lateral_left, longitudinal, longitudinal_back  # noqa: F401
-
-PAPER_ATTACKS = ("ade", "lateral", "longitudinal")

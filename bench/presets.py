@@ -74,6 +74,9 @@ class Preset:
     eval_batch_size: int = 64
     torch_threads: int = 2
     label_fraction: float = 1.0
+    # passed to the dataset (DatasetOptions.extra): e.g. the synthetic world's lane crop radius and
+    # segment length, which set the lane-graph size and so most of the model's cost
+    dataset_options: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -93,6 +96,7 @@ SMOKE = Preset(
     eval_attack=AttackBudget(iterations=5, restarts=2, subset=16),
     train_attack=AttackBudget(iterations=2, restarts=1),
     eval_batch_size=32, torch_threads=1,
+    dataset_options={"lane_radius_m": 40.0, "segment_m": 4.0, "max_neighbours": 8},
 )
 
 QUICK = Preset(
@@ -105,6 +109,7 @@ QUICK = Preset(
     eval_attack=AttackBudget(iterations=30, restarts=3, subset=120),
     train_attack=AttackBudget(iterations=5, restarts=1),
     eval_batch_size=60, torch_threads=2,
+    dataset_options={"lane_radius_m": 50.0, "segment_m": 3.0, "max_neighbours": 12},
 )
 
 PAPER = Preset(

@@ -40,7 +40,7 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
     preset = dict(spec.preset)
     model_part = {
         "schema": KEY_SCHEMA, "dataset": spec.dataset, "dataset_cache_keys": spec.dataset_cache_keys,
-        "preset": {k: preset.get(k) for k in ("name", "sizes", "model", "train", "extra")},
+        "preset": {k: preset.get(k) for k in ("name", "sizes", "model", "train", "extra", "dataset_options")},
         "seed": spec.seed, "model_code_version": spec.model_code_version, "defense": spec.defense,
         "defense_config": spec.defense_config, "train_attack": spec.train_attack,
         "train_budget": spec.train_budget if spec.train_attack != "none" else None,

@@ -113,7 +113,7 @@ class Runner:
         self.opts = DatasetOptions(root=Path(cfg.root) if cfg.root else None, seed=0,
                                    sizes={splits[0]: sizes["train"], splits[1]: sizes["val"], splits[2]: sizes["test"]},
                                    on_error=cfg.on_error, cache_dir=self.cache_dir,
-                                   extra={"num_scales": 6})
+                                   extra={"num_scales": 6, **self.preset.dataset_options})
         self._sets: dict[str, ScenarioSet] = {}
         self._models: dict[str, torch.nn.Module] = {}
         self.epoch_log: list[dict[str, Any]] = []

@@ -168,11 +168,18 @@ def test_tables_from_a_matrix(seq, tmp_path):
     assert "| Train-time Smo. | — | — | — | — |" in (out / "table2.md").read_text()
     f2 = (out / "fig2.csv").read_text()
     assert ",ade,0," in f2 and ",lateral,0," in f2
+    import json
+
+    meta = json.loads((out / "meta.json").read_text())
+    worked = [m for m in meta["matrix_runs"] if m["ran"]]
+    assert worked and meta["wall_seconds"] == pytest.approx(sum(m["wall_seconds"] for m in worked))
+    assert meta["wall_seconds"] >= seq.report.wall_seconds - 1e-6  # reruns that only reused add nothing
 
 
 # ---------------------------------------------------------------------------------------------
 # Executors give the same numbers
 
+@pytest.mark.slow
 def test_process_executor_gives_the_same_numbers(seq, tmp_path):
     uri = _tracking_fixture.fresh_store(tmp_path)
     t0 = time.time()
@@ -186,6 +193,7 @@ def test_process_executor_gives_the_same_numbers(seq, tmp_path):
     print(f"tiny grid of {GRID} cells: sequential {seq.seconds:.1f}s, process --jobs 2 {seconds:.1f}s")
 
 
+@pytest.mark.slow
 def test_submitit_local_fallback_runs_the_grid(seq, tmp_path):
     pytest.importorskip("submitit", reason="submitit is not installed (pip install 'trajrobust[cluster]')")
     uri = _tracking_fixture.fresh_store(tmp_path)
@@ -205,6 +213,7 @@ RUN_BENCH = ("import sys; sys.path.insert(0, sys.argv.pop(1)); import _tracking_
              "from trajrobust.cli import main; sys.exit(main(sys.argv[1:]))")
 
 
+@pytest.mark.slow
 def test_sigkill_mid_matrix_then_rerun_completes_without_duplicates(tmp_path):
     uri = _tracking_fixture.fresh_store(tmp_path)
     args = ["matrix", "--dataset", DS, "--preset", "tiny", "--defenses", ",".join(DEFENSES), "--train-attacks",
@@ -244,6 +253,12 @@ def test_sigkill_mid_matrix_then_rerun_completes_without_duplicates(tmp_path):
     mc = config(tmp_path, uri)
     planned, _ = M.plan(mc, store.resolve_uri(uri), store.ensure_experiment(uri, DS))
     assert sorted(finished) == sorted(p.result_key for p in planned)  # none lost, none twice
-    dead = store.client(store.resolve_uri(uri)).get_run(killed_while)
+    c = store.client(store.resolve_uri(uri))
+    dead = c.get_run(killed_while)
     assert dead.info.status == "KILLED" and "trajrobust.dead" in dead.data.tags
+    # the killed invocation is recorded as such; the rerun as finished, with its counts
+    mruns = store._search(store.resolve_uri(uri), [store.experiments(uri)[DS]], "tags.`trajrobust.kind` = 'matrix'")
+    assert sorted(r.info.status for r in mruns) == ["FINISHED", "KILLED"]
+    fin = next(r for r in mruns if r.info.status == "FINISHED")
+    assert fin.data.metrics["v1/run/cells_reused"] == len(before)
     assert "INFO" not in rerun.stderr  # MLflow stays quiet

@@ -173,8 +173,9 @@ def test_table1_benign_and_attack_on_the_same_scenarios(out):
 
 def test_at_tables_use_each_defenses_own_benign_model(out):
     t3 = read_csv(out / "table3.csv")
-    get = lambda t, d, kind: float(t[(t["defense"] == d) & (t["test_attack"] == "ade") & (t["kind"] == kind)]  # noqa: E731
-                                  .iloc[0]["mean"])
+    def get(t, d, kind):
+        return float(t[(t["defense"] == d) & (t["test_attack"] == "ade") & (t["kind"] == kind)].iloc[0]["mean"])
+
     orig = np.mean([adv_mean("original", "none", s, "ade") for s in (0, 1)])
     aae = np.mean([adv_mean("ssat-benign", "none", s, "ade") for s in (0, 1)])
     assert get(t3, "standard-at", "without_at") == pytest.approx(orig, abs=1e-6)

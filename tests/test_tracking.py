@@ -139,7 +139,8 @@ def test_artifacts_config_records_and_exports(logged, tmp_path):
     orig = logged.result.records
     assert list(rec.columns) == list(orig.columns) and len(rec) == len(orig)
     for col in orig.columns:  # parquet turns a bool column with gaps (benign rows) into None, not NaN
-        a, b = rec[col].astype(object).where(rec[col].notna(), None), orig[col].astype(object).where(orig[col].notna(), None)
+        a = rec[col].astype(object).where(rec[col].notna(), None)
+        b = orig[col].astype(object).where(orig[col].notna(), None)
         assert a.tolist() == b.tolist(), col
     assert {"theta", "effective_deviation_m", "iterations", "objective", "success"} <= set(rec.columns)
     ex = store.download_export(logged.uri, logged.run_id, "ade")

@@ -189,20 +189,25 @@ class LaneGCN(nn.Module):
         feats = feats.index_copy(0, idx, self.actor_net(x.reshape(b * a, th, 3)[idx].transpose(1, 2)))
         flat_ctrs = ctrs.reshape(b * a, 2)
         if batch.num_lanes and bool(batch.lane_mask.any()):
-            lane_ctrs = to_local(batch.lane_ctrs.to(hist.dtype), origin, u)
+            L = batch.num_lanes
+            # run the lane graph on real nodes only: padding can be most of a padded batch
+            flat_lane_mask = batch.lane_mask.reshape(-1)
+            vidx = flat_lane_mask.nonzero(as_tuple=True)[0]
+            remap = torch.full((b * L,), -1, dtype=torch.long, device=hist.device)
+            remap[vidx] = torch.arange(vidx.numel(), device=hist.device)
+            lane_ctrs = to_local(batch.lane_ctrs.to(hist.dtype), origin, u)  # (B, L, 2), for the radius search
             c, s = u[:, 0, None], u[:, 1, None]
             lv = batch.lane_vecs.to(hist.dtype)
             lane_vecs = torch.stack([c * lv[..., 0] + s * lv[..., 1], -s * lv[..., 0] + c * lv[..., 1]], -1)
-            L = batch.num_lanes
-            flat_lane_ctrs = lane_ctrs.reshape(b * L, 2)
-            edges = {r: e for r, e in batch.edges.items() if r in self.relations}
-            lanes = self.map_net(flat_lane_ctrs, lane_vecs.reshape(b * L, 2),
-                                 batch.lane_attr.to(hist.dtype).reshape(b * L, 4), edges)
+            node_ctrs = lane_ctrs.reshape(b * L, 2)[vidx]
+            edges = {r: remap[e] for r, e in batch.edges.items() if r in self.relations}
+            lanes = self.map_net(node_ctrs, lane_vecs.reshape(b * L, 2)[vidx],
+                                 batch.lane_attr.to(hist.dtype).reshape(b * L, 4)[vidx], edges)
             hi, wi = pairs_within(lane_ctrs, batch.lane_mask, ctrs, actor_mask, self.cfg.a2m_dist_m)
-            lanes = self.a2m(lanes, flat_lane_ctrs, feats, flat_ctrs, hi, wi)
+            lanes = self.a2m(lanes, node_ctrs, feats, flat_ctrs, remap[hi], wi)
             lanes = self.m2m(lanes, edges)
             hi, wi = pairs_within(ctrs, actor_mask, lane_ctrs, batch.lane_mask, self.cfg.m2a_dist_m)
-            feats = self.m2a(feats, flat_ctrs, lanes, flat_lane_ctrs, hi, wi)
+            feats = self.m2a(feats, flat_ctrs, lanes, node_ctrs, hi, remap[wi])
         hi, wi = pairs_within(ctrs, actor_mask, ctrs, actor_mask, self.cfg.a2a_dist_m)
         feats = self.a2a(feats, flat_ctrs, feats, flat_ctrs, hi, wi)
         return feats.view(b, a, -1)[:, 0], (origin, u)

@@ -84,7 +84,8 @@ def cmd_matrix(args: argparse.Namespace) -> int:
         device=args.device, cache_dir=args.cache_dir, tracking_uri=args.tracking_uri, executor=args.executor,
         jobs=args.jobs, threads=args.threads, label_fraction=args.label_fraction, on_error=args.on_error,
         split_names=tuple(args.splits.split(",")) if args.splits else None, success_tau_m=args.tau,
-        overrides=list(args.overrides), progress=not args.quiet, submitit_folder=args.submitit_folder, timeout_min=args.timeout_min,
+        overrides=list(args.overrides), progress=not args.quiet, submitit_folder=args.submitit_folder,
+        timeout_min=args.timeout_min,
         slurm_partition=args.slurm_partition, gpus_per_node=args.gpus_per_node)
     from trajrobust.presets import apply_overrides, get_preset
 

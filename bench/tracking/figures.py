@@ -69,7 +69,8 @@ def pick_scenario(arrays: dict[str, np.ndarray]) -> int | None:
 def fig2(data: ReportData, out: Path) -> list[Path]:
     plt = _plt()
     datasets = data.datasets
-    fig, axes = plt.subplots(len(datasets) or 1, len(ATTACKS3), figsize=(4.2 * len(ATTACKS3), 3.8 * max(1, len(datasets))),
+    fig, axes = plt.subplots(len(datasets) or 1, len(ATTACKS3),
+                             figsize=(4.2 * len(ATTACKS3), 3.8 * max(1, len(datasets))),
                              squeeze=False)
     rows: list[dict[str, Any]] = []
     for i, ds in enumerate(datasets or ["(none)"]):
@@ -132,7 +133,8 @@ def _export(data: ReportData, run_id: str | None, attack: str) -> dict[str, np.n
 def fig3(data: ReportData, out: Path) -> list[Path]:
     plt = _plt()
     datasets = data.datasets or ["(none)"]
-    fig, axes = plt.subplots(len(datasets), len(TRAIN_ATTACKS3), figsize=(4.4 * len(TRAIN_ATTACKS3), 3.4 * len(datasets)),
+    fig, axes = plt.subplots(len(datasets), len(TRAIN_ATTACKS3),
+                             figsize=(4.4 * len(TRAIN_ATTACKS3), 3.4 * len(datasets)),
                              squeeze=False)
     rows: list[dict[str, Any]] = []
     width = 0.26

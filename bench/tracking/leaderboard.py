@@ -245,7 +245,8 @@ def render_html(entries: list[dict[str, Any]], provenance: str = "") -> str:
     for ds in dict.fromkeys(e["dataset"] for e in entries):
         group = [e for e in entries if e["dataset"] == ds]
         parts.append(f"<h2>{html.escape(ds)} (preset {html.escape(group[0]['preset'])})</h2>")
-        parts.append("<table><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in HEADER) + "</tr></thead><tbody>")
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in HEADER)
+        parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>")
         for e, r in zip(group, _rows(group)):
             cls = ' class="orig"' if e["defense"] == "original" else ""
             parts.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>")

@@ -208,18 +208,15 @@ def _config_from_json(d: dict[str, Any]):
     return RunConfig(**d)
 
 
-def plugin_modules() -> list[str]:
-    """Modules outside the package that registered datasets, attacks or defenses in this process
-    (e.g. a script's own plugin): workers import them so they see the same registries."""
-    from trajrobust.registry import REGISTRIES
+def plugin_modules(dataset: str, defenses: list[str], attacks: list[str]) -> list[str]:
+    """Modules outside the package that registered the dataset, defenses and attacks a matrix uses
+    in this process (e.g. a script's own plugin): workers import them so that they see the same
+    registries. A preset such a module adds to ``PRESETS`` travels with it."""
+    from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
 
-    mods = set()
-    for reg in REGISTRIES.values():
-        for e in reg.entries():
-            m = getattr(e.obj, "__module__", "") or ""
-            if m and not m.startswith("trajrobust") and m != "__main__":
-                mods.add(m)
-    return sorted(mods)  # a preset such a module adds to PRESETS travels with it
+    objs = [DATASETS.get(dataset)] + [DEFENSES.get(d) for d in defenses] + [ATTACKS.get(a) for a in attacks]
+    mods = {getattr(o, "__module__", "") or "" for o in objs}
+    return sorted(m for m in mods if m and not m.startswith("trajrobust") and m != "__main__")
 
 
 @dataclass
@@ -331,7 +328,8 @@ def _run_cell(task: Task, runner) -> dict[str, Any]:
                 if store.run_is_alive(r) and r.data.tags.get(S.tag("lock")) != str(lock.path):
                     return {"status": "busy"}  # alive elsewhere under another cache dir
                 # we hold the cell's lock, so its owner is gone
-                store.mark_dead(uri, r, f"found RUNNING without a live lock holder by {os.getpid()} at {time.time():.0f}")
+                store.mark_dead(uri, r, f"found RUNNING without a live lock holder by pid {os.getpid()} "
+                                        f"at {time.time():.0f}")
         spec = runner.spec(task.defense, task.train_attack)
         from trajrobust.runkey import run_key
 
@@ -423,7 +421,9 @@ def _tasks(mc: MatrixConfig, planned: list[PlannedCell], runners: dict[int, Any]
 
     todo = [p for p in planned if p.status in ("missing", "failed", "dead")]
     in_grid = {(p.cell.seed, p.cell.defense, p.cell.train_attack) for p in todo}
-    extra = dict(sys_path=[p for p in sys.path if p], plugins=plugin_modules())
+    used = sorted({d for p in todo for d in [p.cell.defense, *closure(p.cell.defense)]})
+    attacks = sorted({*mc.test_attacks, *(p.cell.train_attack for p in todo if p.cell.train_attack != "none")})
+    extra = dict(sys_path=[p for p in sys.path if p], plugins=plugin_modules(mc.dataset, used, attacks))
     config = {seed: _config_to_json(runners[seed].cfg) for seed in runners}
     tasks: list[Task] = []
     needed: set[tuple[int, str]] = set()
@@ -652,7 +652,8 @@ def _start_matrix_run(mc: MatrixConfig, uri: str, experiment_id: str, threads: i
     tags = store.environment_tags(mc.device)
     tags.update({S.tag("kind"): store.KIND_MATRIX, S.tag("lock"): str(lock.path),
                  S.tag("heartbeat"): f"{time.time():.3f}"})
-    params = {"dataset": mc.dataset, "preset": store.preset_label(mc.preset, mc.overrides), "seeds": ",".join(map(str, mc.seeds)),
+    params = {"dataset": mc.dataset, "preset": store.preset_label(mc.preset, mc.overrides),
+              "seeds": ",".join(map(str, mc.seeds)),
               "defenses": ",".join(mc.defenses), "train_attacks": ",".join(mc.train_attacks),
               "test_attacks": ",".join(mc.test_attacks), "executor": mc.executor, "jobs": str(mc.jobs),
               "torch_threads": str(threads), "device": mc.device, "cells": str(n)}

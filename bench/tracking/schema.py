@@ -36,7 +36,8 @@ Table 2 and Tables 3-5 = ``v1/<a>/<a's metric>``; Table 2's Benign column = ``v1
 
 Params (immutable, set when a run starts): ``dataset preset seed defense train_attack test_attacks
 result_key model_key label_fraction success_tau_m device`` and, at the end, ``num_parameters``.
-``train_attack`` is ``none`` for defenses that do not train under one.
+``train_attack`` is ``none`` for defenses that do not train under one; ``preset`` is the preset's
+name, followed by its ``--set`` overrides in brackets when there are any (``smoke[train.epochs=6]``).
 
 Tags: ``trajrobust.kind`` (``cell`` for a trained model evaluated on its test attacks, ``matrix``
 for one ``bench matrix`` invocation), ``trajrobust.metric_schema``, ``trajrobust.result_key``,

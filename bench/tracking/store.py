@@ -32,6 +32,7 @@ import tempfile
 import threading
 import time
 import traceback
+import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -59,6 +60,8 @@ def quiet_mlflow() -> None:
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     for name in ("mlflow", "alembic", "alembic.runtime.migration", "sqlalchemy"):
         logging.getLogger(name).setLevel(logging.WARNING)
+    # MLflow's own store code trips a SQLAlchemy deprecation warning that says nothing to our users
+    warnings.filterwarnings("ignore", message=r".*``noload`` loader strategy.*", category=DeprecationWarning)
 
 
 def resolve_uri(uri: str | None = None) -> str:
@@ -331,8 +334,7 @@ def preset_label(preset: str, overrides: list[str] | None = None) -> str:
     return f"{preset}[{','.join(overrides)}]" if overrides else str(preset)
 
 
-def run_params(result_or_spec: Any, cfg: Any, test_attacks: list[str], result_key: str, model_key: str) -> dict[str, str]:
-    spec = result_or_spec
+def run_params(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, model_key: str) -> dict[str, str]:
     label = preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or []))
     return {"dataset": spec.dataset, "preset": label, "seed": str(spec.seed), "defense": spec.defense,
             "train_attack": spec.train_attack, "test_attacks": ",".join(test_attacks) or "none",
@@ -353,7 +355,7 @@ def cell_tags(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, mod
 
 def start_run(uri: str, experiment_id: str, *, run_name: str, params: dict[str, str], tags: dict[str, str]) -> str:
     """A RUNNING MLflow run with its params and tags; returns its id."""
-    from mlflow.entities import Param, RunTag
+    from mlflow.entities import Param
 
     c = client(uri)
     run = _retry(c.create_run, experiment_id, run_name=run_name, tags=tags)
@@ -375,7 +377,8 @@ def _attack_extras(records: pd.DataFrame, attacks: dict[str, dict[str, Any]]) ->
     return out
 
 
-def export_subset(arrays: dict[str, np.ndarray], n: int = S.EXPORT_SCENARIOS, seed: int = S.EXPORT_SEED) -> dict[str, np.ndarray]:
+def export_subset(arrays: dict[str, np.ndarray], n: int = S.EXPORT_SCENARIOS,
+                  seed: int = S.EXPORT_SEED) -> dict[str, np.ndarray]:
     """The export arrays of a fixed seeded handful of scenarios, chosen by id so that every defense
     (which all see the same attacked subset) logs the same scenarios, ordered by id."""
     ids = np.asarray(arrays.get("scenario_id", np.zeros(0, dtype=np.str_)))

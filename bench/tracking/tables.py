@@ -134,7 +134,8 @@ class ReportData:
         v = row[metric]
         return None if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
 
-    def run_for(self, dataset: str, defense: str, train_attack: str, seed: int, attack: str | None = None) -> str | None:
+    def run_for(self, dataset: str, defense: str, train_attack: str, seed: int,
+                attack: str | None = None) -> str | None:
         """The run id whose records hold ``attack`` (the latest run of the chosen model that tested it)."""
         row = self._row(dataset, defense, train_attack, seed)
         if row is None:
@@ -159,15 +160,13 @@ class ReportData:
         def distinct(col: str) -> list[str]:
             return sorted({str(v) for v in df[col].dropna() if str(v)}) if col in df else []
 
-        latest_matrix: dict[str, dict[str, Any]] = {}
-        for m in self.matrix_runs:
-            latest_matrix[m.get("dataset", "?")] = m
-        matrix = {ds: {"wall_seconds": m.get(S.run_metric("wall_seconds")), "cells": m.get(S.run_metric("cells_total")),
-                       "ran": m.get(S.run_metric("cells_ran")), "reused": m.get(S.run_metric("cells_reused")),
-                       "status": m.get("status"), "executor": m.get("executor"), "jobs": m.get("jobs"), "torch_threads": m.get("torch_threads"),
-                       "started": _iso(m.get("start_time")), "run_id": m.get("run_id")}
-                  for ds, m in sorted(latest_matrix.items())}
-        walls = [v["wall_seconds"] for v in matrix.values() if v["wall_seconds"] is not None]
+        matrix = [{"dataset": m.get("dataset"), "started": _iso(m.get("start_time")), "status": m.get("status"),
+                   "wall_seconds": m.get(S.run_metric("wall_seconds")), "cells": m.get(S.run_metric("cells_total")),
+                   "ran": m.get(S.run_metric("cells_ran")), "reused": m.get(S.run_metric("cells_reused")),
+                   "failed": m.get(S.run_metric("cells_failed")), "executor": m.get("executor"), "jobs": m.get("jobs"),
+                   "torch_threads": m.get("torch_threads"), "run_id": m.get("run_id")} for m in self.matrix_runs]
+        # the invocations that did work; a rerun that only reused cells adds nothing
+        walls = [m["wall_seconds"] for m in matrix if m["wall_seconds"] is not None and (m["ran"] or 0) > 0]
         cell_wall = df[S.run_metric("wall_seconds")].dropna().sum() if S.run_metric("wall_seconds") in df else 0.0
         return {
             "generated_at": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -178,7 +177,7 @@ class ReportData:
             "devices": distinct(S.tag("device")), "runs": int(len(df)),
             "first_run": _iso(df["start_time"].min()) if len(df) else None,
             "last_run": _iso(df["end_time"].max()) if len(df) else None,
-            "wall_seconds": float(sum(walls)) if walls else None, "matrix": matrix,
+            "wall_seconds": float(sum(walls)) if walls else None, "matrix_runs": matrix,
             "cells_wall_seconds": float(cell_wall), "metric_schema": S.SCHEMA,
             "tables_code": store.git_info(), "tracking_uri": self.uri,
         }
@@ -190,7 +189,8 @@ class ReportData:
         seeds = "; ".join(f"{d}: {','.join(map(str, s))}" for d, s in p["seeds"].items()) or "none"
         v = p["versions"]
         return (f"Provenance: commit {commits}{' (uncommitted changes)' if p['git_dirty'] else ''}, "
-                f"preset {p['preset']}, seeds {seeds}, {p['runs']} runs up to {p['last_run']}, matrix wall time {wall}, "
+                f"preset {p['preset']}, seeds {seeds}, {p['runs']} runs up to {p['last_run']}, "
+                f"matrix wall time {wall}, "
                 f"trajrobust {'/'.join(v['version']) or '?'}, torch {'/'.join(v['torch_version']) or '?'}, "
                 f"mlflow {'/'.join(v['mlflow_version']) or '?'}; generated {p['generated_at']} (meta.json).")
 
@@ -234,7 +234,8 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
             raise ValueError(f"the store {uri} holds no finished runs")
         preset = presets[0]
     elif preset not in presets:
-        raise ValueError(f"the store {uri} has no finished runs of preset {preset!r} (it has: {', '.join(presets) or 'none'})")
+        raise ValueError(f"the store {uri} has no finished runs of preset {preset!r} "
+                         f"(it has: {', '.join(presets) or 'none'})")
     runs = runs[runs["preset"] == preset].reset_index(drop=True)
     cells = _select(runs)
     return ReportData(uri=uri, preset=preset, cells=cells, runs=runs,
@@ -244,7 +245,8 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
 # ---------------------------------------------------------------------------------------------
 # Cells
 
-def per_seed(data: ReportData, dataset: str, defense: str, metric: str, train_attack: str | None = None) -> dict[int, float | None]:
+def per_seed(data: ReportData, dataset: str, defense: str, metric: str,
+             train_attack: str | None = None) -> dict[int, float | None]:
     """Seed -> the value of one table cell: for defenses trained under an attack and
     ``train_attack`` None, the mean over the three train attacks (None when any is missing)."""
     from trajrobust.registry import DEFENSES
@@ -364,8 +366,8 @@ def table2(data: ReportData) -> Table:
                 st = cell(data, ds, d, table2_metric(c))
                 row.append(st.text())
                 metric = "ade" if c == "benign" else S.TABLE_METRIC[c]
-                csv_rows.append(_csv_row("table2", ds, d, "mean" if _uses(d) else "none", "none" if c == "benign" else c,
-                                         metric, "value", st))
+                csv_rows.append(_csv_row("table2", ds, d, "mean" if _uses(d) else "none",
+                                         "none" if c == "benign" else c, metric, "value", st))
         rows.append(row)
     return Table("table2", "Table 2: defenses under the three attacks and on benign data (metres)", header, rows,
                  csv_rows, tex_header=tex_header,

@@ -11,8 +11,11 @@ the choice falls back to the same group, then to any eligible vehicle, and the f
 Lane changes more than 10% done at the last observed frame are drawn with a third of the weight.
 
 Observations carry measurement noise: a slowly varying AR(1) offset (2.5 cm, correlation 0.95 per
-step) plus 3 mm white noise, so positions are off by a few centimetres and finite-difference
-accelerations stay plausible. Neighbours are the vehicles within 50 m at the last observed frame
+step) plus white tracker jitter (``NOISE_WHITE_M``, 5 cm). The jitter is matched to real tracks:
+in the Argoverse 1 sample (scenario 34586) even the ego vehicle's track, the best localised, has a
+median |longitudinal jerk| of about 170 m/s^3 (maxima 500 to 12,000 m/s^3 over its full tracks);
+5 cm white noise gives the same median, where millimetre noise gave maxima of about 110 m/s^3,
+limits under which no perturbation of a 1 m box survives the feasibility scaling (theta ~ 0.02). Neighbours are the vehicles within 50 m at the last observed frame
 (nearest first, capped) plus up to 3 that left the view earlier; a neighbour is valid at a frame
 when it is within the 60 m sensor range, after its track started (some tracks start late) and
 outside a random occlusion gap.
@@ -33,7 +36,7 @@ from trajrobust.datasets.synthetic.roads import TURN_LEFT, TURN_NONE, TURN_RIGHT
 from trajrobust.datasets.synthetic.traffic import DT_S, SimRecord
 
 T_HIST, T_FUT = 20, 30
-NOISE_AR_M, NOISE_RHO, NOISE_WHITE_M = 0.025, 0.95, 0.003
+NOISE_AR_M, NOISE_RHO, NOISE_WHITE_M = 0.025, 0.95, 0.05
 NEIGHBOUR_RADIUS_M, SENSOR_RANGE_M = 50.0, 60.0
 
 MANEUVERS = ("straight", "lane_change_left", "lane_change_right", "turn_left", "turn_right")
@@ -71,7 +74,7 @@ class SceneTruth:
 
 
 def measurement_noise(rng: np.random.Generator, n: int, steps: int) -> np.ndarray:
-    """(n, steps, 2): AR(1) offset of a few cm plus millimetre white noise."""
+    """(n, steps, 2): AR(1) offset of a few cm plus white tracker jitter of ``NOISE_WHITE_M``."""
     eps = rng.standard_normal((n, steps, 2))
     white = rng.standard_normal((n, steps, 2)) * NOISE_WHITE_M
     out = np.empty((n, steps, 2))
