@@ -143,6 +143,7 @@ class Defense(ABC):
     name: ClassVar[str]
     uses_train_attack: ClassVar[bool] = False
     model_kind: ClassVar[str] = "lanegcn"  # "lanegcn" or "ssat" (LaneGCN features + AAE head)
+    requires: ClassVar[tuple[str, ...]] = ()  # defenses whose trained models fit() starts from
 
     def config(self) -> dict[str, Any]:
         """Options that change the result; part of the run key."""

@@ -102,14 +102,14 @@ SMOKE = Preset(
 QUICK = Preset(
     name="quick",
     sizes={"train": 2400, "val": 200, "test": 300},
-    model=ModelConfig(width=48, num_scales=4, actor_blocks=(16, 32, 48), map_layers=2, fusion_layers=1,
+    model=ModelConfig(width=32, num_scales=4, actor_blocks=(16, 32), map_layers=2, fusion_layers=1,
                       z_gauss_dim=16, aae_hidden=64),
-    train=TrainConfig(epochs=14, batch_size=32, lr=2e-3, lr_steps=(11,), adv_epochs=2, adv_lr=5e-4,
-                      aae_benign_epochs=2),
-    eval_attack=AttackBudget(iterations=30, restarts=3, subset=120),
-    train_attack=AttackBudget(iterations=5, restarts=1),
-    eval_batch_size=60, torch_threads=2,
-    dataset_options={"lane_radius_m": 50.0, "segment_m": 3.0, "max_neighbours": 12},
+    train=TrainConfig(epochs=12, batch_size=32, lr=2e-3, lr_steps=(10,), adv_epochs=1, adv_lr=5e-4,
+                      aae_benign_epochs=1),
+    eval_attack=AttackBudget(iterations=20, restarts=2, subset=80),
+    train_attack=AttackBudget(iterations=3, restarts=1),
+    eval_batch_size=80, torch_threads=2,
+    dataset_options={"lane_radius_m": 40.0, "segment_m": 4.0, "max_neighbours": 10},
 )
 
 PAPER = Preset(

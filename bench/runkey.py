@@ -33,6 +33,7 @@ class RunSpec:
     label_fraction: float = 1.0
     eval_budget: dict[str, Any] = field(default_factory=dict)
     success_tau_m: float = 0.5
+    precision: str = "fp32"  # "bf16-autocast" when training used --amp
 
 
 def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None) -> str:
@@ -46,6 +47,8 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
         "train_budget": spec.train_budget if spec.train_attack != "none" else None,
         "limits": spec.limits, "label_fraction": spec.label_fraction,
     }
+    if spec.precision != "fp32":  # keeps every fp32 key as it was
+        model_part["precision"] = spec.precision
     if scope == "model":
         return stable_hash(model_part)
     if scope != "result":

@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 from trajrobust.api import DatasetOptions, ScenarioSet
 from trajrobust.checkpoint import load_weights, save_weights
 from trajrobust.datasets.cache import load_split
+from trajrobust.hashing import stable_hash
 from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_attack, summarise_benign
 from trajrobust.model.factory import build_model
 from trajrobust.model.lanegcn import MODEL_CODE_VERSION, init_seed_everything, num_parameters
@@ -73,6 +74,7 @@ class RunConfig:
     progress: bool = True
     threads: int | None = None  # None = the preset's fixed torch thread count
     overrides: list[str] = field(default_factory=list)  # preset overrides, e.g. ["train.epochs=6"]
+    amp: bool = False  # mixed precision (bfloat16) for training steps on CUDA; off by default
 
 
 @dataclass
@@ -155,7 +157,8 @@ class Runner:
             defense=defense, defense_config=d.config(), train_attack=ta,
             train_budget=self.preset.train_attack.to_json() if ta != "none" else None,
             limits=test.limits.as_dict(), label_fraction=self.label_fraction,
-            eval_budget=self.preset.eval_attack.to_json(), success_tau_m=self.cfg.success_tau_m)
+            eval_budget=self.preset.eval_attack.to_json(), success_tau_m=self.cfg.success_tau_m,
+            precision="bf16-autocast" if self.cfg.amp and self.device.type == "cuda" else "fp32")
 
     def _defense_options(self, defense: str) -> dict[str, Any]:
         return self.cfg.defense_options if defense == self.cfg.defense else {}
@@ -190,7 +193,7 @@ class Runner:
                 benign_model=lambda: self._copy("original", {}), trained=self._copy,
                 train_attack=ATTACKS.get(spec.train_attack)() if spec.train_attack != "none" else None,
                 train_budget=self.preset.train_attack, options=d.config(),
-                progress=self.cfg.progress, log=self._log)
+                progress=self.cfg.progress, log=self._log, amp=self.cfg.amp)
             if defense == "original":
                 from trajrobust.defenses.original import train_benign
 
@@ -205,7 +208,10 @@ class Runner:
         return model
 
     def _fresh_model(self, kind: str) -> torch.nn.Module:
+        """A new model whose initial weights depend only on (seed, kind), never on what was trained
+        before it in this process (a dependency trained on demand draws random numbers too)."""
         t = self.split("train")
+        init_seed_everything(int(stable_hash({"init": self.cfg.seed, "kind": kind}), 16) % (2**31))
         return build_model(kind, self.preset.model, t.t_hist, t.t_fut).to(self.device)
 
     def _copy(self, defense: str, options: dict[str, Any]) -> torch.nn.Module:

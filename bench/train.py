@@ -45,6 +45,7 @@ class FitContext:
     options: dict[str, Any] = field(default_factory=dict)  # defense options (resolved)
     log: Callable[[str, dict[str, float], int], None] = lambda stage, metrics, step: None
     progress: bool = True
+    amp: bool = False  # bfloat16 autocast of training steps on CUDA (evaluation and attacks stay fp32)
 
     @property
     def num_scales(self) -> int:
@@ -104,7 +105,8 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
                            device=ctx.device), total=n_batches, desc=f"{stage} epoch {epoch + 1}/{epochs}",
                    leave=False, disable=not ctx.progress, mininterval=1.0)
         for _, batch in bar:
-            out = step_fn(model, batch, epoch)
+            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=ctx.amp and ctx.device.type == "cuda"):
+                out = step_fn(model, batch, epoch)
             loss = out["total"]
             if loss.requires_grad:
                 opt.zero_grad(set_to_none=True)

@@ -46,6 +46,7 @@ class DataAug(Defense):
     """Augmentation by a trajectory autoencoder with latent noise. ``--defense data-aug``."""
 
     name = "data-aug"
+    requires = ("original",)  # defenses whose trained models this one starts from
 
     def __init__(self, p: float = 0.5, noise: float = 1.0, latent_dim: int = 8, ae_epochs: int = 10):
         self.p, self.noise, self.latent_dim, self.ae_epochs = float(p), float(noise), int(latent_dim), int(ae_epochs)

@@ -27,6 +27,7 @@ class HeuristicAug(Defense):
     """Random smooth perturbations within the bound and limits. ``--defense heuristic-aug``."""
 
     name = "heuristic-aug"
+    requires = ("original",)  # defenses whose trained models this one starts from
 
     def __init__(self, p: float = 0.5, eps_m: float | None = None):
         self.p = float(p)

@@ -26,6 +26,7 @@ class SSAT(Defense):
     """SSAT (the paper's method). ``bench run --defense ssat --train-attack ade``."""
 
     name = "ssat"
+    requires = ("original", "ssat-benign")  # defenses whose trained models this one starts from
     uses_train_attack = True
     model_kind = "ssat"
     semi = True

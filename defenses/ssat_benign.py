@@ -22,6 +22,7 @@ class SSATBenign(Defense):
     """SSAT's AAE model after its benign stage (no adversarial training)."""
 
     name = "ssat-benign"
+    requires = ("original",)  # defenses whose trained models this one starts from
     model_kind = "ssat"
 
     def __init__(self, label_free: bool = False, lon_prior: str = "refit", lambda_g: float = 0.1,

@@ -25,6 +25,7 @@ class StandardAT(Defense):
     """Adversarial training on successful attacks. ``bench run --defense standard-at --train-attack ade``."""
 
     name = "standard-at"
+    requires = ("original",)  # defenses whose trained models this one starts from
     uses_train_attack = True
 
     def __init__(self, tau: float = 0.5):

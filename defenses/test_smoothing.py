@@ -18,6 +18,7 @@ class TestSmoothing(Defense):
     """The original model with test-time smoothing. ``bench run --defense test-smoothing``."""
 
     name = "test-smoothing"
+    requires = ("original",)  # defenses whose trained models this one starts from
     __test__ = False  # not a pytest test class despite the name
 
     def preprocess(self, hist: torch.Tensor) -> torch.Tensor:
