@@ -25,6 +25,9 @@ class ModelConfig:
     # (ours) the head regresses per-step displacements summed into positions; False = LaneGCN's
     # direct positions
     cumulative_output: bool = True
+    # (ours) weight of LaneGCN's max-margin mode-score loss (LaneGCN: 1.0); the top-1 mode, which
+    # every metric uses, is only as good as the scores
+    score_weight: float = 3.0
     # SSAT head
     z_gauss_dim: int = 16  # (ours) METHOD.md section 5
     aae_hidden: int = 128
@@ -104,7 +107,7 @@ QUICK = Preset(
     sizes={"train": 2400, "val": 200, "test": 300},
     model=ModelConfig(width=32, num_scales=4, actor_blocks=(16, 32), map_layers=2, fusion_layers=1,
                       z_gauss_dim=16, aae_hidden=64),
-    train=TrainConfig(epochs=12, batch_size=32, lr=2e-3, lr_steps=(10,), adv_epochs=2, adv_lr=5e-4,
+    train=TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=2, adv_lr=5e-4,
                       aae_benign_epochs=2),
     eval_attack=AttackBudget(iterations=20, restarts=2, subset=80),
     train_attack=AttackBudget(iterations=3, restarts=1),

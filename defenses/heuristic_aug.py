@@ -47,7 +47,8 @@ class HeuristicAug(Defense):
             use = (torch.rand(batch.size, generator=gen) < self.p).to(batch.hist)
             applied, _ = feasible_perturbation(batch.hist, delta, batch.dt, eps, limits)
             applied = applied * use[:, None, None]
-            loss = trajectory_loss(m(batch, batch.hist + applied), batch.fut, batch.has_fut)
+            loss = trajectory_loss(m(batch, batch.hist + applied), batch.fut, batch.has_fut,
+                                   score_weight=m.cfg.score_weight)
             eff = applied.norm(dim=-1).mean(-1)
             return {**loss, "effective_deviation_m": eff.sum() / use.sum().clamp_min(1)}
 

@@ -18,7 +18,7 @@ from trajrobust.train import FitContext, fit_stage, val_metrics_fn
 
 
 def benign_step(model: torch.nn.Module, batch: Any, epoch: int) -> dict[str, torch.Tensor]:
-    return trajectory_loss(model(batch), batch.fut, batch.has_fut)
+    return trajectory_loss(model(batch), batch.fut, batch.has_fut, score_weight=model.cfg.score_weight)
 
 
 def train_benign(defense: Defense, ctx: FitContext, model_kind: str = "lanegcn", stage: str = "benign",

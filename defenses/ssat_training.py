@@ -66,7 +66,7 @@ def ssat_update(model: SSATModel, d_opt: torch.optim.Optimizer, batch: Batch, hi
     d_opt.zero_grad(set_to_none=True)
     ld.backward()
     d_opt.step()
-    lt = trajectory_loss(pred, batch.fut, batch.has_fut)
+    lt = trajectory_loss(pred, batch.fut, batch.has_fut, score_weight=model.cfg.score_weight)
     lg = generator_loss(model, pred)
     total = lt["total"] + opts.lambda_g * lg
     out = {"traj": lt["total"].detach(), "gen": lg.detach(), "disc": ld.detach(),

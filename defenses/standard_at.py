@@ -44,7 +44,7 @@ class StandardAT(Defense):
                 zero = batch.hist.new_zeros(())
                 return {"total": zero, "success_rate": zero}
             sub = batch.select(idx)
-            loss = trajectory_loss(m(sub, adv.adv_hist[idx]), sub.fut, sub.has_fut)
+            loss = trajectory_loss(m(sub, adv.adv_hist[idx]), sub.fut, sub.has_fut, score_weight=m.cfg.score_weight)
             return {**loss, "success_rate": torch.tensor(adv.success_rate)}
 
         tc = ctx.preset.train

@@ -28,6 +28,7 @@ class TrainSmoothing(Defense):
 
     def fit(self, ctx: FitContext) -> torch.nn.Module:
         def step(model, batch, epoch):
-            return trajectory_loss(model(batch, smooth3(batch.hist)), batch.fut, batch.has_fut)
+            return trajectory_loss(model(batch, smooth3(batch.hist)), batch.fut, batch.has_fut,
+                                   score_weight=model.cfg.score_weight)
 
         return train_benign(self, ctx, step=step)

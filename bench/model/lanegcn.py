@@ -228,9 +228,10 @@ def num_parameters(model: nn.Module) -> int:
 
 def trajectory_loss(pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor | None = None,
                     margin: float = 0.2, cls_th: float = 2.0, cls_ignore: float = 0.2,
-                    weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                    weights: torch.Tensor | None = None, score_weight: float = 1.0) -> dict[str, torch.Tensor]:
     """LaneGCN's loss: smooth L1 (Eq. 2 of the paper) on the best mode (by final displacement)
-    plus the max-margin score loss. ``weights`` (B,) weight scenarios (e.g. successful attacks)."""
+    plus the max-margin score loss (times ``score_weight``, LaneGCN: 1). ``weights`` (B,) weight
+    scenarios (e.g. successful attacks)."""
     traj, scores = pred.traj, pred.scores
     b = traj.shape[0]
     w = torch.ones(b, device=traj.device, dtype=traj.dtype) if weights is None else weights.to(traj.dtype)
@@ -247,7 +248,7 @@ def trajectory_loss(pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor |
     mask_scn = (min_dist < cls_th).to(traj.dtype) * w
     mask_mode = ((dist - min_dist[:, None]) > cls_ignore).to(traj.dtype) * mask_scn[:, None]
     cls = (torch.relu(margin - mgn) * mask_mode).sum() / mask_mode.sum().clamp_min(1.0)
-    return {"reg": reg_loss, "cls": cls, "total": reg_loss + cls}
+    return {"reg": reg_loss, "cls": cls, "total": reg_loss + score_weight * cls}
 
 
 def init_seed_everything(seed: int) -> None:
