@@ -108,7 +108,7 @@ QUICK = Preset(
     model=ModelConfig(width=32, num_scales=4, actor_blocks=(16, 32), map_layers=2, fusion_layers=1,
                       z_gauss_dim=16, aae_hidden=64),
     train=TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=2, adv_lr=5e-4,
-                      aae_benign_epochs=2),
+                      aae_benign_epochs=5),
     eval_attack=AttackBudget(iterations=20, restarts=2, subset=80),
     train_attack=AttackBudget(iterations=3, restarts=1),
     eval_batch_size=80, torch_threads=2,
