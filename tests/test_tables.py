@@ -222,7 +222,7 @@ def test_figures_csvs_hold_the_numbers_drawn(out):
     f2 = read_csv(out / "fig2.csv")
     assert set(f2["attack"]) == set(ATT)
     assert set(f2["series"]) == {"hist", "adv_hist", "fut", "pred_benign", "pred_adv"}
-    # the scenario whose prediction moved most among the logged handful (the last one here)
+    # one scenario per attack: the typical (median-shift) one of the logged handful
     logged = set(f2[f2["attack"] == "ade"]["scenario_id"])
     assert len(logged) == 1 and logged <= {f"s{i:02d}" for i in range(N)}
 
@@ -283,3 +283,15 @@ def test_several_presets_need_a_choice(fake_store, tmp_path):
         T.load_report_data(fake_store, preset="paper")
     with pytest.raises(FileNotFoundError, match="no MLflow store"):
         T.load_report_data(f"sqlite:///{tmp_path}/absent.db")
+
+
+def test_figure2_shows_the_median_shift_scenario():
+    from trajrobust.tracking.figures import pick_scenario
+
+    base = np.zeros((3, 5, 2))
+    shifted = base.copy()
+    shifted[0] += 3.0
+    shifted[1] += 1.0
+    shifted[2] += 2.0
+    arrays = {"scenario_id": np.array(["a", "b", "c"]), "pred_benign": base, "pred_adv": shifted}
+    assert pick_scenario(arrays) == 2

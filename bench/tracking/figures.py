@@ -4,8 +4,10 @@ numbers it draws.
 - ``fig2.png`` / ``fig2.csv``: benign vs adversarial history of the target and the predictions
   they cause, one panel per attack (rows: datasets), for the ``original`` model at the lowest seed.
   The scenario shown is, among the logged handful (:data:`schema.EXPORT_SCENARIOS`, the same for
-  every defense), the one whose prediction the attack moved most (mean distance between the
-  benign and the attacked prediction); positions are relative to the last benign observed point.
+  every defense), a typical one: the scenario whose prediction shift (mean distance between the
+  benign and the attacked prediction) is the median of the handful, so the figure shows the usual
+  effect rather than the most extreme (for example a vehicle coming to a stop, whose perceived
+  heading a 1 m wiggle can reverse); positions are relative to the last benign observed point.
 - ``fig3.png`` / ``fig3.csv``: bars of Original / Standard AT / SSAT under each test attack (the
   table metric of that attack), one panel per train attack (rows: datasets); error bars are the
   standard deviation over seeds; a missing value is drawn as no bar and labelled "missing".
@@ -58,12 +60,12 @@ def _save(fig, path: Path) -> None:
 
 
 def pick_scenario(arrays: dict[str, np.ndarray]) -> int | None:
-    """Index of the exported scenario whose prediction the attack moved most (ties: first by id)."""
+    """Index of the exported scenario with the median prediction shift (ties: first by id)."""
     if len(arrays.get("scenario_id", [])) == 0:
         return None
     shift = np.linalg.norm(arrays["pred_adv"] - arrays["pred_benign"], axis=-1).mean(-1)
-    order = np.lexsort((arrays["scenario_id"], -np.round(shift, 9)))
-    return int(order[0])
+    order = np.lexsort((arrays["scenario_id"], np.round(shift, 9)))  # ascending shift
+    return int(order[(len(order) - 1) // 2])
 
 
 def fig2(data: ReportData, out: Path) -> list[Path]:
