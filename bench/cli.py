@@ -184,6 +184,9 @@ def _add_optional(sub, perf) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # MKL may use fewer threads when the machine is busy, which changes float reduction order and
+    # so the numbers; a fixed thread count needs it off (set before torch is first imported)
+    os.environ.setdefault("MKL_DYNAMIC", "FALSE")
     parser = build_parser()
     args = parser.parse_args(argv)
     quiet = getattr(args, "quiet", False) and "TQDM_DISABLE" not in os.environ
