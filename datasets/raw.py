@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 # A split with more files than this is parsed by a process pool (both cores of a 2-core machine).
-PARALLEL_MIN_FILES = 64
+PARALLEL_MIN_FILES = 512  # below this, starting forkserver workers (about 1.5 s) costs more than it saves
 WORKERS_ENV = "TRAJROBUST_DATA_WORKERS"  # number of parsing processes; 1 = serial; default 2
 MAX_LISTED_SKIPS = 20  # printed summary lists this many skipped files, then counts the rest
 
@@ -210,16 +210,19 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
     try:
         if workers > 1 and len(files) > min_parallel:
             out.workers = workers
-            # fork: workers inherit the imported modules and anything ``init`` already loaded here;
-            # the progress bar (and its monitor thread) starts after the fork
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-            with mp.get_context(method).Pool(workers, initializer=_worker_init,
-                                             initargs=(fn, ctx, on_error, init)) as pool:
+            # forkserver, not fork: a parent that has run torch holds OpenMP threads, and a forked
+            # child of such a process can crash or hang (multiprocessing.Pool then waits forever);
+            # ProcessPoolExecutor turns a dead worker into BrokenProcessPool instead of a hang
+            from concurrent.futures import ProcessPoolExecutor
+
+            method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context(method), initializer=_worker_init,
+                                     initargs=(fn, ctx, on_error, init)) as pool:
                 bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
                 chunk = max(1, min(16, len(files) // (workers * 8)))
-                for res in pool.imap(_run_one, files, chunksize=chunk):
+                for res in pool.map(_run_one, files, chunksize=chunk):
                     if take(_compact(res, restore=True)):
-                        pool.terminate()
+                        pool.shutdown(wait=True, cancel_futures=True)
                         break
         else:
             bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
