@@ -50,6 +50,8 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--export", type=Path, default=None, help="write DIR/<attack>.npz arrays")
     p.add_argument("--no-track", action="store_true", help="do not log this run to MLflow")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default: the preset's fixed count; 1 = bit-identical across processes)")
     p.add_argument("--amp", action="store_true", help="bfloat16 mixed precision for training on CUDA (off by default)")
 
 
@@ -75,7 +77,7 @@ def run_config_from_args(args: argparse.Namespace):
                      label_fraction=args.label_fraction, on_error=args.on_error,
                      split_names=tuple(args.splits.split(",")) if args.splits else None,
                      defense_options=parse_options(args.option), success_tau_m=args.tau, progress=not args.quiet,
-                     overrides=list(args.overrides), amp=args.amp)
+                     overrides=list(args.overrides), amp=args.amp, threads=args.threads)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
