@@ -32,7 +32,8 @@ import numpy as np
 from trajrobust.api import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.labels import headway_label, lateral_label
-from trajrobust.datasets.raw import DatasetFormatError, FileResult, first_duplicate, list_files, row_to_line
+from trajrobust.datasets.raw import (DatasetFormatError, FileResult, first_duplicate, list_files, parse_number,
+                                     row_to_line)
 from trajrobust.datasets.scenario import Scenario
 
 DT_S = 0.5
@@ -70,14 +71,7 @@ def _diagnose(path: Path) -> None:
             raise DatasetFormatError(path, lineno, f"{len(cells)} fields, expected {len(COLUMNS)} "
                                      f"({' '.join(COLUMNS)})", kind="wrong field count")
         for col, cell in zip(COLUMNS, cells):
-            try:
-                value = float(cell)
-            except ValueError:
-                raise DatasetFormatError(path, lineno, f"column {col}: unparsable number {cell!r}",
-                                         kind="unparsable number") from None
-            if not np.isfinite(value):
-                raise DatasetFormatError(path, lineno, f"column {col} is {cell!r} (NaN or inf is not allowed)",
-                                         kind="NaN or inf")
+            parse_number(path, lineno, col, cell)
 
 
 def read_rows(path: Path) -> np.ndarray:

@@ -41,7 +41,7 @@ from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.labels import headway_label, lateral_label
 from trajrobust.datasets.lanegraph import build_lane_graph
 from trajrobust.datasets.raw import (DatasetFormatError, FileResult, ParseOutcome, finite_or_error, first_duplicate,
-                                     fingerprint_files, list_files, row_to_line)
+                                     fingerprint_files, list_files, parse_number, row_to_line)
 from trajrobust.datasets.scenario import LaneGraph, Scenario
 
 log = logging.getLogger(__name__)
@@ -79,15 +79,7 @@ def _diagnose(path: Path, text: str, header: list[str]) -> None:
             raise DatasetFormatError(path, lineno, f"{len(cells)} fields, expected {len(header)} ({','.join(header)})",
                                      kind="wrong field count")
         for col in FLOAT_COLUMNS:
-            cell = cells[idx[col]]
-            try:
-                value = float(cell)
-            except ValueError:
-                raise DatasetFormatError(path, lineno, f"column {col}: unparsable number {cell!r}",
-                                         kind="unparsable number") from None
-            if not np.isfinite(value):
-                raise DatasetFormatError(path, lineno, f"column {col} is {cell!r} (NaN or inf is not allowed)",
-                                         kind="NaN or inf")
+            parse_number(path, lineno, col, cells[idx[col]])
         for col in ("TRACK_ID", "OBJECT_TYPE", "CITY_NAME"):
             if not cells[idx[col]]:
                 raise DatasetFormatError(path, lineno, f"column {col} is empty", kind="missing value")

@@ -158,6 +158,19 @@ def _compact(res: FileResult, restore: bool = False) -> FileResult:
     return res
 
 
+def parse_number(path: Path, lineno: int, column: str, cell: str) -> float:
+    """A finite float from a text cell, or a DatasetFormatError naming file, line and column."""
+    try:
+        value = float(cell)
+    except ValueError:
+        raise DatasetFormatError(path, lineno, f"column {column}: unparsable number {cell!r}",
+                                 kind="unparsable number") from None
+    if not np.isfinite(value):
+        raise DatasetFormatError(path, lineno, f"column {column} is {cell!r} (NaN or inf is not allowed)",
+                                 kind="NaN or inf")
+    return value
+
+
 def _guarded(fn: Callable, path: Path, ctx: Any, on_error: str) -> FileResult:
     try:
         return fn(path, ctx)

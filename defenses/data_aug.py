@@ -17,8 +17,8 @@ from torch import nn
 
 from trajrobust.api import Defense, register_defense
 from trajrobust.defenses.adversarial import step_seed
-from trajrobust.defenses.transforms import feasible_perturbation
-from trajrobust.model.lanegcn import frame_from_history, to_local, to_world, trajectory_loss
+from trajrobust.defenses.transforms import augmented_loss, feasible_perturbation
+from trajrobust.model.lanegcn import frame_from_history, to_local, to_world
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.train import FitContext, batches, fit_stage, val_metrics_fn
 
@@ -83,11 +83,7 @@ class DataAug(Defense):
                 aug = to_world(ae.dec(z).view_as(local), origin, u)
                 applied, _ = feasible_perturbation(batch.hist, aug - batch.hist, batch.dt, eps, limits)
             use = (torch.rand(batch.size, generator=gen) < self.p).to(batch.hist)
-            applied = applied * use[:, None, None]
-            loss = trajectory_loss(m(batch, batch.hist + applied), batch.fut, batch.has_fut,
-                                   score_weight=m.cfg.score_weight)
-            eff = applied.norm(dim=-1).mean(-1)
-            return {**loss, "effective_deviation_m": eff.sum() / use.sum().clamp_min(1)}
+            return augmented_loss(m, batch, applied, use)
 
         tc = ctx.preset.train
         return fit_stage(ctx, model, "data-aug", step, epochs=tc.adv_epochs, lr=tc.adv_lr,

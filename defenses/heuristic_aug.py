@@ -16,8 +16,7 @@ import torch
 
 from trajrobust.api import Defense, register_defense
 from trajrobust.defenses.adversarial import step_seed
-from trajrobust.defenses.transforms import feasible_perturbation, smooth_random_curves
-from trajrobust.model.lanegcn import trajectory_loss
+from trajrobust.defenses.transforms import augmented_loss, feasible_perturbation, smooth_random_curves
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.train import FitContext, fit_stage, val_metrics_fn
 
@@ -46,11 +45,7 @@ class HeuristicAug(Defense):
             delta = smooth_random_curves(batch.size, batch.hist.shape[1], eps, gen).to(batch.hist)
             use = (torch.rand(batch.size, generator=gen) < self.p).to(batch.hist)
             applied, _ = feasible_perturbation(batch.hist, delta, batch.dt, eps, limits)
-            applied = applied * use[:, None, None]
-            loss = trajectory_loss(m(batch, batch.hist + applied), batch.fut, batch.has_fut,
-                                   score_weight=m.cfg.score_weight)
-            eff = applied.norm(dim=-1).mean(-1)
-            return {**loss, "effective_deviation_m": eff.sum() / use.sum().clamp_min(1)}
+            return augmented_loss(m, batch, applied, use)
 
         tc = ctx.preset.train
         return fit_stage(ctx, model, "heuristic-aug", step, epochs=tc.adv_epochs, lr=tc.adv_lr,

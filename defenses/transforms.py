@@ -47,3 +47,15 @@ def feasible_perturbation(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Ten
     lim = raised_limits(hist, dt, limits)
     theta = feasible_theta(hist.detach(), delta.detach(), dt, eps_m, lim)
     return delta * theta.to(delta.dtype)[:, None, None], theta
+
+
+def augmented_loss(model: torch.nn.Module, batch, applied: torch.Tensor, use: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Trajectory loss on ``hist + applied`` for the samples marked by ``use`` (B,) (the others stay
+    benign), with the mean effective deviation of the augmented ones (logged per epoch)."""
+    from trajrobust.model.lanegcn import trajectory_loss
+
+    applied = applied * use[:, None, None]
+    loss = trajectory_loss(model(batch, batch.hist + applied), batch.fut, batch.has_fut,
+                           score_weight=model.cfg.score_weight)
+    eff = applied.norm(dim=-1).mean(-1)
+    return {**loss, "effective_deviation_m": eff.sum() / use.sum().clamp_min(1)}
