@@ -23,24 +23,22 @@ consecutive timesteps a track, at 0.1 s **(ours: fragments are left out as too n
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from trajrobust.api import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.labels import headway_label, lateral_label
-from trajrobust.datasets.lanegraph import build_lane_graph_flat, links_to_pairs, midline, turns_flat
+from trajrobust.datasets.lanegraph import build_lane_graph_flat, links_to_pairs, midlines, turns_flat
+from trajrobust.datasets.ragged import offsets, ragged_arange
 from trajrobust.datasets.raw import DatasetFormatError, FileResult, finite_or_error, first_duplicate
 from trajrobust.datasets.scenario import LaneGraph, Scenario
-
-try:  # 3-5x faster than json on map archives; same values (both parse floats exactly)
-    import orjson as _json
-except ImportError:  # pragma: no cover
-    import json as _json
 
 DT_S = 0.1
 HIST_STEPS = range(30, 50)  # last 20 of the 50 observed timesteps
@@ -60,8 +58,6 @@ COLUMNS = {
     "city": "string", "start_timestamp": "number", "end_timestamp": "number", "num_timestamps": "integer",
 }
 FLOAT_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
-LANE_KEYS = ("id", "is_intersection", "left_lane_boundary", "right_lane_boundary", "left_neighbor_id",
-             "right_neighbor_id", "predecessors", "successors")
 
 
 @dataclass(frozen=True)
@@ -91,34 +87,63 @@ def _type_ok(kind: str, typ) -> bool:
 
 
 def _codes(col) -> tuple[np.ndarray, list[str]]:
-    """Integer codes and the dictionary of a string column (codes follow first appearance)."""
+    """Integer codes and the distinct values of a string column, numbered by first appearance."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    if pa.types.is_dictionary(arr.type):  # chunks may carry different dictionaries: re-encode
-        arr = arr.cast(arr.type.value_type)
-    arr = pc.dictionary_encode(arr)
-    return arr.indices.to_numpy(zero_copy_only=False).astype(np.int64), arr.dictionary.to_pylist()
+    if isinstance(col, pa.ChunkedArray):  # row groups carry their own dictionaries: unify them first
+        col = (col.unify_dictionaries() if pa.types.is_dictionary(col.type) else col).combine_chunks()
+    if not pa.types.is_dictionary(col.type):
+        col = pc.dictionary_encode(col)  # numbers values by first appearance already
+    idx = col.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    values = col.dictionary.to_pylist()
+    # a file's dictionary may list values in any order (or twice): renumber by first appearance
+    order = np.argsort(idx, kind="stable")
+    starts = np.concatenate([[True], idx[order][1:] != idx[order][:-1]]) if idx.size else np.zeros(0, bool)
+    codes_seen = idx[np.sort(order[starts])]  # the distinct codes, in order of first appearance
+    new_code: dict[str, int] = {}
+    remap = np.zeros(len(values), np.int64)
+    for c in codes_seen.tolist():
+        remap[c] = new_code.setdefault(values[c], len(new_code))
+    return remap[idx], list(new_code)
 
 
-def read_tracks(path: Path) -> dict[str, Any]:
-    """Read and check one scenario parquet; returns dense per-track grids (NaN where absent)."""
+STRING_COLUMNS = tuple(c for c, kind in COLUMNS.items() if kind == "string")
+
+
+def _read_table(path: Path):
+    """The parquet's table after checking its schema (columns present, types); string columns come
+    as dictionaries (parquet stores them so: no string per row is built)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     try:  # ParquetFile on the bytes, single-threaded: half the cost of pq.read_table on small files
-        table = pq.ParquetFile(pa.BufferReader(path.read_bytes()), pre_buffer=False).read(use_threads=False)
+        source = pa.BufferReader(path.read_bytes())
+        try:
+            pf = pq.ParquetFile(source, pre_buffer=False, read_dictionary=STRING_COLUMNS)
+        except KeyError:  # a string column is missing: open plainly, the schema check names it
+            source.seek(0)
+            pf = pq.ParquetFile(source, pre_buffer=False)
     except Exception as exc:  # arrow raises several types for unreadable files
         raise DatasetFormatError(path, None, f"not a readable parquet file ({exc})", kind="unreadable") from None
-    names = set(table.column_names)
+    schema = pf.schema_arrow
     for col, kind in COLUMNS.items():
-        if col not in names:
+        if col not in schema.names:
             raise DatasetFormatError(path, None, f"missing column {col!r}", kind="missing column")
-        typ = table.schema.field(col).type
+        typ = schema.field(col).type
         if not _type_ok(kind, typ):
             raise DatasetFormatError(path, None, f"column {col!r} has type {typ}, expected {kind}",
                                      kind="wrong type")
+    try:
+        return pf.read(use_threads=False)
+    except Exception as exc:
+        raise DatasetFormatError(path, None, f"not a readable parquet file ({exc})", kind="unreadable") from None
+
+
+def read_tracks(path: Path) -> dict[str, Any]:
+    """Read and check one scenario parquet; returns dense per-track grids (NaN where absent)."""
+    table = _read_table(path)
+    for col in COLUMNS:
         if table.column(col).null_count:
             import pyarrow.compute as pc
 
@@ -177,104 +202,146 @@ def _limit_tracks(t: dict[str, Any]) -> tuple[list[np.ndarray], list[float]]:
     return tracks, [DT_S] * len(tracks)
 
 
-def _points(raw: Any, map_path: Path, lane: Any, key: str) -> np.ndarray:
+# gc=False: decoded JSON holds no reference cycles, and untracked structs allocate and free faster
+class _Point(msgspec.Struct, gc=False):  # z is not used
+    x: float
+    y: float
+
+
+class _LaneSegment(msgspec.Struct, gc=False):  # DATASETS.md; keys the adapter does not use are ignored
+    id: int
+    is_intersection: bool
+    left_lane_boundary: list[_Point]
+    right_lane_boundary: list[_Point]
+    left_neighbor_id: int | None
+    right_neighbor_id: int | None
+    predecessors: list[int]
+    successors: list[int]
+    centerline: list[_Point] | None = None
+
+
+class _MapArchive(msgspec.Struct):
+    lane_segments: dict[str, _LaneSegment]
+
+
+# typed decoding checks the schema while it parses and builds no dict per point: about half the
+# time of a generic JSON parser plus a walk over its output
+_MAP_DECODER = msgspec.json.Decoder(_MapArchive)
+
+
+def _decode_map(map_path: Path) -> list[_LaneSegment]:
     try:
-        pts = np.array([(p["x"], p["y"]) for p in raw], np.float64)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DatasetFormatError(map_path, None, f"lane segment {lane}: {key} is not a list of {{x, y, z}} points "
-                                 f"({type(exc).__name__}: {exc})", kind="bad map") from None
-    if pts.ndim != 2 or len(pts) < 2:
-        raise DatasetFormatError(map_path, None, f"lane segment {lane}: {key} has {len(pts)} point(s), need 2",
+        raw = map_path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetFormatError(map_path, None, "map file is missing", kind="missing file") from None
+    try:
+        return list(_MAP_DECODER.decode(raw).lane_segments.values())
+    except msgspec.ValidationError as exc:
+        raise _schema_error(map_path, raw, exc) from None
+    except msgspec.DecodeError as exc:
+        m = re.search(r"\(byte (\d+)\)", str(exc))
+        line = raw[:int(m.group(1))].count(b"\n") + 1 if m else None
+        raise DatasetFormatError(map_path, line, f"not valid JSON ({exc})", kind="unparsable") from None
+
+
+def _schema_error(map_path: Path, raw: bytes, exc: Exception) -> DatasetFormatError:
+    """The error for a map that is JSON but not the lane-segment schema, naming the lane segment
+    (the typed decoder's path does not carry dict keys, so the segments are checked one by one)."""
+    def error(where: str, msg: str) -> DatasetFormatError:
+        kind = "missing key" if msg.startswith("Object missing required field") else "bad map"
+        return DatasetFormatError(map_path, None, f"{where}: {msg}", kind=kind)
+
+    try:
+        data = msgspec.json.decode(raw)
+    except msgspec.DecodeError:  # valid for the typed decoder up to the schema error, invalid later
+        return error("map archive", str(exc))
+    segs = data.get("lane_segments") if isinstance(data, dict) else None
+    if not isinstance(segs, dict):
+        return DatasetFormatError(map_path, None, "no 'lane_segments' object at the top level", kind="missing key")
+    for key, seg in segs.items():
+        try:
+            msgspec.convert(seg, _LaneSegment)
+        except msgspec.ValidationError as e:
+            lane = seg.get("id", key) if isinstance(seg, dict) else key
+            return error(f"lane segment {lane}", str(e))
+    return error("map archive", str(exc))
+
+
+def _points(pts: list[_Point], map_path: Path, lane: int, key: str) -> np.ndarray:
+    """One lane's polyline, or the error naming the lane and key."""
+    arr = np.array([(p.x, p.y) for p in pts], np.float64).reshape(-1, 2)
+    if len(arr) < 2:
+        raise DatasetFormatError(map_path, None, f"lane segment {lane}: {key} has {len(arr)} point(s), need 2",
                                  kind="bad map")
-    if not np.isfinite(pts).all():
+    if not np.isfinite(arr).all():
         raise DatasetFormatError(map_path, None, f"lane segment {lane}: {key} has NaN or inf", kind="NaN or inf")
-    return pts
+    return arr
 
 
-def _polylines(lists: list[Any], labels: list[tuple[Any, str]], map_path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Point lists ``[{x, y, z}, ...]`` -> concatenated (M, 2) points and the count per list,
-    converted in one pass; on a bad list the per-list check names the lane and key."""
-    try:
-        counts = np.array([len(pts) for pts in lists], np.int64)
-        flat = np.array([v for pts in lists for p in pts for v in (p["x"], p["y"])], np.float64).reshape(-1, 2)
-    except (KeyError, TypeError, ValueError):
-        for pts, (lane, key) in zip(lists, labels):
-            _points(pts, map_path, lane, key)
-        raise
-    if (counts < 2).any() or not np.isfinite(flat).all():
-        for pts, (lane, key) in zip(lists, labels):
-            _points(pts, map_path, lane, key)
-    return flat, counts
+def _polylines(segs: list[_LaneSegment], map_path: Path) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Concatenated (M, 2) points of each lane's ``centerline``, or of its two boundaries where it
+    has none (in that order), the count per polyline, and which polylines start a boundary pair."""
+    lists, pairs = [], []
+    for seg in segs:
+        if seg.centerline:
+            lists.append(seg.centerline)
+        else:
+            pairs.append(len(lists))
+            lists += [seg.left_lane_boundary, seg.right_lane_boundary]
+    counts = np.array([len(pts) for pts in lists], np.int64)
+    flat = np.array([v for pts in lists for p in pts for v in (p.x, p.y)], np.float64).reshape(-1, 2)
+    if (counts < 2).any() or not np.isfinite(flat).all():  # rare: find and name the culprit
+        for seg in segs:
+            keys = ("centerline",) if seg.centerline else ("left_lane_boundary", "right_lane_boundary")
+            for key in keys:
+                _points(getattr(seg, key), map_path, seg.id, key)
+    return flat, counts, pairs
+
+
+def _with_midlines(flat: np.ndarray, counts: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Polylines ``flat``/``counts`` with each boundary pair (polylines ``p`` and ``p + 1`` for p in
+    ``pairs``) replaced by its midline: one polyline per lane, in lane order."""
+    start = offsets(counts)
+    mid, mid_counts = midlines(flat[ragged_arange(start[pairs], counts[pairs])], counts[pairs],
+                               flat[ragged_arange(start[pairs + 1], counts[pairs + 1])], counts[pairs + 1])
+    # each lane's points come from ``flat`` (its centreline) or from ``mid``: gather from both stacked
+    lane_poly = np.delete(np.arange(len(counts)), pairs + 1)  # a lane's (first) polyline
+    is_mid = np.isin(lane_poly, pairs)
+    lane_start, lane_count = start[lane_poly], counts[lane_poly]
+    lane_start[is_mid] = len(flat) + offsets(mid_counts)
+    lane_count[is_mid] = mid_counts
+    return np.concatenate([flat, mid])[ragged_arange(lane_start, lane_count)], lane_count
 
 
 def read_map(map_path: Path, num_scales: int) -> tuple[LaneGraph, dict[str, Any]]:
     """Lane graph of a scenario's ``log_map_archive_*.json`` (see module docstring)."""
-    try:
-        data = _json.loads(map_path.read_bytes())
-    except FileNotFoundError:
-        raise DatasetFormatError(map_path, None, "map file is missing", kind="missing file") from None
-    except ValueError as exc:  # JSONDecodeError (json and orjson) carry the line
-        line = getattr(exc, "lineno", None)
-        raise DatasetFormatError(map_path, line, f"not valid JSON ({getattr(exc, 'msg', exc)})",
-                                 kind="unparsable") from None
-    if not isinstance(data, dict) or not isinstance(data.get("lane_segments"), dict):
-        raise DatasetFormatError(map_path, None, "no 'lane_segments' object at the top level", kind="missing key")
-    segs = list(data["lane_segments"].values())
-    lists, labels, pairs, ids, inter = [], [], [], [], []
-    for seg in segs:
-        if not isinstance(seg, dict):
-            raise DatasetFormatError(map_path, None, "a lane segment is not an object", kind="bad map")
-        for key in LANE_KEYS:
-            if key not in seg:
-                raise DatasetFormatError(map_path, None, f"lane segment {seg.get('id', '?')}: missing key {key!r}",
-                                         kind="missing key")
-        lid = seg["id"]
-        if seg.get("centerline"):
-            lists.append(seg["centerline"])
-            labels.append((lid, "centerline"))
-        else:  # midline of the two boundaries
-            pairs.append(len(lists))
-            lists += [seg["left_lane_boundary"], seg["right_lane_boundary"]]
-            labels += [(lid, "left_lane_boundary"), (lid, "right_lane_boundary")]
-        ids.append(lid)
-        inter.append(bool(seg["is_intersection"]))
-    flat, counts = _polylines(lists, labels, map_path)
+    segs = _decode_map(map_path)
+    flat, counts, pairs = _polylines(segs, map_path)
     if pairs:  # some lanes have only boundaries: replace each boundary pair by its midline
-        offs = np.concatenate([[0], np.cumsum(counts)])
-        arrays = [flat[offs[i]:offs[i + 1]] for i in range(len(counts))]
-        mid, polylines, i = set(pairs), [], 0
-        while i < len(arrays):
-            if i in mid:
-                polylines.append(midline(arrays[i], arrays[i + 1]))
-                i += 2
-            else:
-                polylines.append(arrays[i])
-                i += 1
-        flat, counts = np.concatenate(polylines), np.array([len(p) for p in polylines], np.int64)
-    n_centerline = len(segs) - len(pairs)
+        flat, counts = _with_midlines(flat, counts, np.array(pairs, np.int64))
     try:
-        lane_ids = np.array(ids, np.int64)
+        lane_ids = np.array([s.id for s in segs], np.int64)
         lane_idx = np.arange(len(segs))
-        pre_src = np.repeat(lane_idx, [len(s["predecessors"]) for s in segs])
-        pre_dst = np.array([x for s in segs for x in s["predecessors"]], np.int64)
-        suc_src = np.repeat(lane_idx, [len(s["successors"]) for s in segs])
-        suc_dst = np.array([x for s in segs for x in s["successors"]], np.int64)
-        left = [(i, s["left_neighbor_id"]) for i, s in enumerate(segs) if s["left_neighbor_id"] is not None]
-        right = [(i, s["right_neighbor_id"]) for i, s in enumerate(segs) if s["right_neighbor_id"] is not None]
-        left_a = np.array(left, np.int64).reshape(-1, 2)
-        right_a = np.array(right, np.int64).reshape(-1, 2)
-    except (TypeError, ValueError) as exc:
-        raise DatasetFormatError(map_path, None, f"lane ids or links are not integers ({exc})",
+        pre_src = np.repeat(lane_idx, [len(s.predecessors) for s in segs])
+        pre_dst = np.array([x for s in segs for x in s.predecessors], np.int64)
+        suc_src = np.repeat(lane_idx, [len(s.successors) for s in segs])
+        suc_dst = np.array([x for s in segs for x in s.successors], np.int64)
+        left = np.array([(i, s.left_neighbor_id) for i, s in enumerate(segs) if s.left_neighbor_id is not None],
+                        np.int64).reshape(-1, 2)
+        right = np.array([(i, s.right_neighbor_id) for i, s in enumerate(segs) if s.right_neighbor_id is not None],
+                         np.int64).reshape(-1, 2)
+    except OverflowError as exc:
+        raise DatasetFormatError(map_path, None, f"a lane id or link does not fit in 64 bits ({exc})",
                                  kind="bad map") from None
     graph = build_lane_graph_flat(
         flat, counts, pre_pairs=links_to_pairs(lane_ids, pre_src, pre_dst),
         suc_pairs=links_to_pairs(lane_ids, suc_src, suc_dst),
-        left_pairs=links_to_pairs(lane_ids, left_a[:, 0], left_a[:, 1]),
-        right_pairs=links_to_pairs(lane_ids, right_a[:, 0], right_a[:, 1]),
+        left_pairs=links_to_pairs(lane_ids, left[:, 0], left[:, 1]),
+        right_pairs=links_to_pairs(lane_ids, right[:, 0], right[:, 1]),
         turn=turns_flat(flat, counts, TURN_ANGLE_RAD), control=np.zeros(len(segs)),
-        intersect=np.array(inter, np.float64),
+        intersect=np.array([s.is_intersection for s in segs], np.float64),
         num_scales=num_scales)
-    return graph, {"lanes": len(segs), "lanes_with_centerline": n_centerline}
+    return graph, {"lanes": len(segs), "lanes_with_centerline": len(segs) - len(pairs)}
 
 
 def map_path_of(parquet: Path) -> Path:
@@ -330,7 +397,7 @@ class Argoverse2(FileDataset):
     """Argoverse 2 Motion Forecasting scenarios (parquet tracks + per-scenario map JSON)."""
 
     name = "argoverse2"
-    version = "1"
+    version = "2"  # 2: side-edge ties broken within rounding, vectorised midlines
     dt_s = DT_S
     t_hist = len(HIST_STEPS)
     t_fut = len(FUT_STEPS)

@@ -16,6 +16,7 @@ import numpy as np
 
 from trajrobust.api import DatasetOptions, ScenarioSet
 from trajrobust.datasets.limits import PhysicalLimits
+from trajrobust.datasets.raw import gc_paused
 from trajrobust.datasets.scenario import pack_scenarios, unpack_scenarios
 from trajrobust.hashing import stable_hash
 from trajrobust.io import atomic_write_bytes, atomic_write_json
@@ -53,9 +54,10 @@ def load_split(name: str, split: str, opts: DatasetOptions, *, rebuild: bool = F
                            limits=PhysicalLimits.from_json(meta["limits"]), dt_s=meta["dt_s"],
                            t_hist=meta["t_hist"], t_fut=meta["t_fut"], has_map=meta["has_map"],
                            cache_key=key, report=meta.get("report", {}))
-    built = ds_cls().build(split, opts)
-    built.cache_key = key
-    save_split(built, npz_path, meta_path)
+    with gc_paused():  # building allocates many long-lived objects: no full collections meanwhile
+        built = ds_cls().build(split, opts)
+        built.cache_key = key
+        save_split(built, npz_path, meta_path)
     return built
 
 

@@ -6,17 +6,20 @@ the same lane, and the first segment of each successor lane after a lane's last 
 predecessor likewise from the predecessor lists. Multi-scale relations are the dilations
 (:func:`trajrobust.datasets.scenario.dilate_edges`). Left/right: each node's nearest node on its
 lane's left (right) neighbour lane, kept when closer than 6 m and within 45 degrees of direction
-(LaneGCN's ``cross_dist`` and angle rule). Shared by the Argoverse 1 and Argoverse 2 adapters.
+(LaneGCN's ``cross_dist`` and angle rule; equally near nodes, within rounding, go to the first
+along the neighbour lane). Shared by the Argoverse 1 and Argoverse 2 adapters.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from trajrobust.datasets.ragged import offsets
 from trajrobust.datasets.scenario import LaneGraph, dilate_edges
 
 CROSS_DIST_M = 6.0  # LaneGCN's cross_dist for left/right neighbours
 CROSS_ANGLE_RAD = 0.25 * np.pi
+TIE_M2 = 1e-9  # squared distances this close are a tie (rounding error is about 1e-12 m^2)
 
 
 def links_to_pairs(lane_ids: np.ndarray, src_idx: np.ndarray, dst_ids: np.ndarray) -> np.ndarray:
@@ -49,6 +52,35 @@ def midline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     return 0.5 * (resample_polyline(left, n) + resample_polyline(right, n))
 
 
+def resample_polylines(pts: np.ndarray, counts: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """:func:`resample_polyline` of many polylines at once: polyline i is ``counts[i]`` consecutive
+    points of ``pts`` and gets ``n[i]`` points; returns them concatenated (sum(n), 2).
+
+    One ``np.interp`` over all polylines laid end to end along one arc-length axis, each shifted
+    past the previous one by a 1 m gap so no sample interpolates across two polylines (equal to the
+    one-at-a-time result up to floating-point rounding)."""
+    pts = np.asarray(pts, np.float64)
+    counts, n = np.asarray(counts, np.int64), np.asarray(n, np.int64)
+    k = len(counts)
+    start = offsets(counts)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    seg[start[1:] - 1] = 1.0  # the step from one polyline's last point to the next one's first: the gap
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s0, length = s[start], s[start + counts - 1] - s[start]
+    piece = np.repeat(np.arange(k), n)
+    step = np.arange(int(n.sum())) - offsets(n)[piece]  # 0 .. n_i - 1 within each polyline
+    t = s0[piece] + length[piece] * (step / (n[piece] - 1))
+    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
+
+
+def midlines(left: np.ndarray, left_counts: np.ndarray, right: np.ndarray,
+             right_counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`midline` of many boundary pairs at once (boundaries concatenated, with their point
+    counts); returns the midlines concatenated and their point counts."""
+    n = np.maximum(left_counts, right_counts)
+    return 0.5 * (resample_polylines(left, left_counts, n) + resample_polylines(right, right_counts, n)), n
+
+
 def _side_edges(ctrs: np.ndarray, vecs: np.ndarray, first: np.ndarray, count: np.ndarray,
                 pairs: np.ndarray) -> np.ndarray:
     """Node edges [u, v]: v is the nearest node of lane j to node u of lane i, for pairs (i, j)."""
@@ -72,10 +104,17 @@ def _side_edges_multi(ctrs: np.ndarray, vecs: np.ndarray, first: np.ndarray, cou
     ok_u = ia[None, :] < a[:, None]
     u = np.where(ok_u, first[pairs[0]][:, None] + ia[None, :], n)  # (P, A)
     v = np.where(jb[None, :] < b[:, None], first[pairs[1]][:, None] + jb[None, :], n)  # (P, B)
-    dx = cx[u][:, :, None] - cx[v][:, None, :]
-    dy = cy[u][:, :, None] - cy[v][:, None, :]
-    d = dx * dx + dy * dy  # squared distance (P, A, B)
-    best = d.argmin(axis=2)  # (P, A)
+    # squared distances (P, A, B), in place: fresh blocks this size cost more in page faults than
+    # in arithmetic (2.7x slower on real-size maps)
+    d = np.subtract(cx[u][:, :, None], cx[v][:, None, :])
+    np.multiply(d, d, out=d)
+    dy = np.subtract(cy[u][:, :, None], cy[v][:, None, :])
+    np.multiply(dy, dy, out=dy)
+    d += dy
+    # the nearest node, ties within TIE_M2 going to the first along lane j: which of two equally
+    # near nodes wins then does not hang on the last bits of the coordinates (fixture and real
+    # maps have exact ties where neighbouring lanes are cut at the same places)
+    best = (d <= (d.min(axis=2) + TIE_M2)[..., None]).argmax(axis=2)  # (P, A)
     dist = np.sqrt(np.take_along_axis(d, best[..., None], axis=2)[..., 0][ok_u])
     uu = u[ok_u]
     vv = np.take_along_axis(v, best, axis=1)[ok_u]

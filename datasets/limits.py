@@ -78,15 +78,29 @@ def limits_from_tracks(tracks: list[np.ndarray], dts: list[float] | np.ndarray, 
     if not tracks:
         raise ValueError("cannot compute physical limits from zero tracks")
     values: dict[str, list[np.ndarray]] = {k: [] for k in LIMIT_NAMES}
-    for xy, dt in zip(tracks, dts):
-        if len(xy) < 4:
-            continue
-        prof = motion_profile(np.asarray(xy, np.float64), float(dt))
-        for k in LIMIT_NAMES:
-            values[k].append(prof[k].ravel())
-    if not values["speed"]:
+    kept = [(np.asarray(xy, np.float64), float(dt)) for xy, dt in zip(tracks, dts) if len(xy) >= 4]
+    if not kept:
         raise ValueError("cannot compute physical limits: no track has the 4 frames jerk needs")
+    for dt in sorted({dt for _, dt in kept}):  # tracks of one time step share one profile call
+        group = [xy for xy, d in kept if d == dt]
+        for k, v in _profile_of_concatenated(group, dt).items():
+            values[k].append(v)
     agg = (lambda x: float(np.max(x))) if percentile is None else (lambda x: float(np.percentile(x, percentile)))
     how = "max" if percentile is None else f"p{percentile:g}"
-    src = source or f"{how} over {len(values['speed'])} tracks"
+    src = source or f"{how} over {len(kept)} tracks"
     return PhysicalLimits(**{k: agg(np.concatenate(values[k])) for k in LIMIT_NAMES}, source=src)
+
+
+# finite differences each quantity spans: speed needs 2 consecutive frames, acceleration 3, jerk 4
+_FRAMES = {"speed": 2, "lon_acc": 3, "lat_acc": 3, "lon_jerk": 4, "lat_jerk": 4}
+
+
+def _profile_of_concatenated(tracks: list[np.ndarray], dt: float) -> dict[str, np.ndarray]:
+    """:func:`motion_profile` values of every track, from one call over the tracks laid end to end
+    (thousands of short tracks: one call instead of one each); the differences that straddle two
+    tracks are dropped. Same values as per-track calls, in the same order."""
+    lens = np.array([len(t) for t in tracks], np.int64)
+    prof = motion_profile(np.concatenate(tracks, axis=0), dt)
+    # frames left in its own track from each point on (itself included)
+    left = np.repeat(np.cumsum(lens), lens) - np.arange(int(lens.sum()))
+    return {k: v[left[:len(v)] >= _FRAMES[k]] for k, v in prof.items()}

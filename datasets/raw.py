@@ -13,12 +13,14 @@ Nothing here imports torch, so the worker processes stay light.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import multiprocessing as mp
 import os
 import sys
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -126,6 +128,20 @@ class ParseOutcome:
 _WORKER: dict[str, Any] = {}
 
 
+@contextmanager
+def gc_paused():
+    """Cyclic garbage collection off for the block. Parsing a map archive allocates tens of
+    thousands of small dicts and lists (none in reference cycles); each allocation burst otherwise
+    sets off collections that rescan everything already parsed (about 20% of a first parse)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def _worker_init(fn: Callable, ctx: Any, on_error: str, init: Callable | None) -> None:
     _WORKER.update(fn=fn, ctx=ctx, on_error=on_error)
     if init is not None:
@@ -133,7 +149,8 @@ def _worker_init(fn: Callable, ctx: Any, on_error: str, init: Callable | None) -
 
 
 def _run_one(path: Path) -> FileResult:
-    return _compact(_guarded(_WORKER["fn"], path, _WORKER["ctx"], _WORKER["on_error"]))
+    with gc_paused():
+        return _compact(_guarded(_WORKER["fn"], path, _WORKER["ctx"], _WORKER["on_error"]))
 
 
 def _compact(res: FileResult, restore: bool = False) -> FileResult:
@@ -239,9 +256,10 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
                         break
         else:
             bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
-            for path in files:
-                if take(_guarded(fn, path, ctx, on_error)):
-                    break
+            with gc_paused():
+                for path in files:
+                    if take(_guarded(fn, path, ctx, on_error)):
+                        break
     finally:
         if bar is not None:
             bar.close()

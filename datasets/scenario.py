@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from trajrobust.datasets.ragged import ragged_arange
+
 # Lateral intent classes (METHOD.md section 5). -1 means "no label".
 LAT_FORWARD, LAT_LEFT, LAT_RIGHT, LAT_NONE = 0, 1, 2, -1
 LAT_NAMES = {LAT_FORWARD: "forward", LAT_LEFT: "left", LAT_RIGHT: "right", LAT_NONE: "none"}
@@ -182,11 +184,15 @@ def pack_scenarios(scenarios: list[Scenario]) -> dict[str, np.ndarray]:
     for name, width in (("ctrs_m", (2,)), ("vecs_m", (2,)), ("turn", (2,)), ("control", ()), ("intersect", ())):
         out["lane_" + name] = _concat([getattr(g, name) for g in lanes], (0, *width), np.float64)
     rels = [f"pre{k}" for k in range(num_scales)] + [f"suc{k}" for k in range(num_scales)] + ["left", "right"]
+    # node indices are per graph: uint16 on disk where every graph fits (a quarter of int64; the
+    # dilated edges are most of a cache's bytes), else int32; unpack restores int64
+    small = max((g.num_nodes for g in lanes), default=0) <= np.iinfo(np.uint16).max + 1
+    index_type = np.uint16 if small else np.int32
     for rel in rels:
         edges = [_edges_of(g, rel) for g in lanes]
         out[f"edge_{rel}_count"] = np.array([e.shape[1] for e in edges], np.int64)
-        # int32 on disk (a third smaller cache); restored to int64 on unpack
-        out[f"edge_{rel}"] = np.concatenate(edges, axis=1).astype(np.int32) if edges else np.zeros((2, 0), np.int32)
+        out[f"edge_{rel}"] = (np.concatenate(edges, axis=1).astype(index_type) if edges
+                              else np.zeros((2, 0), index_type))
     return out
 
 
@@ -238,21 +244,34 @@ def dilate_edges(edges0: np.ndarray, num_nodes: int, num_scales: int) -> list[np
     """LaneGCN's multi-scale relations: edge lists of A, A^2, A^4, ... for the one-step relation A.
 
     ``edges0`` is (2, E) with [u, v] = "v follows u by one segment"; entry k of the result is the
-    boolean matrix power A^(2**k) as a (2, E_k) edge list (branches included).
+    boolean matrix power A^(2**k) as a (2, E_k) edge list (branches included), sorted by (u, v)
+    without repeats.
     """
-    from scipy import sparse
-
     edges0 = np.asarray(edges0, np.int64).reshape(2, -1)
-    mat = sparse.csr_matrix((np.ones(edges0.shape[1], np.float32), (edges0[0], edges0[1])),
-                            shape=(num_nodes, num_nodes))
-    mat.data[:] = 1.0
+    n = max(int(num_nodes), 1)
+    bits = (n - 1).bit_length()  # an edge is one int64 key u << bits | v: sorting keys sorts by (u, v)
+    key = _sorted_unique(edges0[0] << bits | edges0[1])
     out = []
     for k in range(num_scales):
         if k > 0:
-            mat = mat @ mat
-            mat.data[:] = 1.0  # boolean power: keep reachability, not path counts
-            mat.eliminate_zeros()
-        coo = mat.tocoo()
-        order = np.lexsort((coo.col, coo.row))
-        out.append(np.stack([coo.row[order], coo.col[order]]).astype(np.int64))
+            key = _square(key, n, bits)
+        out.append(np.stack([key >> bits, key & ((1 << bits) - 1)]))
     return out
+
+
+def _square(key: np.ndarray, n: int, bits: int) -> np.ndarray:
+    """Sorted unique keys of the two-edge paths u -> v -> w over the sorted unique edge ``key``s:
+    the boolean square of a sparse matrix as one edge join (no sparse library needed)."""
+    src, dst = key >> bits, key & ((1 << bits) - 1)
+    indptr = np.zeros(n + 1, np.int64)  # src is sorted: node v's edges are indptr[v]:indptr[v+1]
+    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
+    start, cnt = indptr[dst], indptr[dst + 1] - indptr[dst]
+    if (cnt == 1).all():  # LaneGCN graphs are mostly chains: each path continues one way
+        return _sorted_unique(src << bits | dst[start])
+    idx = ragged_arange(start, cnt)  # edge index of each path's second step
+    return _sorted_unique(np.repeat(src, cnt) << bits | dst[idx])
+
+
+def _sorted_unique(a: np.ndarray) -> np.ndarray:
+    a = np.sort(a, kind="stable")  # timsort: the keys come in sorted runs; sort + mask beats np.unique
+    return a[np.concatenate([[True], a[1:] != a[:-1]])] if a.size else a

@@ -16,7 +16,7 @@ import fixtures_real as fx  # noqa: E402
 from trajrobust.api import DatasetOptions  # noqa: E402
 from trajrobust.datasets import argoverse2 as a2  # noqa: E402
 from trajrobust.datasets.cache import load_split  # noqa: E402
-from trajrobust.datasets.lanegraph import _side_edges, build_lane_graph  # noqa: E402
+from trajrobust.datasets.lanegraph import TIE_M2, _side_edges, build_lane_graph, midline, midlines  # noqa: E402
 from trajrobust.datasets.raw import DatasetFormatError  # noqa: E402
 from trajrobust.datasets.scenario import dilate_edges  # noqa: E402
 
@@ -140,13 +140,39 @@ def test_side_edges_match_brute_force():
     for i, j in pairs.T:
         for u in range(first[i], first[i] + count[i]):
             cand = np.arange(first[j], first[j] + count[j])
-            d = np.linalg.norm(ctrs[cand] - ctrs[u], axis=1)
-            v = int(cand[np.argmin(d)])
+            d2 = ((ctrs[cand] - ctrs[u]) ** 2).sum(axis=1)
+            v = int(cand[np.nonzero(d2 <= d2.min() + TIE_M2)[0][0]])  # ties: the first along lane j
+            d = np.sqrt(d2)
             ang = abs((np.arctan2(*vecs[u][::-1]) - np.arctan2(*vecs[v][::-1]) + np.pi) % (2 * np.pi) - np.pi)
             if d.min() < 6.0 and ang < np.pi / 4:
                 want.append((u, v))
     assert got.shape[1] == len(want) > 0
     assert sorted(map(tuple, got.T.tolist())) == sorted(want)
+
+
+def test_side_edge_ties_do_not_hang_on_rounding():
+    # node 0 of lane 0 is exactly as near to nodes 2 and 3 of lane 1 (x = -1 and +1); nudging the
+    # coordinates by rounding-size amounts must not change which one is chosen (the first)
+    ctrs = np.array([[0.0, 0.0], [5.0, 0.0], [-1.0, 3.0], [1.0, 3.0]]) + 3000.0
+    vecs = np.tile([[1.0, 0.0]], (4, 1))
+    first, count, pairs = np.array([0, 2]), np.array([2, 2]), np.array([[0], [1]])
+    base = _side_edges(ctrs, vecs, first, count, pairs)
+    assert base[:, 0].tolist() == [0, 2]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        nudged = ctrs + rng.uniform(-2e-12, 2e-12, ctrs.shape)  # a few ulps at 3000 m
+        assert (_side_edges(nudged, vecs, first, count, pairs) == base).all()
+
+
+def test_vectorised_midlines_equal_one_at_a_time():
+    rng = np.random.default_rng(3)
+    left = [np.cumsum(rng.normal(size=(int(c), 2)), axis=0) + 3000.0 for c in rng.integers(2, 25, 40)]
+    right = [np.cumsum(rng.normal(size=(int(c), 2)), axis=0) + 1500.0 for c in rng.integers(2, 25, 40)]
+    left[0] = np.repeat(left[0][:1], len(left[0]), axis=0)  # a zero-length boundary
+    got, n = midlines(np.concatenate(left), [len(p) for p in left], np.concatenate(right), [len(p) for p in right])
+    want = [midline(a, b) for a, b in zip(left, right)]
+    assert n.tolist() == [len(w) for w in want]
+    np.testing.assert_allclose(got, np.concatenate(want), rtol=0, atol=1e-9)
 
 
 def test_turn_from_curvature_and_intersection(tmp_path):
