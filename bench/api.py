@@ -11,16 +11,16 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable, ClassVar, Protocol, TypeVar
+from typing import Any, ClassVar, Protocol
 
 import torch
 
 from trajrobust.batch import Batch, collate
+from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet, register_dataset
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import LaneGraph, Scenario
 from trajrobust.metrics import Truth
-from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
+from trajrobust.registry import ATTACKS, DEFENSES, registration_decorator
 
 __all__ = [
     "Batch", "collate", "Scenario", "LaneGraph", "PhysicalLimits", "Truth",
@@ -28,64 +28,8 @@ __all__ = [
     "register_dataset", "register_attack", "register_defense",
 ]
 
-C = TypeVar("C", bound=type)
-
-
-# ---------------------------------------------------------------------------------------------
-# Datasets
-
-@dataclass
-class DatasetOptions:
-    """What a dataset needs to build a split. ``sizes`` caps scenarios per split (None = all)."""
-
-    root: Path | None = None
-    seed: int = 0
-    sizes: dict[str, int | None] = field(default_factory=dict)
-    on_error: str = "raise"  # "raise" | "skip"
-    limits_percentile: float | None = None  # None = maxima (Zhang); e.g. 99.9
-    cache_dir: Path = Path(".trajrobust_cache")
-    extra: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class ScenarioSet:
-    """One split of a dataset, ready for batching."""
-
-    dataset: str
-    split: str
-    scenarios: list[Scenario]
-    limits: PhysicalLimits
-    dt_s: float
-    t_hist: int
-    t_fut: int
-    has_map: bool
-    cache_key: str = ""
-    # counts of valid-but-unusable or skipped scenarios by reason, and skipped malformed files
-    report: dict[str, Any] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return len(self.scenarios)
-
-
-class Dataset(ABC):
-    """A source of scenarios. Subclasses set the class attributes and implement two methods."""
-
-    name: ClassVar[str]
-    version: ClassVar[str] = "1"  # bump when parsing changes: it is part of the cache key
-    dt_s: ClassVar[float]
-    t_hist: ClassVar[int]
-    t_fut: ClassVar[int]
-    splits: ClassVar[tuple[str, ...]] = ("train", "val", "test")
-
-    @abstractmethod
-    def fingerprint(self, split: str, opts: DatasetOptions) -> dict[str, Any]:
-        """JSON-able description of the raw input of ``split`` (file names, sizes, mtimes, or the
-        generator's parameters). Any change must change it: it keys the cache."""
-
-    @abstractmethod
-    def build(self, split: str, opts: DatasetOptions) -> ScenarioSet:
-        """Parse or generate ``split`` (uncached; :func:`trajrobust.datasets.load_split` caches)."""
-
+# The dataset classes (DatasetOptions, ScenarioSet, Dataset, register_dataset) live in the torch-free
+# trajrobust.datasets.base and are re-exported here.
 
 # ---------------------------------------------------------------------------------------------
 # Predictions and attacks
@@ -160,17 +104,5 @@ class Defense(ABC):
 # ---------------------------------------------------------------------------------------------
 # Registration decorators
 
-def _decorator(registry, base: type) -> Callable[[C], C]:
-    def register(cls: C) -> C:
-        if not (isinstance(cls, type) and issubclass(cls, base)):
-            raise TypeError(f"{cls!r} must subclass trajrobust.api.{base.__name__}")
-        if not getattr(cls, "name", None):
-            raise TypeError(f"{cls.__name__} needs a class attribute `name`")
-        registry.add(cls.name, cls)
-        return cls
-    return register
-
-
-register_dataset = _decorator(DATASETS, Dataset)
-register_attack = _decorator(ATTACKS, Attack)
-register_defense = _decorator(DEFENSES, Defense)
+register_attack = registration_decorator(ATTACKS, Attack)
+register_defense = registration_decorator(DEFENSES, Defense)

@@ -103,7 +103,7 @@ def collate(scenarios: Sequence[Scenario], num_scales: int | None = None) -> Bat
     b = len(scenarios)
     if b == 0:
         raise ValueError("collate needs at least one scenario")
-    th, tf = scenarios[0].t_hist, scenarios[0].t_fut
+    th = scenarios[0].t_hist
     n_max = max(s.nbr_hist_xy_m.shape[0] for s in scenarios)
     l_max = max((s.lanes.num_nodes if s.lanes is not None else 0) for s in scenarios)
     if num_scales is None:

@@ -14,7 +14,7 @@ import importlib
 import warnings
 from dataclasses import dataclass
 from importlib import metadata
-from typing import Any, Generic, TypeVar
+from typing import Any, Callable, Generic, TypeVar
 
 T = TypeVar("T")
 
@@ -113,3 +113,18 @@ ATTACKS: Registry[Any] = Registry("attack", "trajrobust.attacks", ("trajrobust.a
 DEFENSES: Registry[Any] = Registry("defense", "trajrobust.defenses", ("trajrobust.defenses.builtin",))
 
 REGISTRIES = {"datasets": DATASETS, "attacks": ATTACKS, "defenses": DEFENSES}
+
+
+C = TypeVar("C", bound=type)
+
+
+def registration_decorator(registry: Registry, base: type) -> Callable[[C], C]:
+    """A class decorator that checks ``cls`` subclasses ``base`` and has a ``name``, then adds it."""
+    def register(cls: C) -> C:
+        if not (isinstance(cls, type) and issubclass(cls, base)):
+            raise TypeError(f"{cls!r} must subclass trajrobust.api.{base.__name__}")
+        if not getattr(cls, "name", None):
+            raise TypeError(f"{cls.__name__} needs a class attribute `name`")
+        registry.add(cls.name, cls)
+        return cls
+    return register

@@ -16,7 +16,7 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from trajrobust.api import Dataset, DatasetOptions, ScenarioSet
+from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet
 from trajrobust.datasets.limits import PhysicalLimits, limits_from_tracks
 from trajrobust.datasets.raw import (FileResult, ParseOutcome, fingerprint_files, limits_cached, parse_files,
                                      print_summary, report_of, require_root)

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.api import DatasetOptions, register_dataset
+from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.labels import headway_label, lateral_label
 from trajrobust.datasets.raw import (DatasetFormatError, FileResult, first_duplicate, list_files, parse_number,

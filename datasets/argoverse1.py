@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.api import DatasetOptions, register_dataset
+from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.labels import headway_label, lateral_label
 from trajrobust.datasets.lanegraph import build_lane_graph

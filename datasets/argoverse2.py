@@ -32,7 +32,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from trajrobust.api import DatasetOptions, register_dataset
+from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.labels import headway_label, lateral_label
 from trajrobust.datasets.lanegraph import build_lane_graph_flat, links_to_pairs, midlines, turns_flat
@@ -183,22 +183,24 @@ def read_tracks(path: Path) -> dict[str, Any]:
     first_row = np.unique(track, return_index=True)[1] if n_tr else np.zeros(0, np.int64)
     otype_codes, otype_names = _codes(table.column("object_type"))
     category = table.column("object_category").to_numpy().astype(np.int64)
+    track_type = otype_codes[first_row]
     return {"pos": pos, "heading": heading, "track_ids": track_ids, "focal": track_ids.index(focal_ids[0]),
-            "type": np.array(otype_names, dtype=object)[otype_codes[first_row]] if n_tr else np.array([], object),
+            "type": np.array(otype_names, dtype=object)[track_type] if n_tr else np.array([], object),
+            "vehicle": np.array([n in VEHICLE_TYPES for n in otype_names], bool)[track_type],
+            "dynamic": np.array([n in DYNAMIC_TYPES for n in otype_names], bool)[track_type],
             "category": category[first_row], "scenario_id": str(table.column("scenario_id")[0].as_py()),
             "city": str(table.column("city")[0].as_py())}
 
 
 def _limit_tracks(t: dict[str, Any]) -> tuple[list[np.ndarray], list[float]]:
     """Runs of consecutive valid timesteps of scored/focal vehicle tracks (physical limits)."""
-    keep = np.isin(t["type"], VEHICLE_TYPES) & np.isin(t["category"], SCORED_CATEGORIES)
-    tracks = []
-    for k in np.nonzero(keep)[0]:
-        valid = np.isfinite(t["pos"][k, :, 0])
-        edges = np.diff(np.concatenate([[0], valid.astype(np.int8), [0]]))
-        for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
-            if b - a >= 4:
-                tracks.append(t["pos"][k, a:b].copy())
+    keep = np.nonzero(t["vehicle"] & np.isin(t["category"], SCORED_CATEGORIES))[0]
+    valid = np.isfinite(t["pos"][keep, :, 0]).astype(np.int8)
+    edges = np.diff(np.pad(valid, ((0, 0), (1, 1))), axis=1)
+    row, start = np.nonzero(edges == 1)  # row-major: each run's start and end pair up in order
+    _, end = np.nonzero(edges == -1)
+    long = end - start >= 4
+    tracks = [t["pos"][keep[r], a:b].copy() for r, a, b in zip(row[long], start[long], end[long])]
     return tracks, [DT_S] * len(tracks)
 
 
@@ -302,8 +304,8 @@ def _with_midlines(flat: np.ndarray, counts: np.ndarray, pairs: np.ndarray) -> t
     """Polylines ``flat``/``counts`` with each boundary pair (polylines ``p`` and ``p + 1`` for p in
     ``pairs``) replaced by its midline: one polyline per lane, in lane order."""
     start = offsets(counts)
-    mid, mid_counts = midlines(flat[ragged_arange(start[pairs], counts[pairs])], counts[pairs],
-                               flat[ragged_arange(start[pairs + 1], counts[pairs + 1])], counts[pairs + 1])
+    both = np.stack([pairs, pairs + 1], axis=1).ravel()  # each lane's left boundary, then its right
+    mid, mid_counts = midlines(flat[ragged_arange(start[both], counts[both])], counts[both])
     # each lane's points come from ``flat`` (its centreline) or from ``mid``: gather from both stacked
     lane_poly = np.delete(np.arange(len(counts)), pairs + 1)  # a lane's (first) polyline
     is_mid = np.isin(lane_poly, pairs)
@@ -356,7 +358,7 @@ def parse(path: Path, ctx: Context) -> FileResult:
     res.tracks, res.dts = _limit_tracks(t)
     pos, focal = t["pos"], t["focal"]
     hist = pos[focal, HIST_STEPS.start:HIST_STEPS.stop]
-    if t["type"][focal] not in VEHICLE_TYPES:
+    if not t["vehicle"][focal]:
         res.unusable[f"target not a vehicle ({t['type'][focal]})"] += 1
         return res
     if not np.isfinite(hist).all():
@@ -370,14 +372,14 @@ def parse(path: Path, ctx: Context) -> FileResult:
     else:
         fut = np.full((len(FUT_STEPS), 2), np.nan)
     others = np.arange(pos.shape[0]) != focal
-    nbr = np.nonzero(others & np.isfinite(pos[:, LAST_OBS, 0]) & np.isin(t["type"], DYNAMIC_TYPES))[0]
+    nbr = np.nonzero(others & np.isfinite(pos[:, LAST_OBS, 0]) & t["dynamic"])[0]
     nbr_xy = pos[nbr, HIST_STEPS.start:HIST_STEPS.stop]
     nbr_valid = np.isfinite(nbr_xy[..., 0])
     nbr_xy = np.where(nbr_valid[..., None], nbr_xy, 0.0)
     heading = float(t["heading"][focal, LAST_OBS])
     lat, hw = -1, float("nan")
     if ctx.has_future:
-        is_vehicle = np.isin(t["type"][nbr], VEHICLE_TYPES)
+        is_vehicle = t["vehicle"][nbr]
         lat = lateral_label(hist, fut, heading)
         hw = headway_label(hist, DT_S, nbr_xy[:, -1], nbr_valid[:, -1] & is_vehicle, heading)
     lanes, map_info = None, {}

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.api import DatasetOptions, ScenarioSet
+from trajrobust.datasets.base import DatasetOptions, ScenarioSet
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.raw import gc_paused
 from trajrobust.datasets.scenario import pack_scenarios, unpack_scenarios

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from trajrobust.datasets.ragged import offsets
+from trajrobust.datasets.ragged import offsets, ragged_arange
 from trajrobust.datasets.scenario import LaneGraph, dilate_edges
 
 CROSS_DIST_M = 6.0  # LaneGCN's cross_dist for left/right neighbours
@@ -73,12 +73,15 @@ def resample_polylines(pts: np.ndarray, counts: np.ndarray, n: np.ndarray) -> np
     return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
 
 
-def midlines(left: np.ndarray, left_counts: np.ndarray, right: np.ndarray,
-             right_counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`midline` of many boundary pairs at once (boundaries concatenated, with their point
-    counts); returns the midlines concatenated and their point counts."""
-    n = np.maximum(left_counts, right_counts)
-    return 0.5 * (resample_polylines(left, left_counts, n) + resample_polylines(right, right_counts, n)), n
+def midlines(boundaries: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`midline` of many lanes at once: polylines ``2k`` and ``2k + 1`` of ``boundaries``
+    (concatenated, ``counts`` points each) are lane k's two boundaries. Returns the midlines
+    concatenated and their point counts."""
+    counts = np.asarray(counts, np.int64)
+    n = np.maximum(counts[0::2], counts[1::2])
+    res = resample_polylines(boundaries, counts, np.repeat(n, 2))  # both boundaries to n_k points
+    first = offsets(2 * n)  # lane k's left boundary, then its right one
+    return 0.5 * (res[ragged_arange(first, n)] + res[ragged_arange(first + n, n)]), n
 
 
 def _side_edges(ctrs: np.ndarray, vecs: np.ndarray, first: np.ndarray, count: np.ndarray,

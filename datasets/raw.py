@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 # A split with more files than this is parsed by a process pool (both cores of a 2-core machine).
-PARALLEL_MIN_FILES = 512  # below this, starting forkserver workers (about 1.5 s) costs more than it saves
+PARALLEL_MIN_FILES = 256  # below this, starting the forkserver and its workers (about 0.7 s) costs more than it saves
 WORKERS_ENV = "TRAJROBUST_DATA_WORKERS"  # number of parsing processes; 1 = serial; default 2
 MAX_LISTED_SKIPS = 20  # printed summary lists this many skipped files, then counts the rest
 
@@ -235,7 +235,7 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
         out.dts.extend(res.dts)
         return cap is not None and len(out.scenarios) >= cap
 
-    if init is not None:  # in this process first: errors surface here, and forked workers inherit it
+    if init is not None:  # in this process first, so errors surface here (workers run it again)
         init(ctx)
     try:
         if workers > 1 and len(files) > min_parallel:
@@ -246,7 +246,10 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
             from concurrent.futures import ProcessPoolExecutor
 
             method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context(method), initializer=_worker_init,
+            mp_context = mp.get_context(method)
+            if method == "forkserver":  # the server imports the parser once; workers fork with it loaded
+                mp_context.set_forkserver_preload([fn.__module__])
+            with ProcessPoolExecutor(workers, mp_context=mp_context, initializer=_worker_init,
                                      initargs=(fn, ctx, on_error, init)) as pool:
                 bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
                 chunk = max(1, min(16, len(files) // (workers * 8)))

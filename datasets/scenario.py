@@ -161,7 +161,7 @@ def pack_scenarios(scenarios: list[Scenario]) -> dict[str, np.ndarray]:
     """Flatten scenarios into named arrays (ragged parts via offsets). Inverse: unpack_scenarios."""
     if not scenarios:
         return {"n": np.array(0)}
-    th, tf = scenarios[0].t_hist, scenarios[0].t_fut
+    th = scenarios[0].t_hist
     num_scales = max((s.lanes.num_scales for s in scenarios if s.lanes is not None), default=0)
     out: dict[str, Any] = {
         "n": np.array(len(scenarios)),

@@ -169,7 +169,8 @@ def test_vectorised_midlines_equal_one_at_a_time():
     left = [np.cumsum(rng.normal(size=(int(c), 2)), axis=0) + 3000.0 for c in rng.integers(2, 25, 40)]
     right = [np.cumsum(rng.normal(size=(int(c), 2)), axis=0) + 1500.0 for c in rng.integers(2, 25, 40)]
     left[0] = np.repeat(left[0][:1], len(left[0]), axis=0)  # a zero-length boundary
-    got, n = midlines(np.concatenate(left), [len(p) for p in left], np.concatenate(right), [len(p) for p in right])
+    interleaved = [p for pair in zip(left, right) for p in pair]
+    got, n = midlines(np.concatenate(interleaved), [len(p) for p in interleaved])
     want = [midline(a, b) for a, b in zip(left, right)]
     assert n.tolist() == [len(w) for w in want]
     np.testing.assert_allclose(got, np.concatenate(want), rtol=0, atol=1e-9)

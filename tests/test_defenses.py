@@ -177,7 +177,7 @@ def test_semi_supervised_terms_are_masked_by_their_own_label():
     se = ((torch.tensor([1.5, 2.0]) - p.extras["z_lon"][:2]) ** 2).mean()
     assert torch.allclose(base["semi_lon"], se)
     none = semi_supervised_loss(p, torch.full((4,), -1), torch.full((4,), float("nan")))
-    assert float(none["semi"]) == 0.0
+    assert float(none["semi"].detach()) == 0.0
 
 
 def test_flip_reweighting_multiplies_the_flipped_samples_terms():

@@ -53,3 +53,13 @@ def test_hugging_face_style_datasets_and_ours_import_side_by_side(tmp_path):
                          env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("ok")
+
+
+def test_dataset_adapters_do_not_load_torch():
+    # the worker processes that parse a split import only the adapters: torch would add about a
+    # second to each worker's start-up (and the plugin API still re-exports the dataset classes)
+    code = ("import sys, trajrobust.datasets.builtin, trajrobust.datasets.cache; "
+            "assert 'torch' not in sys.modules, 'torch was imported'; "
+            "import trajrobust.api as api, trajrobust.datasets.base as base; "
+            "assert api.DatasetOptions is base.DatasetOptions and api.register_dataset is base.register_dataset")
+    subprocess.run([sys.executable, "-c", code], check=True)

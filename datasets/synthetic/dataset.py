@@ -17,7 +17,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from trajrobust.api import Dataset, DatasetOptions, ScenarioSet, register_dataset
+from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet, register_dataset
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import LAT_NAMES
 from trajrobust.datasets.synthetic.generator import (GEN_VERSION, ROAD_MIX, WARMUP, generate, limits_of,
