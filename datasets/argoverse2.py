@@ -213,8 +213,10 @@ class _Point(msgspec.Struct, gc=False):  # z is not used
 class _LaneSegment(msgspec.Struct, gc=False):  # DATASETS.md; keys the adapter does not use are ignored
     id: int
     is_intersection: bool
-    left_lane_boundary: list[_Point]
-    right_lane_boundary: list[_Point]
+    # the boundaries stay raw JSON (checked for syntax only) until a lane without a centreline
+    # needs them: building their points would be most of the decoding time
+    left_lane_boundary: msgspec.Raw
+    right_lane_boundary: msgspec.Raw
     left_neighbor_id: int | None
     right_neighbor_id: int | None
     predecessors: list[int]
@@ -229,6 +231,8 @@ class _MapArchive(msgspec.Struct):
 # typed decoding checks the schema while it parses and builds no dict per point: about half the
 # time of a generic JSON parser plus a walk over its output
 _MAP_DECODER = msgspec.json.Decoder(_MapArchive)
+_SEGMENT_DECODER = msgspec.json.Decoder(_LaneSegment)
+_POINTS_DECODER = msgspec.json.Decoder(list[_Point])
 
 
 def _decode_map(map_path: Path) -> list[_LaneSegment]:
@@ -262,7 +266,7 @@ def _schema_error(map_path: Path, raw: bytes, exc: Exception) -> DatasetFormatEr
         return DatasetFormatError(map_path, None, "no 'lane_segments' object at the top level", kind="missing key")
     for key, seg in segs.items():
         try:
-            msgspec.convert(seg, _LaneSegment)
+            _SEGMENT_DECODER.decode(msgspec.json.encode(seg))
         except msgspec.ValidationError as e:
             lane = seg.get("id", key) if isinstance(seg, dict) else key
             return error(f"lane segment {lane}", str(e))
@@ -280,6 +284,13 @@ def _points(pts: list[_Point], map_path: Path, lane: int, key: str) -> np.ndarra
     return arr
 
 
+def _boundary(seg: _LaneSegment, key: str, map_path: Path) -> list[_Point]:
+    try:
+        return _POINTS_DECODER.decode(getattr(seg, key))
+    except msgspec.DecodeError as exc:  # ValidationError included
+        raise DatasetFormatError(map_path, None, f"lane segment {seg.id}: {key}: {exc}", kind="bad map") from None
+
+
 def _polylines(segs: list[_LaneSegment], map_path: Path) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """Concatenated (M, 2) points of each lane's ``centerline``, or of its two boundaries where it
     has none (in that order), the count per polyline, and which polylines start a boundary pair."""
@@ -289,14 +300,16 @@ def _polylines(segs: list[_LaneSegment], map_path: Path) -> tuple[np.ndarray, np
             lists.append(seg.centerline)
         else:
             pairs.append(len(lists))
-            lists += [seg.left_lane_boundary, seg.right_lane_boundary]
+            lists += [_boundary(seg, "left_lane_boundary", map_path), _boundary(seg, "right_lane_boundary", map_path)]
     counts = np.array([len(pts) for pts in lists], np.int64)
     flat = np.array([v for pts in lists for p in pts for v in (p.x, p.y)], np.float64).reshape(-1, 2)
     if (counts < 2).any() or not np.isfinite(flat).all():  # rare: find and name the culprit
+        i = 0
         for seg in segs:
             keys = ("centerline",) if seg.centerline else ("left_lane_boundary", "right_lane_boundary")
             for key in keys:
-                _points(getattr(seg, key), map_path, seg.id, key)
+                _points(lists[i], map_path, seg.id, key)
+                i += 1
     return flat, counts, pairs
 
 

@@ -489,9 +489,9 @@ def apollo_corrupt(path: Path, kind: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python tests/fixtures_real.py av2 DIR [--n 200] [--split train]``: a root of real-size
-    Argoverse 2 fixture scenarios (about 60 tracks x 110 steps, 150 lane segments), e.g. for
-    ``bench perf data --dataset argoverse2 --root DIR``."""
+    """``python tests/fixtures_real.py av2 DIR [--n 200] [--split train] [--centerline none]``: a
+    root of real-size Argoverse 2 fixture scenarios (about 60 tracks x 110 steps, 150 lane
+    segments), e.g. for ``bench perf data --dataset argoverse2 --root DIR``."""
     import argparse
 
     ap = argparse.ArgumentParser(description=main.__doc__)
@@ -500,8 +500,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--split", default="train")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--centerline", choices=["all", "none"], default="all",
+                    help="none: lanes with boundaries only, as in the released map archives")
     args = ap.parse_args(argv)
-    write_av2_root(args.root, args.split, args.n, seed=args.seed)
+    write_av2_root(args.root, args.split, args.n, seed=args.seed, centerline=args.centerline)
     print(f"wrote {args.n} Argoverse 2 fixture scenarios under {args.root / args.split}")
 
 

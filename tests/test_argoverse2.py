@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import warnings
@@ -287,6 +288,26 @@ def test_bad_map_json_and_missing_files(tmp_path):
     with pytest.raises(DatasetFormatError) as ei:
         a2.read_map(a.map_json, 2)
     assert ei.value.row == 2  # the JSON error's line
+
+
+@pytest.mark.parametrize("centerline, edit, problem", [
+    ("none", lambda seg: seg["left_lane_boundary"][1].update(x="east"), "left_lane_boundary: Expected `float`"),
+    ("none", lambda seg: seg["right_lane_boundary"].__delitem__(slice(1, None)), "right_lane_boundary has 1 point"),
+    ("all", lambda seg: seg.pop("successors"), "missing required field `successors`"),
+    ("all", lambda seg: seg.update(predecessors="none"), "Expected `array`, got `str`"),
+    ("all", lambda seg: seg["centerline"][0].pop("y"), "missing required field `y`"),
+])
+def test_bad_lane_segment_names_map_lane_and_problem(tmp_path, centerline, edit, problem):
+    root = tmp_path / "av2"
+    (sc,) = fx.write_av2_root(root, "train", 1, seed=11, centerline=centerline, **SMALL)
+    doc = json.loads(sc.map_json.read_text())
+    lane_id, seg = sorted(doc["lane_segments"].items())[2]
+    edit(seg)
+    sc.map_json.write_text(json.dumps(doc))
+    with pytest.raises(DatasetFormatError) as ei:
+        a2.read_map(sc.map_json, 2)
+    msg = str(ei.value)
+    assert sc.map_json.name in msg and f"lane segment {lane_id}" in msg and problem in msg, msg
 
 
 def test_skip_lists_malformed_and_counts_unusable(tmp_path, capsys):

@@ -54,11 +54,11 @@ def test_loss_decreases_on_a_fixed_batch():
     first = None
     for _ in range(30):
         loss = trajectory_loss(m(batch), batch.fut)["total"]
-        first = float(loss) if first is None else first
+        first = float(loss.detach()) if first is None else first
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.5 * first
+    assert float(loss.detach()) < 0.5 * first
 
 
 def test_paper_widths_match_lanegcn_size():
