@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
+from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.labels import headway_label, lateral_label
 from trajrobust.datasets.raw import (DatasetFormatError, FileResult, first_duplicate, list_files, parse_number,
                                      row_to_line)

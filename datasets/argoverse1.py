@@ -36,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
+from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.labels import headway_label, lateral_label
 from trajrobust.datasets.lanegraph import build_lane_graph
 from trajrobust.datasets.raw import (DatasetFormatError, FileResult, ParseOutcome, finite_or_error, first_duplicate,

@@ -32,8 +32,8 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.adapter import FileDataset
+from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.labels import headway_label, lateral_label
 from trajrobust.datasets.lanegraph import build_lane_graph_flat, links_to_pairs, midlines, turns_flat
 from trajrobust.datasets.ragged import offsets, ragged_arange
