@@ -209,11 +209,11 @@ def build_lane_graph_flat(pts: np.ndarray, npts: np.ndarray, pre_pairs: np.ndarr
     npts = np.asarray(npts, np.int64)
     pts = np.asarray(pts, np.float64)
     count = npts - 1  # segments per lane
-    first = np.cumsum(count) - count
+    first = offsets(count)
     n = int(count.sum())
     lane_of = np.repeat(np.arange(num_lanes), count)
     # segment j of lane i runs from point (pt_first[i] + j) to the next point
-    start_pt = (np.cumsum(npts) - npts)[lane_of] + (np.arange(n) - first[lane_of])
+    start_pt = offsets(npts)[lane_of] + (np.arange(n) - first[lane_of])
     p0, p1 = pts[start_pt], pts[start_pt + 1]
     ctrs, vecs = 0.5 * (p0 + p1), p1 - p0
     last = first + count - 1
