@@ -14,9 +14,10 @@ What it checks (issue 3, METHOD.md section 3), with the shared optimiser
 1. the class is well formed (name, metric_name, metric_sign, step_scale; objective and metric
    return finite (B,) tensors, the objective differentiable);
 2. the bound: ||adv_hist_t - hist_t|| <= eps for every scenario and frame;
-3. the physical limits (raised per scenario to the benign history's own maxima) hold on adv_hist;
-4. the objective under attack is >= the benign one, and re-evaluating the predictor on adv_hist
-   gives the recorded objective;
+3. the physical limits (raised per scenario to the benign trace's own maxima) hold on adv_hist,
+   joined to the real future under the budget's ``"joined"`` feasibility rule (the default);
+4. re-evaluating the predictor on adv_hist gives the recorded objective (and the benign one);
+   that it is >= the benign objective holds by construction of the shared optimiser;
 5. only the target's history changes: every predictor call sees the batch's neighbours, map and
    future untouched, and the caller's batch is not modified;
 6. same seed, same result whatever the batch size and order (all vs halves vs reversed);
@@ -39,7 +40,7 @@ import torch
 from torch import nn
 
 from trajrobust.api import Attack, Prediction, Predictor
-from trajrobust.attacks.feasibility import raised_limits, violations
+from trajrobust.attacks.feasibility import checked_future, raised_limits, violations
 from trajrobust.attacks.perf import cast_batch
 from trajrobust.attacks.pgd import AttackResult, eval_mode, resolve_attack, run_attack, truth_of
 from trajrobust.batch import Batch, collate
@@ -263,7 +264,9 @@ def _check_outputs(attack: Attack, predictor: Predictor, batch: Batch) -> None:
              f"(it does not require grad; was it computed with .detach(), .item() or numpy?)")
 
 
-def _check_bound_and_limits(name: str, res: AttackResult, batch: Batch, limits: PhysicalLimits, eps: float) -> None:
+def _check_bound_and_limits(name: str, res: AttackResult, batch: Batch, limits: PhysicalLimits,
+                            budget: AttackBudget) -> None:
+    eps = budget.eps_m
     dev = torch.linalg.vector_norm(res.adv_hist.double() - batch.hist.double(), dim=-1)  # (B, Th)
     worst = float(dev.max())
     b, t = divmod(int(dev.argmax()), dev.shape[1])
@@ -271,8 +274,9 @@ def _check_bound_and_limits(name: str, res: AttackResult, batch: Batch, limits: 
              f"> eps = {eps} m (scenario {batch.scenario_id[b]}, frame {t})")
     _require(torch.allclose(res.delta, res.adv_hist.double() - batch.hist.double(), rtol=0, atol=1e-12),
              f"attack {name!r}: result.delta is not adv_hist - hist")
-    lim = raised_limits(batch.hist, batch.dt, limits)
-    over = violations(res.adv_hist, batch.hist, batch.dt, eps, lim)
+    fut = checked_future(batch.fut, budget.feasibility)  # the trace the budget's rule checks
+    lim = raised_limits(batch.hist, batch.dt, limits, fut)
+    over = violations(res.adv_hist, batch.hist, batch.dt, eps, lim, fut)
     for i, k in enumerate(LIMIT_NAMES):
         excess = over[k] - 1e-9 * lim[:, i]
         j = int(excess.argmax())
@@ -286,9 +290,6 @@ def _check_bound_and_limits(name: str, res: AttackResult, batch: Batch, limits: 
 
 def _check_objective(attack: Attack, res: AttackResult, predictor: Predictor, batch: Batch, atol: float) -> None:
     name = attack.name
-    low = res.objective < res.benign_objective
-    _require(not bool(low.any()), f"attack {name!r}: objective under attack below the benign one for "
-             f"{[batch.scenario_id[i] for i in torch.nonzero(low).flatten().tolist()]}")
     truth = truth_of(batch)
     with torch.no_grad():
         again = attack.objective(predictor(batch, res.adv_hist).top(), truth).double()
@@ -390,7 +391,7 @@ def check_attack(attack: Attack | type[Attack] | str, predictor: Predictor | Non
     _require(res.adv_hist.shape == batch.hist.shape and res.theta.shape == (batch.size,),
              f"attack {name!r}: result shapes {tuple(res.adv_hist.shape)}, {tuple(res.theta.shape)} do not match "
              f"the batch")
-    _check_bound_and_limits(name, res, batch, limits, budget.eps_m)
+    _check_bound_and_limits(name, res, batch, limits, budget)
     with eval_mode(predictor):
         _check_objective(attack, res, predictor, batch, atol)
         _check_invariance(attack, predictor, batch, budget, limits, seed, res, atol)

@@ -7,12 +7,28 @@ histories goes through the finite differences of
 :func:`trajrobust.datasets.limits.motion_profile` in float64, and the largest passing theta per row
 is picked with one ``argmax``. There is no Python loop over thetas or rows.
 
-Checks on ``x = hist + theta * delta`` (the perturbed *observed* history only):
+Which trace is checked (``AttackBudget.feasibility``):
 
-- per-frame deviation ``||theta * delta_t|| <= eps`` (also on ``x - hist`` as the model receives it,
-  so a float32 input never exceeds eps through rounding);
-- speed, |lon_acc|, |lat_acc|, |lon_jerk|, |lat_jerk| within the limits, each limit raised per row
-  to the benign history's own maximum where that is higher (so theta = 0 is always feasible).
+- ``"joined"`` (the default, Zhang's rule: his ``hard_constraint`` receives the observed history
+  *and* the real future and perturbs the first frames): ``x = [hist + theta * delta, fut]``, so the
+  jump from the last perturbed point into the benign future counts;
+- ``"history"`` (ours, more permissive): ``x = hist + theta * delta`` alone; a rigid 1 m shift of
+  the history passes at theta = 1. ``golden_feasibility.json`` was computed under this rule.
+
+Checks on ``x``:
+
+- per-frame deviation ``||theta * delta_t|| <= eps`` on the history frames (also on ``x - hist``
+  as the model receives it, so a float32 input never exceeds eps through rounding);
+- speed, |lon_acc|, |lat_acc|, |lon_jerk|, |lat_jerk| within the limits over every frame of ``x``,
+  each limit raised per row to the benign trace's own maximum where that is higher (so theta = 0
+  is always feasible).
+
+Joined, the vectorised check looks at the history and the first :data:`FUTURE_FRAMES` future
+frames only: every finite difference further on spans benign future frames alone, which pass by
+construction (the limits are raised to the benign trace's maxima), so this is the whole-trace rule
+exactly (and a last-bit difference between two ways of computing a benign future value cannot
+fail a perturbation). ``tests/test_feasibility_joined.py`` checks both searches against an
+independent implementation that checks the literal whole trace.
 
 A row where no candidate passes gets theta = 0: the result counts a zero perturbation.
 :func:`feasible_theta_loop` is the same rule run as Zhang's code runs it (numpy, one candidate at a
@@ -30,6 +46,21 @@ from trajrobust.datasets.limits import LIMIT_NAMES, PhysicalLimits, motion_profi
 THETAS = torch.arange(100, 1, -1, dtype=torch.float64) / 100
 #: What the gradient step uses where no candidate passes (Zhang's last theta).
 FALLBACK_THETA = 0.01
+#: Future frames a finite difference that touches the history can reach (jerk spans 4 frames).
+FUTURE_FRAMES = 3
+#: The trace each feasibility rule checks (``AttackBudget.feasibility``).
+FEASIBILITY_RULES = ("joined", "history")
+
+
+def checked_future(fut: torch.Tensor | None, rule: str) -> torch.Tensor | None:
+    """The future that rule ``rule`` joins to the perturbed history (``None`` = history only)."""
+    if rule not in FEASIBILITY_RULES:
+        raise ValueError(f"unknown feasibility rule {rule!r}; valid: {', '.join(FEASIBILITY_RULES)}")
+    return fut if rule == "joined" else None
+
+
+def _joined(hist: torch.Tensor, fut: torch.Tensor | None) -> torch.Tensor:
+    return hist if fut is None else torch.cat([hist, fut.to(hist.dtype)], dim=-2)
 
 
 def motion_profile_torch(xy: torch.Tensor, dt: torch.Tensor | float) -> dict[str, torch.Tensor]:
@@ -60,25 +91,30 @@ def motion_profile_torch(xy: torch.Tensor, dt: torch.Tensor | float) -> dict[str
     }
 
 
-def raised_limits(hist: torch.Tensor, dt: torch.Tensor, limits: PhysicalLimits) -> torch.Tensor:
+def raised_limits(hist: torch.Tensor, dt: torch.Tensor, limits: PhysicalLimits,
+                  fut: torch.Tensor | None = None) -> torch.Tensor:
     """(N, 5) float64 limits per row (order of ``LIMIT_NAMES``): each limit raised to the benign
-    history's own maximum where that is higher, so the benign history (theta = 0) always passes."""
+    trace's own maximum where that is higher, so the benign trace (theta = 0) always passes.
+
+    The trace is the history, joined to ``fut`` (N, Tf, 2) when given (the ``"joined"`` rule)."""
     if hist.shape[-2] < 4:
         raise ValueError(f"feasibility needs at least 4 observed frames for jerk, got {hist.shape[-2]}")
-    prof = motion_profile_torch(hist.double(), dt.double())
+    prof = motion_profile_torch(_joined(hist.double(), fut), dt.double())
     base = torch.tensor([getattr(limits, k) for k in LIMIT_NAMES], dtype=torch.float64, device=hist.device)
     own = torch.stack([prof[k].amax(dim=-1) for k in LIMIT_NAMES], dim=-1)
     return torch.maximum(base, own)
 
 
 def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, eps: float,
-                   limits: torch.Tensor, thetas: torch.Tensor | None = None) -> torch.Tensor:
+                   limits: torch.Tensor, thetas: torch.Tensor | None = None,
+                   fut: torch.Tensor | None = None) -> torch.Tensor:
     """Largest theta in ``thetas`` (default :data:`THETAS`, descending) with ``hist + theta * delta``
-    feasible.
+    (joined to ``fut`` when given) feasible.
 
     hist, delta: (N, T, 2) in the model's dtype (the perturbed candidates are formed in that dtype,
     exactly as the model will receive them, then checked in float64); dt: (N,); limits: (N, 5)
-    from :func:`raised_limits`. Returns (N,) float64, 0 where no candidate passes.
+    from :func:`raised_limits` (of the same trace); fut: (N, Tf, 2) or None (history only).
+    Returns (N,) float64, 0 where no candidate passes.
 
     Same rule as :func:`motion_profile_torch` compared with the limits, written to be cheap (it runs
     every attack iteration on rows x 99 candidates x frames): differences are not divided by dt,
@@ -107,6 +143,11 @@ def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, ep
     ok = (th[None, :, None] * dn[:, None, :] <= eps).all(-1)
     ex, ey = xs - hx.double()[:, None], ys - hy.double()[:, None]
     ok &= (ex * ex + ey * ey <= eps * eps).all(-1)
+    if fut is not None:  # the benign future frames a difference from the history reaches
+        f = fut[:, :FUTURE_FRAMES].double()
+        n_c = xs.shape[1]
+        xs = torch.cat([xs, f[:, None, :, 0].expand(-1, n_c, -1)], dim=-1)
+        ys = torch.cat([ys, f[:, None, :, 1].expand(-1, n_c, -1)], dim=-1)
     dt = dt.double()
     sc = torch.stack([dt, dt * dt, dt * dt, dt ** 3, dt ** 3], -1) * limits  # limits in per-frame units
     sq = (sc * sc)[:, None, None, :]  # (N, 1, 1, 5)
@@ -114,11 +155,15 @@ def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, ep
     ax, ay = vx[..., 1:] - vx[..., :-1], vy[..., 1:] - vy[..., :-1]
     jx, jy = ax[..., 1:] - ax[..., :-1], ay[..., 1:] - ay[..., :-1]
     v2 = vx * vx + vy * vy  # (N, C, T-1)
-    bad = v2 > sq[..., 0]  # per frame; one reduction over frames at the end
+    # differences starting at frame >= T_hist span benign future frames only: they pass by
+    # construction, and are not re-checked (a rounding difference must not fail the benign future)
+    n_hist = hist.shape[1]
+    bad = v2[..., :n_hist] > sq[..., 0]  # per frame; one reduction over frames at the end
     # u = v / max(|v|, 1e-9 m/s) as in motion_profile: the same floor, per frame
     w2_all = torch.maximum(v2, ((1e-9 * dt) ** 2)[:, None, None])
     for qx, qy, lon, lat in ((ax, ay, 1, 2), (jx, jy, 3, 4)):
-        n_q = qx.shape[-1]
+        n_q = min(qx.shape[-1], n_hist)
+        qx, qy = qx[..., :n_q], qy[..., :n_q]
         ux, uy, w2 = vx[..., :n_q], vy[..., :n_q], w2_all[..., :n_q]
         b = bad[..., :n_q]
         b |= (ux * qx + uy * qy).square() > sq[..., lon] * w2
@@ -129,13 +174,15 @@ def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, ep
 
 
 def feasible_theta_loop(hist: np.ndarray, delta: np.ndarray, dt: float, eps: float,
-                        limits: np.ndarray) -> float:
+                        limits: np.ndarray, fut: np.ndarray | None = None) -> float:
     """Zhang's ``hard_constraint`` as his code runs it: one row, one theta after another from 1.00
-    down, :func:`trajrobust.datasets.limits.motion_profile` on each, stop at the first that passes.
+    down, :func:`trajrobust.datasets.limits.motion_profile` on each (of the perturbed history joined
+    to ``fut`` when given; as in :func:`feasible_theta`, differences that start in the future are
+    benign and not re-checked), stop at the first that passes.
 
     The reference path of the benchmark (``run_attack(..., restarts_batched=False)``). hist, delta:
     (T, 2) numpy arrays in the model's dtype (candidates formed in it, as in :func:`feasible_theta`);
-    limits: (5,) raised limits. Returns 0.0 where none passes.
+    limits: (5,) raised limits; fut: (Tf, 2) or None. Returns 0.0 where none passes.
     """
     hist64, delta64 = hist.astype(np.float64), delta.astype(np.float64)
     dn = np.sqrt(delta64[:, 0] * delta64[:, 0] + delta64[:, 1] * delta64[:, 1])
@@ -145,22 +192,26 @@ def feasible_theta_loop(hist: np.ndarray, delta: np.ndarray, dt: float, eps: flo
         x = (hist + hist.dtype.type(th) * delta).astype(np.float64)
         if (((x - hist64) ** 2).sum(-1) > eps * eps).any():
             continue
+        if fut is not None:  # as the vectorised search: what a difference from the history reaches
+            x = np.concatenate([x, fut[:FUTURE_FRAMES].astype(np.float64)], axis=0)
         prof = motion_profile(x, dt)
-        if all((prof[k] <= limits[i]).all() for i, k in enumerate(LIMIT_NAMES)):
+        n = hist.shape[0]  # differences starting in the future are benign and pass by construction
+        if all((prof[k][:n] <= limits[i]).all() for i, k in enumerate(LIMIT_NAMES)):
             return th
     return 0.0
 
 
 def violations(xy: torch.Tensor, hist: torch.Tensor, dt: torch.Tensor, eps: float,
-               limits: torch.Tensor) -> dict[str, torch.Tensor]:
+               limits: torch.Tensor, fut: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Per row, how far ``xy`` (N, T, 2) exceeds each check (<= 0 means it passes), float64.
 
     For reports and the contract suite: ``deviation`` is max_t ||xy_t - hist_t|| - eps and each
-    kinematic entry is max over frames of the quantity minus its (raised) limit.
+    kinematic entry is max over frames (of ``xy`` joined to ``fut`` when given) of the quantity
+    minus its (raised) limit.
     """
     xy64, hist64 = xy.double(), hist.double()
     out = {"deviation": torch.linalg.vector_norm(xy64 - hist64, dim=-1).amax(-1) - eps}
-    prof = motion_profile_torch(xy64, dt.double())
+    prof = motion_profile_torch(_joined(xy64, fut), dt.double())
     for i, name in enumerate(LIMIT_NAMES):
         out[name] = prof[name].amax(-1) - limits[:, i]
     return out

@@ -1,25 +1,34 @@
-"""The shared attack optimiser: Zhang et al.'s gradient ascent with theta scaling, batched.
+"""The shared attack optimiser, batched: a projected gradient ascent (default) or Zhang et al.'s
+literal rule (``AttackBudget.optimizer``).
 
 Zhang et al., CVPR 2022 (https://arxiv.org/abs/2201.05057), code AdvTrajectoryPrediction,
 ``prediction/attack/gradient.py`` (``GradientAttacker.run``); METHOD.md section 3 is the authority.
 Per restart r of a scenario (a "row"), for up to ``budget.iterations`` iterations:
 
 1. theta = largest of {1.00, ..., 0.02} with ``hist + theta * delta`` feasible
-   (:mod:`trajrobust.attacks.feasibility`); none passes -> the result counts theta = 0, the step
-   below uses 0.01 (Zhang's last value).
-2. objective J = ``attack.objective(predictor(batch, hist + theta * delta).top(), truth)`` with theta
-   a constant, so dJ/d(delta) = theta * dJ/d(input).
+   (:mod:`trajrobust.attacks.feasibility`; by default joined to the real future, Zhang's rule).
+2. ``zhang``: none passes -> the result counts theta = 0 and the step below uses 0.01 (Zhang's last
+   value); J is evaluated at ``hist + theta * delta`` with theta a constant, so dJ/d(delta) =
+   theta * dJ/d(input) and the stored delta keeps its infeasible part.
+   ``projected`` (ours): the stored perturbation becomes the applied one, delta <- theta * delta
+   (none passes -> the last feasible one), and J is evaluated at ``hist + delta`` itself.
 3. best tracking: the row's counted objective (J where feasible, else the benign objective, since a
    zero perturbation is what counts) replaces the row's best when strictly larger.
-4. delta <- delta + step * grad (raw gradient; its sign with ``budget.sign_gradient``), with
-   step = ``budget.step * attack.step_scale``.
+4. the step. ``zhang``: delta <- delta + step * grad (raw gradient; its sign with
+   ``budget.sign_gradient``), step = ``budget.step * attack.step_scale``. ``projected``: the
+   gradient (or its sign) is smoothed by :func:`step_smoother` (what the jerk limits would scale
+   away is damped before it costs theta), scaled so that its most-moved frame moves ``step_m``
+   metres (scale-free: a defense with small input gradients gets the same steps), added, and
+   each frame clipped to the bound; a row that has not improved for ``halve_after`` iterations
+   halves its step and goes back to its best perturbation (APGD's rule).
 5. the row stops when its own best J (as evaluated, like Zhang's ``local_best_loss``; at theta 0.01
    where nothing passed, so an infeasible restart that still gains can move on) has not improved
    for more than ``budget.patience`` iterations, or when sum |grad| < ``budget.min_grad_sum``.
 
-delta starts uniformly in [-eps, eps]^2 per frame, drawn from a generator keyed by
-(seed, scenario id, restart), so neither batch size nor order changes a result. The best over
-restarts is the first restart reaching the largest best (as Zhang's sequential loop keeps it).
+Starts come from a generator keyed by (seed, scenario id, restart), so neither batch size nor order
+changes a result: ``zhang`` uniform in [-eps, eps]^2 per frame; ``projected`` zero for restart 0 and
+smoothed draws at half the bound for the others (:func:`smooth_starts`). The best over restarts is
+the first restart reaching the largest best (as Zhang's sequential loop keeps it).
 
 Batching: all rows (scenarios x restarts) go through the predictor together; stopped rows are
 dropped from the forward pass (the batch is re-selected only when the active set changes) and
@@ -34,12 +43,14 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
+from functools import lru_cache
 from typing import Callable, Iterator, Sequence
 
 import torch
 
 from trajrobust.api import Attack, Predictor
-from trajrobust.attacks.feasibility import FALLBACK_THETA, feasible_theta, feasible_theta_loop, raised_limits
+from trajrobust.attacks.feasibility import (FALLBACK_THETA, FUTURE_FRAMES, checked_future, feasible_theta,
+                                           feasible_theta_loop, raised_limits)
 from trajrobust.batch import Batch
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.hashing import stable_hash
@@ -137,6 +148,72 @@ def random_starts(scenario_ids: Sequence[str], restarts: Sequence[int], t_hist: 
     return (out * (2 * eps) - eps).to(device)
 
 
+@lru_cache(maxsize=32)
+def _smoother64(t_hist: int, frames: float, joined: bool) -> torch.Tensor:
+    n = t_hist + (FUTURE_FRAMES if joined else 0)
+    d3 = torch.zeros((n - 3, n), dtype=torch.float64)
+    for i in range(n - 3):
+        d3[i, i:i + 4] = torch.tensor([-1.0, 3.0, -3.0, 1.0], dtype=torch.float64)
+    d3 = d3[:, :t_hist]  # the future frames are not perturbed: they only anchor the end
+    return torch.linalg.inv(torch.eye(t_hist, dtype=torch.float64) + frames ** 6 * d3.T @ d3)
+
+
+def step_smoother(t_hist: int, frames: float, joined: bool, dtype: torch.dtype = torch.float64,
+                  device: torch.device | str = "cpu") -> torch.Tensor:
+    """(Th, Th) matrix M = (I + l^6 D^T D)^-1 that the projected optimiser applies to each gradient.
+
+    D is the third difference (jerk) of the checked trace with respect to the perturbed frames; for
+    the joined rule the trace continues into :data:`FUTURE_FRAMES` unperturbed future frames, so a
+    step fades out towards the last observed frame instead of jumping into the real future. M is
+    symmetric positive definite, so ``M g`` is still an ascent direction; it damps what the jerk
+    limits would scale away (frequencies above about 1 / l per frame, l = ``frames``) and leaves
+    shifts and ramps alone. ``frames = 0`` gives the identity (the raw gradient).
+    """
+    if frames <= 0:
+        return torch.eye(t_hist, dtype=dtype, device=device)
+    return _smoother64(int(t_hist), float(frames), bool(joined)).to(dtype=dtype, device=device)
+
+
+def smooth_starts(scenario_ids: Sequence[str], restarts: Sequence[int], t_hist: int, budget: AttackBudget,
+                  seed: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """(rows, Th, 2) float64 starts of the projected optimiser: zero for restart 0; for the others
+    the keyed box draw of :func:`random_starts` smoothed by :func:`step_smoother` and scaled so the
+    most-moved frame sits at eps / 2 (smooth enough that the limits keep most of it)."""
+    eps = float(budget.eps_m)
+    out = random_starts(scenario_ids, restarts, t_hist, eps, seed)
+    m = step_smoother(t_hist, max(float(budget.smooth_frames), 2.0), budget.feasibility == "joined")
+    out = torch.einsum("ts,rsc->rtc", m, out)
+    peak = torch.linalg.vector_norm(out, dim=-1).amax(-1).clamp_min(1e-12)
+    out = out * (0.5 * eps / peak)[:, None, None]
+    out[torch.as_tensor(list(restarts)) == 0] = 0.0
+    return out.to(device)
+
+
+def restart_starts(scenario_ids: Sequence[str], restarts: Sequence[int], t_hist: int, budget: AttackBudget,
+                   seed: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """The starts of the budget's optimiser: box draws (``zhang``) or :func:`smooth_starts`."""
+    if budget.optimizer == "zhang":
+        return random_starts(scenario_ids, restarts, t_hist, budget.eps_m, seed, device)
+    return smooth_starts(scenario_ids, restarts, t_hist, budget, seed, device)
+
+
+def clip_frames(delta: torch.Tensor, eps: float, hist: torch.Tensor | None = None) -> torch.Tensor:
+    """Each frame's displacement projected onto the disc of radius eps (the per-frame bound).
+
+    With ``hist`` the radius is eps less a rounding margin (a few units in the last place of the
+    history's coordinates, at least 1 nm): a frame clipped to exactly eps would sit on the bound,
+    where the last bit of ``hist + delta`` decides the deviation check and a projected step would
+    lose 1 % of theta to rounding (or two equal computations in different batch shapes disagree).
+    """
+    radius = torch.full(delta.shape[:-2], float(eps), dtype=torch.float64, device=delta.device)
+    if hist is not None:
+        scale = 1.0 + hist.detach().abs().amax(dim=(-1, -2)).double()
+        radius = radius - torch.clamp(8 * torch.finfo(hist.dtype).eps * scale, min=1e-9)
+    n = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
+    factor = torch.clamp(radius[..., None, None].to(delta.dtype) / n.clamp_min(1e-30), max=1.0)
+    return delta * factor
+
+
 def _modules(predictor: object) -> list[torch.nn.Module]:
     if isinstance(predictor, torch.nn.Module):
         return [predictor]
@@ -179,14 +256,20 @@ class _Rows:
     iterations: torch.Tensor  # (R,) long
 
 
-ThetaFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, float, torch.Tensor], torch.Tensor]
+ThetaFn = Callable[..., torch.Tensor]  # (hist, delta, dt, eps, limits, fut=None) -> (N,) theta
+
+
+def _theta_vectorised(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, eps: float,
+                      lim: torch.Tensor, fut: torch.Tensor | None = None) -> torch.Tensor:
+    return feasible_theta(hist, delta, dt, eps, lim, fut=fut)
 
 
 def _theta_loop(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, eps: float,
-                lim: torch.Tensor) -> torch.Tensor:
+                lim: torch.Tensor, fut: torch.Tensor | None = None) -> torch.Tensor:
     """:func:`feasible_theta_loop` (Zhang's sequential search) row by row, for the reference path."""
     h, d, t, L = hist.cpu().numpy(), delta.cpu().numpy(), dt.cpu().tolist(), lim.cpu().numpy()
-    out = [feasible_theta_loop(h[i], d[i], t[i], eps, L[i]) for i in range(h.shape[0])]
+    f = [None] * h.shape[0] if fut is None else list(fut.cpu().numpy())
+    out = [feasible_theta_loop(h[i], d[i], t[i], eps, L[i], f[i]) for i in range(h.shape[0])]
     return torch.tensor(out, dtype=torch.float64, device=hist.device)
 
 
@@ -205,24 +288,33 @@ def _own_size(one: Batch) -> Batch:
 
 def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Truth, attack: Attack,
               budget: AttackBudget, lim: torch.Tensor, benign: torch.Tensor, delta0: torch.Tensor,
-              theta_fn: ThetaFn = feasible_theta) -> _Rows:
+              fut: torch.Tensor | None = None, theta_fn: ThetaFn = _theta_vectorised) -> _Rows:
     """Gradient ascent for independent rows; row i attacks scenario ``scen[i]`` of ``batch``.
 
-    lim (R, 5) raised limits and benign (R,) objective per row; delta0 (R, Th, 2) random starts;
-    ``theta_fn`` the theta search (vectorised, or Zhang's loop for the reference path).
+    lim (R, 5) raised limits and benign (R,) objective per row; delta0 (R, Th, 2) starts; fut
+    (R, Tf, 2) the future the feasibility check joins (None = history only); ``theta_fn`` the theta
+    search (vectorised, or Zhang's loop for the reference path). ``budget.optimizer`` picks the
+    rule (module docstring): ``zhang`` steps the unscaled delta and evaluates hist + theta * delta;
+    ``projected`` stores the applied theta * delta and evaluates it as it is.
     """
     dtype = batch.hist.dtype
     hist = batch.hist[scen]
     dt = batch.dt[scen].double()
-    n_rows = scen.shape[0]
+    n_rows, dev = scen.shape[0], hist.device
+    projected = budget.optimizer == "projected"
     step = float(budget.step) * float(attack.step_scale)
     delta = delta0.to(dtype).clone()
     best = _Rows(objective=benign.clone(), theta=torch.zeros_like(benign), adv_hist=hist.clone(),
-                 found=torch.zeros(n_rows, dtype=torch.bool, device=hist.device),
-                 iterations=torch.zeros(n_rows, dtype=torch.long, device=hist.device))
+                 found=torch.zeros(n_rows, dtype=torch.bool, device=dev),
+                 iterations=torch.zeros(n_rows, dtype=torch.long, device=dev))
     local_best = torch.full_like(benign, -torch.inf)
-    stall = torch.zeros(n_rows, dtype=torch.long, device=hist.device)
-    active = torch.arange(n_rows, device=hist.device)
+    stall = torch.zeros(n_rows, dtype=torch.long, device=dev)
+    if projected:  # per-row step size, last feasible applied perturbation, best one of the row
+        smoother = step_smoother(hist.shape[1], budget.smooth_frames, fut is not None, dtype, dev)
+        step_m = torch.full((n_rows,), float(budget.step_m), dtype=torch.float64, device=dev)
+        applied_prev, theta_prev = torch.zeros_like(delta), torch.ones_like(benign)
+        best_delta, since = torch.zeros_like(delta), torch.zeros_like(stall)
+    active = torch.arange(n_rows, device=dev)
     sub = None
     for _ in range(int(budget.iterations)):
         if active.numel() == 0:
@@ -230,12 +322,21 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
         if sub is None:  # the active set changed: re-select once, not every iteration
             sub, t_sub = batch.select(scen[active]), truth.select(scen[active])
             h_sub, dt_sub, lim_sub, ben_sub = hist[active], dt[active], lim[active], benign[active]
+            f_sub = None if fut is None else fut[active]
             full = active.numel() == n_rows
         d = delta if full else delta[active]
         with torch.no_grad():
-            theta = theta_fn(h_sub, d, dt_sub, budget.eps_m, lim_sub)
+            theta = theta_fn(h_sub, d, dt_sub, budget.eps_m, lim_sub, f_sub)
         feasible = theta > 0
-        th_use = torch.where(feasible, theta, torch.full_like(theta, FALLBACK_THETA)).to(dtype)
+        if projected:  # project: the applied perturbation is what gets stored and stepped from
+            ok = feasible[:, None, None]
+            d = torch.where(ok, theta.to(dtype)[:, None, None] * d, applied_prev[active])
+            theta = torch.where(feasible, theta, theta_prev[active])
+            applied_prev[active], theta_prev[active] = d, theta
+            feasible = torch.ones_like(feasible)
+            th_use = torch.ones_like(theta, dtype=dtype)
+        else:
+            th_use = torch.where(feasible, theta, torch.full_like(theta, FALLBACK_THETA)).to(dtype)
         d_req = d.detach().requires_grad_(True)
         with torch.enable_grad():
             x = h_sub + th_use[:, None, None] * d_req
@@ -255,6 +356,8 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
                 best.theta[idx] = theta[better]
                 best.adv_hist[idx] = x.detach()[better]
                 best.found[idx] = True
+                if projected:
+                    best_delta[idx] = d[better]
             raw = obj.detach().double()  # what this restart optimises (at theta, or at 0.01)
             improved = raw > local_best[active]
             local_best[active] = torch.where(improved, raw, local_best[active])
@@ -262,15 +365,37 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
             best.iterations[active] += 1
             g_sum = grad.abs().sum(dim=(1, 2)).double()
             upd = grad.sign() if budget.sign_gradient else grad
-            if full:
-                delta = d + step * upd
+            if projected:
+                nxt = _projected_step(d, upd, smoother, step_m[active], budget.eps_m, h_sub)
+                since[active] = torch.where(improved, torch.zeros_like(since[active]), since[active] + 1)
+                halve = since[active] >= budget.halve_after  # stalled: halve the step, go back to the best
+                if bool(halve.any()):
+                    rows = active[halve]
+                    step_m[rows] = step_m[rows] / 2
+                    since[rows] = 0
+                    nxt[halve] = best_delta[rows]
             else:
-                delta[active] = d + step * upd
+                nxt = d + step * upd
+            if full:
+                delta = nxt
+            else:
+                delta[active] = nxt
             stop = (stall[active] > budget.patience) | (g_sum < budget.min_grad_sum)
             if bool(stop.any()):
                 active = active[~stop]
                 sub = None
     return best
+
+
+def _projected_step(d: torch.Tensor, upd: torch.Tensor, smoother: torch.Tensor, step_m: torch.Tensor,
+                    eps: float, hist: torch.Tensor) -> torch.Tensor:
+    """One step of the projected optimiser: the smoothed direction, scaled so that its most-moved
+    frame moves ``step_m`` metres (scale-free: the gradient's size does not matter), then each
+    frame clipped to the bound (the kinematic limits are left to the next theta search)."""
+    direction = torch.einsum("ts,rsc->rtc", smoother, upd)
+    peak = torch.linalg.vector_norm(direction, dim=-1).amax(-1).clamp_min(1e-30)
+    scale = torch.where(peak > 1e-30, step_m.to(d.dtype) / peak.to(d.dtype), torch.zeros_like(peak, dtype=d.dtype))
+    return clip_frames(d + scale[:, None, None] * direction, eps, hist)
 
 
 def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack] | str, budget: AttackBudget,
@@ -292,15 +417,17 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
         return _without_future(predictor, batch, attack, budget, limits, seed, truth, restarts_batched)
     b, r, th = batch.size, int(budget.restarts), batch.hist.shape[1]
     dev = batch.hist.device
-    lim = raised_limits(batch.hist, batch.dt, limits)  # (B, 5)
+    fut = checked_future(batch.fut, budget.feasibility)  # None under the history-only rule
+    lim = raised_limits(batch.hist, batch.dt, limits, fut)  # (B, 5)
     with eval_mode(predictor):
         if restarts_batched:
             with torch.no_grad():
                 benign = attack.objective(predictor(batch, batch.hist).top(), truth).double()
             scen = torch.arange(b, device=dev).repeat_interleave(r)
-            starts = random_starts([batch.scenario_id[i] for i in scen.tolist()], list(range(r)) * b, th,
-                                   budget.eps_m, seed, dev)
-            rows = _optimise(predictor, batch, scen, truth, attack, budget, lim[scen], benign[scen], starts)
+            starts = restart_starts([batch.scenario_id[i] for i in scen.tolist()], list(range(r)) * b, th,
+                                    budget, seed, dev)
+            rows = _optimise(predictor, batch, scen, truth, attack, budget, lim[scen], benign[scen], starts,
+                             None if fut is None else fut[scen])
         else:
             benign, parts = [], []
             for i in range(b):  # as Zhang's code: one scenario alone, its restarts in turn
@@ -309,10 +436,11 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
                     ben = attack.objective(predictor(one, one.hist).top(), t_one).double()
                 benign.append(ben)
                 zero = torch.zeros(1, dtype=torch.long, device=dev)
+                f_one = None if fut is None else fut[i:i + 1]
                 for k in range(r):
-                    start = random_starts([batch.scenario_id[i]], [k], th, budget.eps_m, seed, dev)
+                    start = restart_starts([batch.scenario_id[i]], [k], th, budget, seed, dev)
                     parts.append(_optimise(predictor, one, zero, t_one, attack, budget, lim[i:i + 1], ben, start,
-                                           theta_fn=_theta_loop))
+                                           f_one, theta_fn=_theta_loop))
             benign = torch.cat(benign)
             rows = _Rows(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Rows)})
     return _reduce(batch, rows, benign, b, r)

@@ -3,7 +3,7 @@
     bench run --defense ssat --train-attack ade --test-attack all      # train (or load) and evaluate
     bench list [datasets|attacks|defenses]                             # what is registered, and from where
     bench data inspect|export ...                                      # real dataset adapters
-    bench perf attack|data ...                                         # speed benchmarks
+    bench perf attack|strength|data ...                                # speed and strength benchmarks
     bench matrix / bench tables / bench leaderboard                    # the generalization matrix and tables
 
 Options every command shares: ``--device``, ``--cache-dir`` (env ``TRAJROBUST_CACHE``),
@@ -129,6 +129,14 @@ def format_result(result) -> str:
         lines.append("\nAttacked (seeded subset of the test split; benign / attacked)")
         lines.append(tabulate(rows, headers=["attack", "n", "ADE", "FDE", "lateral", "longitudinal", "success",
                                              "theta<1", "mean |theta*delta|", "s/scenario"]))
+    adversarial = [r for r in result.training if "train_success_rate" in r]
+    if adversarial:
+        rows = [[r["stage"], r["epoch"] + 1, f"{r['train_success_rate']:.2f}", f"{r.get('train_attack_deviation_m', float('nan')):.3f}",
+                 f"{r.get('train_total', float('nan')):.3f}", f"{r.get('val_ade', float('nan')):.3f}"] for r in adversarial]
+        lines.append("\nTrain-time attack (per epoch of this model's adversarial stages; success = share of the "
+                     "training batch the attack moved by more than tau)")
+        lines.append(tabulate(rows, headers=["stage", "epoch", "success", "mean |theta*delta|", "train loss",
+                                             "val ADE"]))
     lines.append(f"\nwall time {result.wall_seconds:.1f}s (training/loading {result.train_seconds:.1f}s)")
     return "\n".join(lines)
 
@@ -170,6 +178,7 @@ def _add_optional(sub, perf) -> None:
     from trajrobust import perfcli
 
     perfcli.add_perf_attack_parser(perf, _common)
+    perfcli.add_perf_strength_parser(perf, _common)
     try:
         from trajrobust import datacli
     except ImportError:

@@ -36,16 +36,50 @@ class ModelConfig:
         return asdict(self)
 
 
+OPTIMIZERS = ("projected", "zhang")
+FEASIBILITY = ("joined", "history")
+
+
 @dataclass(frozen=True)
 class AttackBudget:
+    """An attack's budget and optimiser (METHOD.md section 3; trajrobust.attacks.pgd).
+
+    ``optimizer``: ``"projected"`` (ours, the default: the applied theta x delta becomes the
+    stored perturbation after every step, zero / smooth starts, normalised smoothed steps of
+    ``step_m`` metres halved on stall) or ``"zhang"`` (Zhang et al.'s literal rule: raw gradient
+    times ``step``, box starts, theta only scales what the model sees). ``feasibility``:
+    ``"joined"`` (Zhang's: the perturbed history joined to the real future) or ``"history"``
+    (ours: the history alone, more permissive).
+    """
+
     iterations: int
     restarts: int
     eps_m: float = 1.0
-    step: float = 0.1  # divided by 10 for ade/fde (the attack's step_scale)
+    step: float = 0.1  # zhang: raw-gradient step, divided by 10 for ade/fde (the attack's step_scale)
     patience: int = 20  # a restart stops when its best has not improved for more than this
     min_grad_sum: float = 0.1  # ... or when sum |grad| falls below this
     sign_gradient: bool = False  # Madry's sign-PGD instead of Zhang's raw gradient (ours)
     subset: int | None = None  # attack a fixed seeded subset of the evaluation split (None = all)
+    optimizer: str = "projected"  # (ours) see the class docstring; "zhang" = the literal reference
+    feasibility: str = "joined"  # Zhang's rule; "history" = ours, history-only check
+    step_m: float = 0.5  # projected: first step, metres moved by the most-moved frame
+    halve_after: int = 2  # projected: halve the step after this many iterations without improvement
+    smooth_frames: float = 1.25  # projected: length scale (frames) of the step's smoothing; 0 = none
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"unknown attack optimizer {self.optimizer!r}; valid: {', '.join(OPTIMIZERS)}")
+        if self.feasibility not in FEASIBILITY:
+            raise ValueError(f"unknown feasibility rule {self.feasibility!r}; valid: {', '.join(FEASIBILITY)}")
+        if not (self.eps_m > 0):
+            raise ValueError(f"attack bound eps_m must be > 0 metres, got {self.eps_m!r}")
+        if self.restarts < 1 or self.iterations < 0:
+            raise ValueError(f"attack budget needs restarts >= 1 and iterations >= 0, got "
+                             f"restarts={self.restarts!r}, iterations={self.iterations!r}")
+        if not (self.step_m > 0) or self.halve_after < 1 or self.smooth_frames < 0:
+            raise ValueError(f"projected optimiser needs step_m > 0, halve_after >= 1, smooth_frames >= 0; got "
+                             f"step_m={self.step_m!r}, halve_after={self.halve_after!r}, "
+                             f"smooth_frames={self.smooth_frames!r}")
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)

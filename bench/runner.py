@@ -28,7 +28,7 @@ from trajrobust.predictor import DefendedPredictor
 from trajrobust.presets import Preset, apply_overrides, get_preset
 from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
 from trajrobust.runkey import RunSpec, run_key
-from trajrobust.train import FitContext
+from trajrobust.train import FitContext, read_epoch_logs
 
 PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
 DATASET_SPLITS = {"synthetic": ("train", "val", "test")}
@@ -92,6 +92,7 @@ class RunResult:
     limits: dict[str, float]
     exports: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     spec: RunSpec | None = None
+    training: list[dict[str, Any]] = field(default_factory=list)  # this model's per-epoch stage metrics
 
 
 class Runner:
@@ -255,7 +256,8 @@ class Runner:
                          train_attack=spec.train_attack, benign=summarise_benign(benign_rec), attacks=attacks,
                          records=pd.concat(recs, ignore_index=True), num_parameters=num_parameters(model),
                          wall_seconds=time.time() - t0, train_seconds=train_seconds,
-                         limits=test.limits.as_dict(), exports=exports, spec=spec)
+                         limits=test.limits.as_dict(), exports=exports, spec=spec,
+                         training=read_epoch_logs(self.cache_dir / "models" / run_key(spec, "model")))
 
 
 def hide_labels(s: ScenarioSet, fraction: float, seed: int) -> ScenarioSet:

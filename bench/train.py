@@ -7,6 +7,7 @@ loss to minimise) and any logged scalars; :func:`fit_stage` does the rest.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -23,6 +24,11 @@ from trajrobust.checkpoint import load_state, load_weights, save_state, save_wei
 from trajrobust.presets import AttackBudget, Preset
 
 StepFn = Callable[[torch.nn.Module, Batch, int], dict[str, torch.Tensor]]
+#: Per-epoch metrics of a stage, one JSON object a line, beside its checkpoints.
+EPOCH_LOG = "epochs.jsonl"
+#: The per-epoch figures printed after each epoch (all are logged): metric -> printed name.
+SHOWN = {"train_total": "train_total", "val_ade": "val_ade", "val_min_ade": "val_min_ade",
+         "train_success_rate": "attack_success", "train_attack_deviation_m": "attack_deviation_m"}
 
 
 @dataclass
@@ -123,13 +129,33 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
             with torch.no_grad():
                 metrics.update(eval_fn(model))
         ctx.log(stage, metrics, epoch)
-        shown = ", ".join(f"{k}={v:.3f}" for k, v in metrics.items() if k in ("train_total", "val_ade", "val_min_ade"))
+        stage_dir.mkdir(parents=True, exist_ok=True)
+        with (stage_dir / EPOCH_LOG).open("a") as fh:  # kept with the weights: bench run shows it later too
+            fh.write(json.dumps({"stage": stage, "epoch": epoch, **metrics}) + "\n")
+        shown = ", ".join(f"{SHOWN[k]}={v:.3f}" for k, v in metrics.items() if k in SHOWN)
         if ctx.progress:
             tqdm.write(f"[{stage}] epoch {epoch + 1}/{epochs}: {shown} ({metrics['epoch_seconds']:.0f}s)")
         save_state(last, {"model": model.state_dict(), "optim": {k: o.state_dict() for k, o in optimizers.items()},
                           "epoch": epoch})
     save_weights(model, final, {"stage": stage, "epochs": epochs})
     return model
+
+
+def read_epoch_logs(work_dir: Path) -> list[dict[str, Any]]:
+    """Every stage's per-epoch metrics under a model's folder, in the order they were trained (an
+    epoch logged twice, by a run killed before its checkpoint and then resumed, counts once: the
+    last)."""
+    rows: dict[tuple[str, int], dict[str, Any]] = {}
+    for path in sorted(Path(work_dir).glob(f"*/{EPOCH_LOG}"), key=lambda p: p.stat().st_mtime):
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{path}: line {n} is not JSON ({exc.msg}); delete the file to drop the log") from None
+            rows[(str(row.get("stage")), int(row.get("epoch", 0)))] = row
+    return list(rows.values())
 
 
 def val_metrics_fn(ctx: FitContext, predictor_of: Callable[[torch.nn.Module], Any]) -> Callable:

@@ -22,10 +22,17 @@ class AttackedBatch:
     adv_hist: torch.Tensor  # (B, Th, 2) the attack's best feasible history
     success: torch.Tensor  # (B,) bool
     pred_adv: Prediction  # prediction on adv_hist in eval mode (no grad)
+    deviation_m: torch.Tensor  # (B,) mean over frames of ||adv_hist - hist|| (the effective deviation)
 
     @property
     def success_rate(self) -> float:
         return float(self.success.float().mean())
+
+    def logged(self) -> dict[str, torch.Tensor]:
+        """The train-time attack's per-batch figures every adversarial step returns (averaged per
+        epoch by ``fit_stage``, logged to MLflow and printed): success rate, mean effective deviation."""
+        return {"success_rate": torch.tensor(self.success_rate),
+                "attack_deviation_m": self.deviation_m.double().mean().float()}
 
 
 def step_seed(seed: int, epoch: int, batch: Batch, salt: str = "") -> int:
@@ -54,4 +61,5 @@ def attack_training_batch(ctx: FitContext, model: torch.nn.Module, defense: Defe
         ma = ctx.train_attack.metric(pa.top().double(), truth)
         success = attack_success(ctx.train_attack, mb, ma, tau=tau_m) & batch.has_fut
     model.train(was_training)
-    return AttackedBatch(adv_hist=res.adv_hist.detach(), success=success, pred_adv=pa)
+    deviation = torch.linalg.vector_norm(res.delta, dim=-1).mean(-1)
+    return AttackedBatch(adv_hist=res.adv_hist.detach(), success=success, pred_adv=pa, deviation_m=deviation)

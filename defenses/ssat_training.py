@@ -128,7 +128,7 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
         idx = adv.success.nonzero(as_tuple=True)[0]
         zero = batch.hist.new_zeros(())
         if idx.numel() == 0:
-            return {"total": zero, "success_rate": zero, "flip_rate": zero}
+            return {"total": zero, "flip_rate": zero, **adv.logged()}
         gen = torch.Generator().manual_seed(step_seed(ctx.seed, epoch, batch, "prior"))
         hist = adv.adv_hist[idx]
         sub = batch.select(idx)
@@ -154,7 +154,7 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
                                   torch.ones_like(hist[:, 0, 0]))
         out = ssat_update(m, d_opt, sub, hist, opts, weights, gen)
         n_lab = int(labelled.sum())
-        out["success_rate"] = torch.tensor(adv.success_rate)
+        out.update(adv.logged())
         out["flip_rate"] = torch.tensor(float(flipped[: idx.numel()].sum()) / n_lab if n_lab else 0.0)
         return out
 

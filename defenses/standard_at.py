@@ -41,11 +41,10 @@ class StandardAT(Defense):
             adv = attack_training_batch(ctx, m, self, batch, epoch, self.tau)
             idx = adv.success.nonzero(as_tuple=True)[0]
             if idx.numel() == 0:
-                zero = batch.hist.new_zeros(())
-                return {"total": zero, "success_rate": zero}
+                return {"total": batch.hist.new_zeros(()), **adv.logged()}
             sub = batch.select(idx)
             loss = trajectory_loss(m(sub, adv.adv_hist[idx]), sub.fut, sub.has_fut, score_weight=m.cfg.score_weight)
-            return {**loss, "success_rate": torch.tensor(adv.success_rate)}
+            return {**loss, **adv.logged()}
 
         tc = ctx.preset.train
         return fit_stage(ctx, model, f"standard-at-{ctx.train_attack.name}", step, epochs=tc.adv_epochs,

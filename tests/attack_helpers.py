@@ -47,12 +47,15 @@ class ModelHolder:
         return self.model(batch, hist)
 
 
-def zhang_theta(hist: np.ndarray, delta: np.ndarray, dt: float, eps: float, limits: dict[str, float]) -> float:
-    """Zhang's ``hard_constraint`` loop as METHOD.md states it, one theta at a time (float64 numpy);
-    ``limits`` already raised to the benign history's maxima. 0.0 where nothing passes."""
+def zhang_theta(hist: np.ndarray, delta: np.ndarray, dt: float, eps: float, limits: dict[str, float],
+                fut: np.ndarray | None = None) -> float:
+    """Zhang's ``hard_constraint`` loop as METHOD.md states it, one theta at a time (float64 numpy),
+    on the perturbed history joined to ``fut`` (the whole trace) when given; ``limits`` already
+    raised to the benign trace's maxima. 0.0 where nothing passes."""
     for k in range(100, 1, -1):
         th = k / 100
-        prof = motion_profile(hist + th * delta, dt)
+        trace = hist + th * delta if fut is None else np.concatenate([hist + th * delta, fut])
+        prof = motion_profile(trace, dt)
         if (np.linalg.norm(th * delta, axis=1) <= eps).all() and all(
                 (prof[n] <= limits[n]).all() for n in LIMIT_NAMES):
             return th
@@ -63,12 +66,14 @@ def zhang_reference_attack(predictor, batch: Batch, attack: Attack, budget: Atta
                            seed: int) -> dict:
     """Literal transliteration of Zhang's ``GradientAttacker.run`` for a batch of ONE scenario, with
     METHOD.md's readings (no loss penalties, theta = 0 counted when infeasible, 0.01 for the step,
-    best feasible kept). Plain Python loops over restarts, iterations and thetas; float64."""
-    assert batch.size == 1
+    best feasible kept), under ``budget.feasibility``. Plain Python loops over restarts, iterations
+    and thetas; float64."""
+    assert batch.size == 1 and budget.optimizer == "zhang"
     truth = truth_of(batch)
     hist = batch.hist[0].double().numpy()
+    fut = batch.fut[0].double().numpy() if budget.feasibility == "joined" else None
     dt = float(batch.dt[0])
-    prof = motion_profile(hist, dt)
+    prof = motion_profile(hist if fut is None else np.concatenate([hist, fut]), dt)
     lim = {k: max(getattr(limits, k), float(prof[k].max())) for k in LIMIT_NAMES}
     with torch.no_grad():
         benign = float(attack.objective(predictor(batch, batch.hist).top(), truth)[0])
@@ -80,7 +85,7 @@ def zhang_reference_attack(predictor, batch: Batch, attack: Attack, budget: Atta
         for _ in range(budget.iterations):
             if not_improved > budget.patience:
                 break
-            theta = zhang_theta(hist, delta, dt, budget.eps_m, lim)
+            theta = zhang_theta(hist, delta, dt, budget.eps_m, lim, fut)
             th_use = theta if theta > 0 else 0.01
             d = torch.tensor(delta, dtype=torch.float64, requires_grad=True)
             x = torch.tensor(hist, dtype=torch.float64) + th_use * d

@@ -113,7 +113,7 @@ def test_standard_at_trains_only_on_successful_attacks(tmp_path, monkeypatch):
     def fake_attack(ctx_, model, defense, batch, epoch, tau=0.5):
         success = torch.tensor([i % 2 == 0 for i in range(batch.size)])
         adv = batch.hist + 0.3
-        return adversarial.AttackedBatch(adv, success, None)
+        return adversarial.AttackedBatch(adv, success, None, (adv - batch.hist).norm(dim=-1).mean(-1))
 
     monkeypatch.setattr("trajrobust.defenses.standard_at.attack_training_batch", fake_attack)
     d = DEFENSES.get("standard-at")()
@@ -231,7 +231,8 @@ def test_mixup_ratio_arithmetic(tmp_path, monkeypatch):
     def fake_attack(ctx_, model, defense, batch, epoch, tau=0.5):
         b = batch.size
         pred = type("P", (), {"extras": {"z_lat": torch.nn.functional.one_hot(torch.full((b,), 1), 3).float()}})()
-        return adversarial.AttackedBatch(batch.hist + delta, torch.tensor([True, True, True, False][:b]), pred)
+        return adversarial.AttackedBatch(batch.hist + delta, torch.tensor([True, True, True, False][:b]), pred,
+                                         torch.full((b,), delta))
 
     monkeypatch.setattr(ssat_training, "attack_training_batch", fake_attack)
     ctx = _ctx(tmp_path / "input", "ade")
@@ -263,7 +264,7 @@ def test_flip_weights_in_algorithm_1(tmp_path, monkeypatch):
     def fake_attack(ctx_, model, defense, batch, epoch, tau=0.5):
         b = batch.size
         pred = type("P", (), {"extras": {"z_lat": torch.nn.functional.one_hot(torch.full((b,), 1), 3).float()}})()
-        return adversarial.AttackedBatch(batch.hist, torch.ones(b, dtype=torch.bool), pred)
+        return adversarial.AttackedBatch(batch.hist, torch.ones(b, dtype=torch.bool), pred, torch.zeros(b))
 
     monkeypatch.setattr(ssat_training, "ssat_update", fake_update)
     monkeypatch.setattr(ssat_training, "attack_training_batch", fake_attack)
