@@ -93,8 +93,31 @@ class TrainConfig:
     lr_steps: tuple[int, ...] = ()  # epochs at which lr is divided by 10
     weight_decay: float = 0.0
     adv_epochs: int = 2  # adversarial fine-tuning epochs after the benign stage
-    adv_lr: float = 5e-4
     aae_benign_epochs: int = 2  # benign fine-tuning of the SSAT AAE head on a trained extractor
+    # (ours) every stage that starts from a trained model (adversarial training, augmentation, SSAT's
+    # AAE stage) starts at the rate the benign schedule ended at times this factor ...
+    finetune_lr_scale: float = 1.0
+    # ... and decays within the stage: "cosine" (per step, to 5 % of its start) or "constant"
+    finetune_decay: str = "cosine"
+    # (ours) SSAT's AAE stage: epochs in which only the new latent layers train (extractor and
+    # decoder, both starting from the trained LaneGCN, frozen), before all train jointly
+    aae_warmup_epochs: int = 1
+
+    def __post_init__(self) -> None:
+        if self.finetune_decay not in ("cosine", "constant"):
+            raise ValueError(f"train.finetune_decay must be 'cosine' or 'constant', not {self.finetune_decay!r}")
+        if not (self.finetune_lr_scale > 0):
+            raise ValueError(f"train.finetune_lr_scale must be > 0, got {self.finetune_lr_scale!r}")
+
+    @property
+    def final_lr(self) -> float:
+        """The rate the benign schedule ends at (lr divided by 10 at each step before the last epoch)."""
+        return float(self.lr) * 0.1 ** sum(1 for s in self.lr_steps if s < self.epochs)
+
+    @property
+    def finetune_lr(self) -> float:
+        """Start rate of every fine-tuning stage: ``final_lr * finetune_lr_scale``."""
+        return self.final_lr * float(self.finetune_lr_scale)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -124,12 +147,16 @@ class Preset:
         return replace(self, **kw)
 
 
+#: chosen on the quick validation split (README, "Fine-tuning schedules")
+FINETUNE_SCALE_QUICK = 5.0
+
 SMOKE = Preset(
     name="smoke",
     sizes={"train": 96, "val": 24, "test": 24},
     model=ModelConfig(width=16, num_scales=3, actor_blocks=(8, 16), map_layers=1, fusion_layers=1,
                       z_gauss_dim=4, aae_hidden=16),
-    train=TrainConfig(epochs=2, batch_size=16, lr=2e-3, adv_epochs=1, aae_benign_epochs=1),
+    train=TrainConfig(epochs=2, batch_size=16, lr=2e-3, adv_epochs=1, aae_benign_epochs=1, finetune_lr_scale=0.25,
+                      aae_warmup_epochs=0),
     eval_attack=AttackBudget(iterations=5, restarts=2, subset=16),
     train_attack=AttackBudget(iterations=2, restarts=1),
     eval_batch_size=32, torch_threads=1,
@@ -141,8 +168,8 @@ QUICK = Preset(
     sizes={"train": 2400, "val": 200, "test": 300},
     model=ModelConfig(width=32, num_scales=4, actor_blocks=(16, 32), map_layers=2, fusion_layers=1,
                       z_gauss_dim=16, aae_hidden=64),
-    train=TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=2, adv_lr=5e-4,
-                      aae_benign_epochs=5),
+    train=TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=2, aae_benign_epochs=5,
+                      finetune_lr_scale=FINETUNE_SCALE_QUICK),
     eval_attack=AttackBudget(iterations=20, restarts=2, subset=80),
     train_attack=AttackBudget(iterations=3, restarts=1),
     eval_batch_size=80, torch_threads=2,
@@ -153,8 +180,8 @@ PAPER = Preset(
     name="paper",
     sizes={"train": None, "val": None, "test": None},
     model=ModelConfig(),  # LaneGCN's published widths
-    train=TrainConfig(epochs=36, batch_size=32, lr=1e-3, lr_steps=(32,), adv_epochs=6, adv_lr=1e-4,
-                      aae_benign_epochs=6),
+    train=TrainConfig(epochs=36, batch_size=32, lr=1e-3, lr_steps=(32,), adv_epochs=6, aae_benign_epochs=6,
+                      finetune_lr_scale=1.0),  # starts at 1e-4, the rate its benign schedule ends at
     eval_attack=AttackBudget(iterations=100, restarts=10, subset=2000),  # Zhang et al.'s settings
     train_attack=AttackBudget(iterations=10, restarts=1),
     eval_batch_size=64, torch_threads=8,

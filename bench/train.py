@@ -70,24 +70,62 @@ def batches(scenarios: ScenarioSet, batch_size: int, num_scales: int, *, shuffle
         yield idx, collate([scenarios.scenarios[j] for j in idx], num_scales=num_scales).to(device)
 
 
+@dataclass
+class ParamGroup:
+    """Parameters trained at their own start rate; frozen (rate 0) for the stage's first
+    ``frozen_epochs`` epochs (e.g. a pretrained extractor while new layers warm up)."""
+
+    params: list
+    lr: float
+    frozen_epochs: int = 0
+
+
+def lr_factor(schedule: str, epoch: int, step: int, n_batches: int, epochs: int,
+              lr_steps: tuple[int, ...] = ()) -> float:
+    """The multiplier of every start rate at (epoch, step): ``"step"`` divides by 10 at each epoch
+    of ``lr_steps``; ``"cosine"`` decays per step from 1 to 5 % over the stage; ``"constant"`` is 1."""
+    if schedule == "step":
+        return 0.1 ** sum(epoch >= s for s in lr_steps)
+    if schedule == "constant":
+        return 1.0
+    if schedule == "cosine":
+        t = (epoch * n_batches + step) / max(epochs * n_batches, 1)
+        return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * t))
+    raise ValueError(f"unknown learning-rate schedule {schedule!r}; valid: step, cosine, constant")
+
+
+def finetune(ctx: FitContext) -> dict[str, Any]:
+    """``fit_stage`` arguments of a stage that starts from a trained model: the preset's fine-tuning
+    start rate (tied to where the benign schedule ended) and its decay."""
+    tc = ctx.preset.train
+    return {"lr": tc.finetune_lr, "schedule": tc.finetune_decay}
+
+
 def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: StepFn, *, epochs: int,
               lr: float, lr_steps: tuple[int, ...] = (), params: list | None = None,
+              groups: list[ParamGroup] | None = None, schedule: str = "step",
               extra_optimizers: dict[str, torch.optim.Optimizer] | None = None,
               eval_fn: Callable[[torch.nn.Module], dict[str, float]] | None = None) -> torch.nn.Module:
     """Train ``model`` for ``epochs`` with checkpoints in ``ctx.work_dir/stage``; resumable.
 
-    The final weights land in ``<stage>/final.safetensors``; when it exists the stage is done and
-    is loaded, not retrained. Each epoch ends with ``<stage>/last.pt`` (weights, optimisers,
-    epoch): an interrupted run resumes from the epoch after it.
+    ``params`` (default all) train at ``lr``, or ``groups`` each at its own rate; every rate (also
+    the extra optimisers') follows ``schedule`` (:func:`lr_factor`). The final weights land in
+    ``<stage>/final.safetensors``; when it exists the stage is done and is loaded, not retrained.
+    Each epoch ends with ``<stage>/last.pt`` (weights, optimisers, epoch): an interrupted run
+    resumes from the epoch after it.
     """
     stage_dir = ctx.work_dir / stage
     final = stage_dir / "final.safetensors"
     if final.exists():
         return load_weights(model, final, ctx.device)
-    params = list(model.parameters()) if params is None else params
-    opt = torch.optim.Adam(params, lr=lr, weight_decay=ctx.preset.train.weight_decay)
+    if groups is None:
+        groups = [ParamGroup(list(model.parameters()) if params is None else list(params), lr)]
+    params = [p for g in groups for p in g.params]
+    opt = torch.optim.Adam([{"params": g.params, "lr": g.lr} for g in groups],
+                           weight_decay=ctx.preset.train.weight_decay)
     optimizers = {"main": opt, **(extra_optimizers or {})}
     base_lrs = {k: [g["lr"] for g in o.param_groups] for k, o in optimizers.items()}  # before any resume
+    frozen = {"main": [g.frozen_epochs for g in groups]}
     start = 0
     last = stage_dir / "last.pt"
     if last.exists():
@@ -99,18 +137,24 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
         tqdm.write(f"[{stage}] resuming after epoch {start} of {epochs} from {last}")
     bs = ctx.preset.train.batch_size
     n_batches = math.ceil(len(ctx.train_set) / bs)
-    for epoch in range(start, epochs):
-        factor = 0.1 ** sum(epoch >= s for s in lr_steps)
+    def set_rates(epoch: int, step: int) -> None:
+        factor = lr_factor(schedule, epoch, step, n_batches, epochs, lr_steps)
         for name, o in optimizers.items():
-            for g, base in zip(o.param_groups, base_lrs[name]):
-                g["lr"] = base * factor
+            for i, (g, base) in enumerate(zip(o.param_groups, base_lrs[name])):
+                held = epoch < frozen.get(name, [0] * len(base_lrs[name]))[i]
+                g["lr"] = 0.0 if held else base * factor
+
+    for epoch in range(start, epochs):
+        set_rates(epoch, 0)
         model.train()
         sums: dict[str, float] = {}
         t0 = time.time()
         bar = tqdm(batches(ctx.train_set, bs, ctx.num_scales, shuffle_seed=ctx.seed * 1000 + epoch,
                            device=ctx.device), total=n_batches, desc=f"{stage} epoch {epoch + 1}/{epochs}",
                    leave=False, disable=not ctx.progress, mininterval=1.0)
-        for _, batch in bar:
+        for i_batch, (_, batch) in enumerate(bar):
+            if schedule == "cosine":
+                set_rates(epoch, i_batch)
             with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=ctx.amp and ctx.device.type == "cuda"):
                 out = step_fn(model, batch, epoch)
             loss = out["total"]

@@ -20,7 +20,7 @@ from trajrobust.defenses.adversarial import step_seed
 from trajrobust.defenses.transforms import augmented_loss, feasible_perturbation
 from trajrobust.model.lanegcn import frame_from_history, to_local, to_world
 from trajrobust.predictor import DefendedPredictor
-from trajrobust.train import FitContext, batches, fit_stage, val_metrics_fn
+from trajrobust.train import FitContext, batches, finetune, fit_stage, val_metrics_fn
 
 
 class TrajectoryAE(nn.Module):
@@ -86,5 +86,5 @@ class DataAug(Defense):
             return augmented_loss(m, batch, applied, use)
 
         tc = ctx.preset.train
-        return fit_stage(ctx, model, "data-aug", step, epochs=tc.adv_epochs, lr=tc.adv_lr,
+        return fit_stage(ctx, model, "data-aug", step, epochs=tc.adv_epochs, **finetune(ctx),
                          eval_fn=val_metrics_fn(ctx, lambda mm: DefendedPredictor(mm, self)))

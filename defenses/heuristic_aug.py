@@ -18,7 +18,7 @@ from trajrobust.api import Defense, register_defense
 from trajrobust.defenses.adversarial import step_seed
 from trajrobust.defenses.transforms import augmented_loss, feasible_perturbation, smooth_random_curves
 from trajrobust.predictor import DefendedPredictor
-from trajrobust.train import FitContext, fit_stage, val_metrics_fn
+from trajrobust.train import FitContext, finetune, fit_stage, val_metrics_fn
 
 
 @register_defense
@@ -48,5 +48,5 @@ class HeuristicAug(Defense):
             return augmented_loss(m, batch, applied, use)
 
         tc = ctx.preset.train
-        return fit_stage(ctx, model, "heuristic-aug", step, epochs=tc.adv_epochs, lr=tc.adv_lr,
+        return fit_stage(ctx, model, "heuristic-aug", step, epochs=tc.adv_epochs, **finetune(ctx),
                          eval_fn=val_metrics_fn(ctx, lambda mm: DefendedPredictor(mm, self)))

@@ -22,7 +22,7 @@ from trajrobust.model.lanegcn import trajectory_loss
 from trajrobust.model.ssat import (LOGNORMAL_MU, LOGNORMAL_SIGMA, SSATModel, discriminator_loss, generator_loss,
                                    semi_supervised_loss)
 from trajrobust.predictor import DefendedPredictor
-from trajrobust.train import FitContext, batches, fit_stage, val_metrics_fn
+from trajrobust.train import FitContext, ParamGroup, batches, finetune, fit_stage, val_metrics_fn
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,7 @@ class SSATOptions:
     lon_prior: str = "refit"  # "refit" on labelled headways (ours) | "paper" (mu 0.0682, sigma 0.647)
     mixup: str = "none"  # "none" | "input" (lambda ~ Beta(a, a) on x) | "ratio" (r adversarial : 1 benign)
     mixup_ratio: float = 2.0  # the paper's "mixup ratio 2": Beta's alpha, or r in the ratio reading
+    benign_weight: float = 0.0  # (ours) adversarial stage: + W x trajectory loss on the benign batch
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -104,24 +105,29 @@ def fit_benign_aae(ctx: FitContext, defense: Defense, opts: SSATOptions) -> SSAT
     """SSAT's benign stage: the AAE head on the trained LaneGCN extractor, fine-tuned on benign
     data with all four losses (L_semi dropped when ``opts.semi`` is False)."""
     model: SSATModel = ctx.build_model("ssat")
-    model.load_extractor(ctx.benign_model())
+    model.load_pretrained(ctx.benign_model())
     fit_priors(model, ctx.train_set, opts.lon_prior)
-    d_opt = torch.optim.Adam(model.discriminator_parameters(), lr=ctx.preset.train.lr)
+    tc = ctx.preset.train
+    d_opt = torch.optim.Adam(model.discriminator_parameters(), lr=tc.lr)
+    # the new latent layers (encoder G, the decoder's input layer) learn at the benign start rate;
+    # the pretrained extractor F and decoder R at the fine-tuning rate, frozen while G warms up
+    groups = [ParamGroup(model.new_parameters(), tc.lr * 0.5),
+              ParamGroup(model.pretrained_parameters(), tc.finetune_lr, frozen_epochs=tc.aae_warmup_epochs)]
 
     def step(m, batch, epoch):
         gen = torch.Generator().manual_seed(step_seed(ctx.seed, epoch, batch, "prior"))
         return ssat_update(m, d_opt, batch, batch.hist, opts, None, gen)
 
-    tc = ctx.preset.train
     return fit_stage(ctx, model, "aae-benign" + ("" if opts.semi else "-unsup"), step, epochs=tc.aae_benign_epochs,
-                     lr=tc.lr * 0.5, params=model.main_parameters(), extra_optimizers={"disc": d_opt},
+                     lr=tc.lr * 0.5, groups=groups, schedule=tc.finetune_decay, extra_optimizers={"disc": d_opt},
                      eval_fn=latent_val_fn(ctx, defense))
 
 
 def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, opts: SSATOptions) -> SSATModel:
     """Algorithm 1: attack each batch (eval mode), keep successful samples, weight L_semi by
     ``flip_weight`` where the attacked z_lat class differs from the label, update."""
-    d_opt = torch.optim.Adam(model.discriminator_parameters(), lr=ctx.preset.train.adv_lr)
+    # the discriminators keep up with the encoder at ten times the fine-tuning rate (ours)
+    d_opt = torch.optim.Adam(model.discriminator_parameters(), lr=10 * ctx.preset.train.finetune_lr)
 
     def step(m, batch, epoch):
         adv = attack_training_batch(ctx, m, defense, batch, epoch, opts.tau)
@@ -153,6 +159,10 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
             weights = torch.where(flipped, torch.full_like(hist[:, 0, 0], opts.flip_weight),
                                   torch.ones_like(hist[:, 0, 0]))
         out = ssat_update(m, d_opt, sub, hist, opts, weights, gen)
+        if opts.benign_weight:
+            benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, score_weight=m.cfg.score_weight)
+            out["total"] = out["total"] + opts.benign_weight * benign["total"]
+            out["benign"] = benign["total"].detach()
         n_lab = int(labelled.sum())
         out.update(adv.logged())
         out["flip_rate"] = torch.tensor(float(flipped[: idx.numel()].sum()) / n_lab if n_lab else 0.0)
@@ -160,7 +170,7 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
 
     tc = ctx.preset.train
     stage = f"{defense.name}-{ctx.train_attack.name}"
-    return fit_stage(ctx, model, stage, step, epochs=tc.adv_epochs, lr=tc.adv_lr, params=model.main_parameters(),
+    return fit_stage(ctx, model, stage, step, epochs=tc.adv_epochs, **finetune(ctx), params=model.main_parameters(),
                      extra_optimizers={"disc": d_opt}, eval_fn=latent_val_fn(ctx, defense))
 
 

@@ -21,6 +21,7 @@ from trajrobust.runkey import RunSpec
 from trajrobust.runner import RunConfig, RunResult
 from trajrobust.tracking import leaderboard as L
 from trajrobust.tracking import store
+from trajrobust.tracking import schema as S
 from trajrobust.tracking import tables as T
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -244,10 +245,21 @@ def test_leaderboard_ranks_by_robust_error_with_paired_cis(fake_store, out):
     for d in ("ssat", "standard-at", "original"):
         lo, hi = by[d]["robust_error"]["ci95"]
         assert lo < by[d]["robust_error"]["mean"] < hi
-    # pairing: every defense here shares the scenario noise, so the mitigation interval is far
-    # narrower than the robust error's spread would suggest
+    # pairing: every defense here shares the scenario noise, so the mitigation interval stays
+    # narrow (it also covers the two seeds' difference, drawn with replacement)
     lo, hi = by["ssat"]["mitigation_pct"]["ci95"]
-    assert hi - lo < 5.0 and lo > 0
+    assert hi - lo < 10.0 and lo > 0
+    # added error: attacked minus benign on the same scenarios, averaged as robust error is
+    def added(d, ta, s, a):
+        return adv_mean(d, ta, s, a) - adv_mean(d, ta, s, a, col=S.TABLE_METRIC[a])
+
+    per_added = [np.mean([np.mean([added("ssat", ta, s, a) for ta in ATT]) for a in ATT]) for s in (0, 1)]
+    assert by["ssat"]["added_error"]["mean"] == pytest.approx(np.mean(per_added), abs=1e-5)
+    for d in ("ssat", "original"):
+        a = by[d]["added_error"]
+        assert a["mean"] is not None and a["ci95"][0] < a["mean"] < a["ci95"][1]
+        assert by[d]["rank_added_error"] in range(1, len(entries) + 1)
+        assert by[d]["benign_ade_attacked_subset"]["mean"] is not None
     assert by["ssat"]["reported"] is None  # the paper has no tiny-tracking dataset
     assert by["ssat"]["bootstrap"]["scenarios_per_seed"] == {"0": N, "1": N}
     for e in entries:
@@ -295,3 +307,15 @@ def test_figure2_shows_the_median_shift_scenario():
     shifted[2] += 2.0
     arrays = {"scenario_id": np.array(["a", "b", "c"]), "pred_benign": base, "pred_adv": shifted}
     assert pick_scenario(arrays) == 2
+
+
+def test_leaderboard_interval_covers_seed_variance():
+    """Seeds, then scenarios: two seeds whose scenario resamples are constant but differ (1 and 3)
+    give an interval that spans them; without the seed draw it would collapse to their mean."""
+    per_seed = {0: np.full(400, 1.0), 1: np.full(400, 3.0)}
+    draws = L.seed_draws(2, 400, 0)
+    samples = L._over_seeds(per_seed, [0, 1], draws)
+    lo, hi = L._ci(samples)
+    assert lo == pytest.approx(1.0) and hi == pytest.approx(3.0)
+    assert np.allclose(L._over_seeds(per_seed, [0, 1]), 2.0)
+    assert np.allclose(L._over_seeds({0: np.arange(5.0)}, [0], L.seed_draws(1, 5, 0)), np.arange(5.0))

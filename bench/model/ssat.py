@@ -94,6 +94,20 @@ class SSATModel(nn.Module):
         """Start F from a trained LaneGCN (the paper fine-tunes the AAE on a trained extractor)."""
         self.extractor.load_state_dict(lanegcn.state_dict())
 
+    def load_pretrained(self, lanegcn: LaneGCN) -> None:
+        """F from a trained LaneGCN, and R from its prediction head (the same class and shapes: only
+        the latent layers in between start from scratch) (ours)."""
+        self.load_extractor(lanegcn)
+        self.decoder.load_state_dict(lanegcn.head.state_dict())
+
+    def new_parameters(self) -> list[nn.Parameter]:
+        """The layers a trained LaneGCN has no counterpart of: the encoder G and the decoder's input."""
+        return [*self.encoder.parameters(), *self.decoder_in.parameters()]
+
+    def pretrained_parameters(self) -> list[nn.Parameter]:
+        """F and R, which :meth:`load_pretrained` starts from a trained LaneGCN."""
+        return [*self.extractor.parameters(), *self.decoder.parameters()]
+
     def encode(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
         raw = self.encoder(feat)
         # z_lon = exp(.) keeps it positive, as the log-normal prior's support

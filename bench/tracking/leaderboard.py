@@ -7,13 +7,22 @@ three attacks of the defense's Table 2 cells (for defenses trained under an atta
 the mean over the three train attacks). Mitigation = 1 - robust error / the original model's, in
 percent. With several seeds each seed's value comes first, then mean and standard deviation.
 
-Confidence intervals (ours): a paired bootstrap over the attacked scenarios. Every defense is
+Added error (ours): attacked minus benign on the same scenarios, per attack in its own metric
+(ADE, lateral, longitudinal deviation), averaged like robust error. A defense that is merely
+biased (predicting 1 m behind looks robust to the forward attack) gains nothing here; one that is
+merely inaccurate (a large benign error that an attack barely changes) gains nothing in robust
+error. The entry ranks by both and shows the benign ADE of the attacked subset beside the whole
+split's, so a reader can subtract.
+
+Confidence intervals (ours): a paired bootstrap, seeds first, then scenarios. Every defense is
 attacked on the same seeded subset, so each resample draws one set of scenario indices per seed
-and applies it to every defense and attack; robust error is linear in the per-scenario values, so
-a resample's robust error is the mean over the drawn scenarios of each scenario's mean over
-attacks (and train attacks). 95% intervals are the 2.5 and 97.5 percentiles of ``bootstrap``
-resamples drawn from ``numpy.random.default_rng([bootstrap_seed, seed])``; as for the point
-estimates, each resample's robust error and mitigation are computed per seed, then averaged.
+(from ``numpy.random.default_rng([bootstrap_seed, seed])``) and applies it to every defense and
+attack; robust error is linear in the per-scenario values, so a resample's value for a seed is the
+mean over the drawn scenarios of each scenario's mean over attacks (and train attacks). With
+several seeds each resample then draws the seeds with replacement (the same draw for every
+defense, from ``default_rng([bootstrap_seed, 2**31])``) and averages their values, so the interval
+covers seed variance too; with one seed it is the scenario bootstrap alone. 95% intervals are the
+2.5 and 97.5 percentiles of ``bootstrap`` resamples.
 """
 
 from __future__ import annotations
@@ -56,12 +65,13 @@ def _uses(defense: str) -> bool:
     return defense in DEFENSES and bool(DEFENSES.get(defense).uses_train_attack)
 
 
-def _per_scenario(data: ReportData, ds: str, defense: str, seed: int) -> dict[str, float] | None:
-    """scenario id -> that scenario's robust error (mean over attacks and train attacks), or None
-    when a needed record is missing."""
+def _per_scenario(data: ReportData, ds: str, defense: str, seed: int,
+                  added: bool = False) -> dict[str, float] | None:
+    """scenario id -> that scenario's robust error (mean over attacks and train attacks; with
+    ``added`` its added error, attacked minus benign), or None when a needed record is missing."""
     parts = []
     for attack in ATTACKS3:
-        col = "adv_" + S.TABLE_METRIC[attack]
+        col = S.TABLE_METRIC[attack]
         per_ta = []
         for ta in (TRAIN_ATTACKS3 if _uses(defense) else ("none",)):
             run = data.run_for(ds, defense, ta, seed, attack)
@@ -69,7 +79,8 @@ def _per_scenario(data: ReportData, ds: str, defense: str, seed: int) -> dict[st
                 return None
             rec = data.records(run)
             rec = rec[rec["attack"] == attack]
-            per_ta.append(dict(zip(rec["scenario_id"].astype(str), rec[col].astype(float))))
+            value = rec["adv_" + col].astype(float) - (rec[col].astype(float) if added else 0.0)
+            per_ta.append(dict(zip(rec["scenario_id"].astype(str), value)))
         ids = set.intersection(*(set(p) for p in per_ta))
         parts.append({i: float(np.mean([p[i] for p in per_ta])) for i in ids})
     ids = set.intersection(*(set(p) for p in parts))
@@ -77,14 +88,14 @@ def _per_scenario(data: ReportData, ds: str, defense: str, seed: int) -> dict[st
 
 
 def _bootstrap(data: ReportData, ds: str, defenses: list[str], seeds: list[int], resamples: int,
-               bootstrap_seed: int) -> tuple[dict[str, dict[int, np.ndarray]], dict[int, int]]:
-    """defense -> seed -> robust error per resample; the resampled scenarios are shared by every
-    defense of a seed (paired)."""
+               bootstrap_seed: int, added: bool = False) -> tuple[dict[str, dict[int, np.ndarray]], dict[int, int]]:
+    """defense -> seed -> robust (or added) error per resample; the resampled scenarios are shared
+    by every defense of a seed (paired)."""
     per: dict[str, dict[int, dict[str, float]]] = {}
     for d in defenses:
         per[d] = {}
         for s in seeds:
-            v = _per_scenario(data, ds, d, s)
+            v = _per_scenario(data, ds, d, s, added)
             if v is not None:
                 per[d][s] = v
     out: dict[str, dict[int, np.ndarray]] = {d: {} for d in defenses}
@@ -104,12 +115,23 @@ def _bootstrap(data: ReportData, ds: str, defenses: list[str], seeds: list[int],
     return out, sizes
 
 
-def _over_seeds(per_seed_samples: dict[int, np.ndarray], seeds: list[int]) -> np.ndarray | None:
-    """Mean over the seeds of per-seed resamples (None unless every seed is there), as the point
-    estimate averages per-seed values."""
+def _over_seeds(per_seed_samples: dict[int, np.ndarray], seeds: list[int],
+                draws: np.ndarray | None = None) -> np.ndarray | None:
+    """Per resample, the mean over seeds of the per-seed resamples (None unless every seed is
+    there), as the point estimate averages per-seed values. ``draws`` (resamples, len(seeds))
+    indexes ``seeds`` per resample (the seed bootstrap); None = every seed once."""
     if not seeds or any(s not in per_seed_samples for s in seeds):
         return None
-    return np.mean([per_seed_samples[s] for s in seeds], axis=0)
+    stacked = np.stack([per_seed_samples[s] for s in seeds])  # (seeds, resamples)
+    if draws is None or len(seeds) < 2:
+        return stacked.mean(axis=0)
+    cols = np.arange(stacked.shape[1])
+    return stacked[draws[: stacked.shape[1]], cols[:, None]].mean(axis=1)
+
+
+def seed_draws(n_seeds: int, resamples: int, bootstrap_seed: int) -> np.ndarray:
+    """(resamples, n_seeds) seed indices drawn with replacement, shared by every defense (paired)."""
+    return np.random.default_rng([bootstrap_seed, 2**31]).integers(0, max(n_seeds, 1), size=(resamples, n_seeds))
 
 
 def _ci(samples: np.ndarray | None) -> list[float] | None:
@@ -152,32 +174,65 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
         mit_seed = {d: {s: (None if re_seed[d][s] is None or orig.get(s) in (None, 0.0)
                             else 100.0 * (1.0 - re_seed[d][s] / orig[s])) for s in seeds} for d in defenses}
         boot, sizes = _bootstrap(data, ds, defenses, seeds, bootstrap, bootstrap_seed) if bootstrap > 0 else ({}, {})
+        added_boot = (_bootstrap(data, ds, defenses, seeds, bootstrap, bootstrap_seed, added=True)[0]
+                      if bootstrap > 0 else {})
         ob = boot.get("original", {})
         group = []
         for d in defenses:
             mine = boot.get(d, {})
             # the seeds with a point estimate; their resamples exist whenever the records do
             used = [s for s in seeds if re_seed[d][s] is not None]
-            b = _over_seeds(mine, used)
+            draws = seed_draws(len(used), bootstrap, bootstrap_seed) if bootstrap > 0 else None
+            b = _over_seeds(mine, used, draws)
             used_m = [s for s in used if mit_seed[d][s] is not None]
-            mit_b = _over_seeds({s: 100.0 * (1.0 - mine[s] / ob[s]) for s in used_m if s in mine and s in ob}, used_m)
+            mit_b = _over_seeds({s: 100.0 * (1.0 - mine[s] / ob[s]) for s in used_m if s in mine and s in ob}, used_m,
+                                draws if used_m == used else None)
             re = Stat.of(re_seed[d].values())
+            added = {s: _added_point(data, ds, d, s) for s in seeds}
+            used_a = [s for s in seeds if added[s] is not None]
+            add_b = _over_seeds(added_boot.get(d, {}), used_a, draws if used_a == used else None)
+            subset_benign = Stat.of({s: _subset_benign_ade(data, ds, d, s) for s in seeds}.values())
             group.append({
                 "dataset": ds, "preset": data.preset, "defense": d, "name": METHOD_NAMES.get(d, d), "seeds": seeds,
                 "metrics": {c: _stat_json(Stat.of(cols[d][c].values())) for c, _ in COLUMNS},
+                "benign_ade_attacked_subset": _stat_json(subset_benign),
                 "robust_error": {**_stat_json(re), "ci95": _ci(b)},
+                "added_error": {**_stat_json(Stat.of(added.values())), "ci95": _ci(add_b)},
                 "mitigation_pct": {**_stat_json(Stat.of(mit_seed[d].values())), "ci95": _ci(mit_b)},
                 "reported": _reported(paper, ds, d),
                 "bootstrap": {"resamples": bootstrap, "seed": bootstrap_seed,
                               "scenarios_per_seed": {str(s): n for s, n in sorted(sizes.items())}},
                 "metric_schema": S.SCHEMA,
             })
+        by_added = sorted(group, key=lambda e: (e["added_error"]["mean"] is None, e["added_error"]["mean"] or 0.0,
+                                                e["defense"]))
+        for i, e in enumerate(by_added):
+            e["rank_added_error"] = i + 1 if e["added_error"]["mean"] is not None else None
         ranked = sorted(group, key=lambda e: (e["robust_error"]["mean"] is None, e["robust_error"]["mean"] or 0.0,
                                               e["defense"]))
         for i, e in enumerate(ranked):
             e["rank"] = i + 1 if e["robust_error"]["mean"] is not None else None
         entries += ranked
     return entries
+
+
+def _added_point(data: ReportData, ds: str, defense: str, seed: int) -> float | None:
+    """A seed's added error: the mean over attacked scenarios of attacked minus benign (per attack
+    in its own metric), averaged over attacks and train attacks as robust error is."""
+    v = _per_scenario(data, ds, defense, seed, added=True)
+    return None if not v else float(np.mean(list(v.values())))
+
+
+def _subset_benign_ade(data: ReportData, ds: str, defense: str, seed: int) -> float | None:
+    """Benign ADE on the scenarios the ADE attack ran on (train attacks averaged)."""
+    vals = []
+    for ta in (TRAIN_ATTACKS3 if _uses(defense) else ("none",)):
+        run = data.run_for(ds, defense, ta, seed, "ade")
+        if run is None:
+            return None
+        rec = data.records(run)
+        vals.append(float(rec[rec["attack"] == "ade"]["ade"].astype(float).mean()))
+    return float(np.mean(vals))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -196,26 +251,32 @@ def _with_ci(st: dict[str, Any], digits: int = 2) -> str:
     return s
 
 
-HEADER = ["Rank", "Defense", "Robust error (m) [95% CI]", "Mitigation vs Original (%) [95% CI]", "ADE atk", "Lat atk",
-          "Lon atk", "Benign ADE", "Paper: robust error", "Paper: mitigation (%)"]
+HEADER = ["Rank", "Defense", "Robust error (m) [95% CI]", "Mitigation vs Original (%) [95% CI]",
+          "Added error (m) [95% CI]", "Rank by added error", "ADE atk", "Lat atk", "Lon atk", "Benign ADE",
+          "Benign ADE (attacked subset)", "Paper: robust error", "Paper: mitigation (%)"]
 
 
 def _rows(entries: list[dict[str, Any]]) -> list[list[str]]:
     rows = []
     for e in entries:
         m, rep = e["metrics"], e["reported"] or {}
+        ra = e.get("rank_added_error")
         rows.append([str(e["rank"]) if e["rank"] else MISSING, e["name"], _with_ci(e["robust_error"]),
                      _with_ci(e["mitigation_pct"], 1) if e["defense"] != "original" else "(reference)",
+                     _with_ci(e["added_error"]), str(ra) if ra else MISSING,
                      _num(m["ade_attack"]["mean"]), _num(m["lateral_attack"]["mean"]),
                      _num(m["longitudinal_attack"]["mean"]), _num(m["benign_ade"]["mean"]),
+                     _num(e["benign_ade_attacked_subset"]["mean"]),
                      _num(rep.get("robust_error")), _num(rep.get("mitigation_pct"), 1)])
     return rows
 
 
 NOTE = ("Ranked by robust error: the mean over the ADE, lateral and longitudinal attacks of the defense's Table 2 "
-        "cells (lower is more robust). Mitigation = 1 - robust error / Original's. 95% CIs: paired bootstrap over the "
-        "attacked scenarios. The paper's columns are the SSAT paper's own Table 2 numbers for the same dataset "
-        "(reference only; empty where the paper has no such dataset).")
+        "cells (lower is more robust). Mitigation = 1 - robust error / Original's. Added error: attacked minus "
+        "benign on the same scenarios, per attack in its own metric, averaged the same way (a merely biased "
+        "defense cannot win by it); both ranks are shown. Values are mean ± std over seeds; 95% CIs: paired "
+        "bootstrap, seeds then attacked scenarios. The paper's columns are the SSAT paper's own Table 2 numbers "
+        "for the same dataset (reference only; empty where the paper has no such dataset).")
 
 
 def render_markdown(entries: list[dict[str, Any]], provenance: str = "") -> str:
