@@ -148,7 +148,7 @@ class Preset:
 
 
 #: chosen on the quick validation split (README, "Fine-tuning schedules")
-FINETUNE_SCALE_QUICK = 5.0
+FINETUNE_SCALE_QUICK = 0.25
 
 SMOKE = Preset(
     name="smoke",

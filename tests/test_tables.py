@@ -319,3 +319,21 @@ def test_leaderboard_interval_covers_seed_variance():
     assert lo == pytest.approx(1.0) and hi == pytest.approx(3.0)
     assert np.allclose(L._over_seeds(per_seed, [0, 1]), 2.0)
     assert np.allclose(L._over_seeds({0: np.arange(5.0)}, [0], L.seed_draws(1, 5, 0)), np.arange(5.0))
+
+
+def test_claims_are_paired_differences_with_verdicts(fake_store, out):
+    from trajrobust.tracking import claims as C
+
+    data = T.load_report_data(fake_store, preset="smoke")
+    rows = {r["claim"]: r for r in C.build_claims(data, resamples=200)}
+    r = rows["Standard AT trained on ade < Original under the ade attack"]
+    want = np.mean([adv_mean("standard-at", "ade", s, "ade") - adv_mean("original", "none", s, "ade") for s in (0, 1)])
+    assert r["mean"] == pytest.approx(want, abs=1e-6) and r["n_seeds"] == 2
+    assert r["verdict"] == C.verdict(r["ci95"])
+    assert C.verdict([-2.0, -0.1]) == "reproduced" and C.verdict([0.1, 2.0]) == "contradicted"
+    assert C.verdict([-0.1, 0.1]) == "inconclusive" and C.verdict(None) == "not in the store"
+    # a defense the store lacks is reported as such, never filled in
+    missing = [x for x in rows.values() if x["n_seeds"] == 0]
+    assert all(x["verdict"] == "not in the store" and x["mean"] is None for x in missing)
+    md = (out / "claims.md").read_text()
+    assert "Standard AT trained on ade < Original" in md and (out / "claims.csv").exists()

@@ -470,7 +470,7 @@ def paper_reference_markdown() -> str:
 def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets: list[str] | None = None,
               preset: str | None = None, bootstrap: int = 1000) -> list[Path]:
     """Write the tables, figures, leaderboard, reference tables and meta.json; returns the paths."""
-    from trajrobust.tracking import figures, leaderboard
+    from trajrobust.tracking import claims, figures, leaderboard
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -489,6 +489,10 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     written += figures.write_figures(data, out)
     entries = leaderboard.build_entries(data, bootstrap=bootstrap)
     written += leaderboard.write_leaderboard(entries, out, line)
+    rows = claims.build_claims(data, resamples=max(bootstrap, 1))
+    for name, text in (("claims.md", claims.render_markdown(rows, line)), ("claims.csv", claims.render_csv(rows))):
+        atomic_write_text(out / name, text)
+        written.append(out / name)
     prov["files"] = sorted(str(p.relative_to(out)) for p in written) + ["meta.json"]
     atomic_write_json(out / "meta.json", prov)
     written.append(out / "meta.json")
