@@ -70,7 +70,9 @@ class AttackResult:
 
     adv_hist: torch.Tensor  # (B, Th, 2) benign hist + theta * delta of the best feasible perturbation
     delta: torch.Tensor  # (B, Th, 2) float64, the perturbation applied (adv_hist - hist)
-    theta: torch.Tensor  # (B,) float64 scaling of the best perturbation (0 = benign kept)
+    # (B,) float64 scaling of the best perturbation (0 = benign kept); projected optimiser: the scale
+    # its last projection applied (< 1: the limits or the bound were binding)
+    theta: torch.Tensor
     objective: torch.Tensor  # (B,) float64 best objective (>= benign_objective)
     benign_objective: torch.Tensor  # (B,) float64
     iterations: torch.Tensor  # (B,) long, iterations run, summed over the scenario's restarts
@@ -171,7 +173,14 @@ def step_smoother(t_hist: int, frames: float, joined: bool, dtype: torch.dtype =
     """
     if frames <= 0:
         return torch.eye(t_hist, dtype=dtype, device=device)
-    return _smoother64(int(t_hist), float(frames), bool(joined)).to(dtype=dtype, device=device)
+    return _smoother64(int(t_hist), float(frames), bool(joined)).to(dtype=dtype, device=device, copy=True)
+
+
+def smooth(m: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``m @ x`` per row for x (R, Th, 2), as elementwise products and one sum over a fixed axis,
+    so a row's result does not depend on how many rows there are (a matrix product may pick a
+    shape-dependent kernel and summation order)."""
+    return (m.to(x.dtype)[None, :, :, None] * x[:, None, :, :]).sum(dim=2)
 
 
 def smooth_starts(scenario_ids: Sequence[str], restarts: Sequence[int], t_hist: int, budget: AttackBudget,
@@ -182,7 +191,7 @@ def smooth_starts(scenario_ids: Sequence[str], restarts: Sequence[int], t_hist: 
     eps = float(budget.eps_m)
     out = random_starts(scenario_ids, restarts, t_hist, eps, seed)
     m = step_smoother(t_hist, max(float(budget.smooth_frames), 2.0), budget.feasibility == "joined")
-    out = torch.einsum("ts,rsc->rtc", m, out)
+    out = smooth(m, out)
     peak = torch.linalg.vector_norm(out, dim=-1).amax(-1).clamp_min(1e-12)
     out = out * (0.5 * eps / peak)[:, None, None]
     out[torch.as_tensor(list(restarts)) == 0] = 0.0
@@ -312,8 +321,8 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
     if projected:  # per-row step size, last feasible applied perturbation, best one of the row
         smoother = step_smoother(hist.shape[1], budget.smooth_frames, fut is not None, dtype, dev)
         step_m = torch.full((n_rows,), float(budget.step_m), dtype=torch.float64, device=dev)
-        applied_prev, theta_prev = torch.zeros_like(delta), torch.ones_like(benign)
-        best_delta, since = torch.zeros_like(delta), torch.zeros_like(stall)
+        applied_prev, theta_prev = torch.zeros_like(delta), torch.zeros_like(benign)
+        local_delta, since = torch.zeros_like(delta), torch.zeros_like(stall)  # the row's own best
     active = torch.arange(n_rows, device=dev)
     sub = None
     for _ in range(int(budget.iterations)):
@@ -333,7 +342,9 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
             d = torch.where(ok, theta.to(dtype)[:, None, None] * d, applied_prev[active])
             theta = torch.where(feasible, theta, theta_prev[active])
             applied_prev[active], theta_prev[active] = d, theta
-            feasible = torch.ones_like(feasible)
+            # feasible by construction; a zero perturbation is the benign history itself, and is
+            # counted as such (its objective may differ from the benign pass in the last bits)
+            feasible = d.flatten(1).any(dim=1)
             th_use = torch.ones_like(theta, dtype=dtype)
         else:
             th_use = torch.where(feasible, theta, torch.full_like(theta, FALLBACK_THETA)).to(dtype)
@@ -356,8 +367,6 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
                 best.theta[idx] = theta[better]
                 best.adv_hist[idx] = x.detach()[better]
                 best.found[idx] = True
-                if projected:
-                    best_delta[idx] = d[better]
             raw = obj.detach().double()  # what this restart optimises (at theta, or at 0.01)
             improved = raw > local_best[active]
             local_best[active] = torch.where(improved, raw, local_best[active])
@@ -366,14 +375,15 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
             g_sum = grad.abs().sum(dim=(1, 2)).double()
             upd = grad.sign() if budget.sign_gradient else grad
             if projected:
+                local_delta[active] = torch.where(improved[:, None, None], d, local_delta[active])
                 nxt = _projected_step(d, upd, smoother, step_m[active], budget.eps_m, h_sub)
                 since[active] = torch.where(improved, torch.zeros_like(since[active]), since[active] + 1)
-                halve = since[active] >= budget.halve_after  # stalled: halve the step, go back to the best
+                halve = since[active] >= budget.halve_after  # stalled: halve the step, go back to its best
                 if bool(halve.any()):
                     rows = active[halve]
                     step_m[rows] = step_m[rows] / 2
                     since[rows] = 0
-                    nxt[halve] = best_delta[rows]
+                    nxt[halve] = local_delta[rows]
             else:
                 nxt = d + step * upd
             if full:
@@ -392,7 +402,7 @@ def _projected_step(d: torch.Tensor, upd: torch.Tensor, smoother: torch.Tensor, 
     """One step of the projected optimiser: the smoothed direction, scaled so that its most-moved
     frame moves ``step_m`` metres (scale-free: the gradient's size does not matter), then each
     frame clipped to the bound (the kinematic limits are left to the next theta search)."""
-    direction = torch.einsum("ts,rsc->rtc", smoother, upd)
+    direction = smooth(smoother, upd)
     peak = torch.linalg.vector_norm(direction, dim=-1).amax(-1).clamp_min(1e-30)
     scale = torch.where(peak > 1e-30, step_m.to(d.dtype) / peak.to(d.dtype), torch.zeros_like(peak, dtype=d.dtype))
     return clip_frames(d + scale[:, None, None] * direction, eps, hist)

@@ -161,6 +161,10 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
             if loss.requires_grad:
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
+                for g, held in zip(groups, frozen["main"]):
+                    if epoch < held:  # frozen: no gradient, so neither the clipping nor Adam's moments see it
+                        for p in g.params:
+                            p.grad = None
                 torch.nn.utils.clip_grad_norm_(params, 10.0)
                 opt.step()
             for k, v in out.items():

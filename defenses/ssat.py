@@ -34,12 +34,12 @@ class SSAT(Defense):
 
     def __init__(self, tau: float = 0.5, flip_weight: float = 5.0, lambda_g: float = 0.1, lambda_semi: float = 1.0,
                  lon_prior: str = "refit", mixup_ratio: float = 2.0, mixup: str | None = None,
-                 label_free_benign: bool = False, benign_weight: float = 0.0):
+                 label_free_benign: bool = False, benign_weight: float = 0.0, decoder_rate: str = "new"):
         if float(benign_weight) < 0:
             raise ValueError(f"benign_weight must be >= 0, got {benign_weight!r}")
         self.opts = SSATOptions(tau=tau, flip_weight=flip_weight, lambda_g=lambda_g, lambda_semi=lambda_semi,
                                 lon_prior=lon_prior, semi=self.semi, mixup=mixup or self.mixup,
-                                mixup_ratio=mixup_ratio, benign_weight=float(benign_weight))
+                                mixup_ratio=mixup_ratio, benign_weight=float(benign_weight), decoder_rate=decoder_rate)
         self.label_free_benign = bool(label_free_benign)
 
     def config(self) -> dict[str, Any]:
@@ -48,7 +48,8 @@ class SSAT(Defense):
     def benign_options(self) -> dict[str, Any]:
         """Options of the shared `ssat-benign` model this defense starts from."""
         return {"label_free": self.label_free_benign, "lon_prior": self.opts.lon_prior,
-                "lambda_g": self.opts.lambda_g, "lambda_semi": self.opts.lambda_semi}
+                "lambda_g": self.opts.lambda_g, "lambda_semi": self.opts.lambda_semi,
+                "decoder_rate": self.opts.decoder_rate}
 
     def fit(self, ctx: FitContext) -> torch.nn.Module:
         model = ctx.trained("ssat-benign", self.benign_options())

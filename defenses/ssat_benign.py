@@ -26,13 +26,14 @@ class SSATBenign(Defense):
     model_kind = "ssat"
 
     def __init__(self, label_free: bool = False, lon_prior: str = "refit", lambda_g: float = 0.1,
-                 lambda_semi: float = 1.0):
-        self.opts = SSATOptions(semi=not label_free, lon_prior=lon_prior, lambda_g=lambda_g, lambda_semi=lambda_semi)
+                 lambda_semi: float = 1.0, decoder_rate: str = "new"):
+        self.opts = SSATOptions(semi=not label_free, lon_prior=lon_prior, lambda_g=lambda_g, lambda_semi=lambda_semi,
+                                decoder_rate=decoder_rate)
 
     def config(self) -> dict[str, Any]:
         o = self.opts
         return {"label_free": not o.semi, "lon_prior": o.lon_prior, "lambda_g": o.lambda_g,
-                "lambda_semi": o.lambda_semi}
+                "lambda_semi": o.lambda_semi, "decoder_rate": o.decoder_rate}
 
     def fit(self, ctx: FitContext) -> torch.nn.Module:
         return fit_benign_aae(ctx, self, self.opts)

@@ -36,6 +36,9 @@ class SSATOptions:
     mixup: str = "none"  # "none" | "input" (lambda ~ Beta(a, a) on x) | "ratio" (r adversarial : 1 benign)
     mixup_ratio: float = 2.0  # the paper's "mixup ratio 2": Beta's alpha, or r in the ratio reading
     benign_weight: float = 0.0  # (ours) adversarial stage: + W x trajectory loss on the benign batch
+    # (ours) AAE stage: the decoder, started from the trained head, learns at the new layers' rate
+    # ("new": its input, the latent, is new) or at the fine-tuning rate with the extractor ("finetune")
+    decoder_rate: str = "new"
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -109,10 +112,14 @@ def fit_benign_aae(ctx: FitContext, defense: Defense, opts: SSATOptions) -> SSAT
     fit_priors(model, ctx.train_set, opts.lon_prior)
     tc = ctx.preset.train
     d_opt = torch.optim.Adam(model.discriminator_parameters(), lr=tc.lr)
-    # the new latent layers (encoder G, the decoder's input layer) learn at the benign start rate;
-    # the pretrained extractor F and decoder R at the fine-tuning rate, frozen while G warms up
-    groups = [ParamGroup(model.new_parameters(), tc.lr * 0.5),
-              ParamGroup(model.pretrained_parameters(), tc.finetune_lr, frozen_epochs=tc.aae_warmup_epochs)]
+    # the new latent layers (encoder G, the decoder's input layer) learn at half the benign start
+    # rate, and so does the decoder R (started from the trained head, but fed a new input); the
+    # pretrained extractor F at the fine-tuning rate, frozen while the latent layers warm up
+    if opts.decoder_rate not in ("new", "finetune"):
+        raise ValueError(f"decoder_rate must be 'new' or 'finetune', not {opts.decoder_rate!r}")
+    fast = [*model.new_parameters(), *(model.decoder.parameters() if opts.decoder_rate == "new" else [])]
+    slow = [*model.extractor.parameters(), *(model.decoder.parameters() if opts.decoder_rate == "finetune" else [])]
+    groups = [ParamGroup(fast, tc.lr * 0.5), ParamGroup(slow, tc.finetune_lr, frozen_epochs=tc.aae_warmup_epochs)]
 
     def step(m, batch, epoch):
         gen = torch.Generator().manual_seed(step_seed(ctx.seed, epoch, batch, "prior"))
@@ -134,7 +141,11 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
         idx = adv.success.nonzero(as_tuple=True)[0]
         zero = batch.hist.new_zeros(())
         if idx.numel() == 0:
-            return {"total": zero, "flip_rate": zero, **adv.logged()}
+            out = {"total": zero, "flip_rate": zero, **adv.logged()}
+            if opts.benign_weight:  # as standard-at: the benign term does not need a successful attack
+                benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, score_weight=m.cfg.score_weight)
+                out["total"] = opts.benign_weight * benign["total"]
+            return out
         gen = torch.Generator().manual_seed(step_seed(ctx.seed, epoch, batch, "prior"))
         hist = adv.adv_hist[idx]
         sub = batch.select(idx)

@@ -43,7 +43,6 @@ class Claim:
     text: str
     left: Side
     right: Side
-    strict: bool = True  # "<" (else "<=")
 
 
 def _uses(defense: str) -> bool:
@@ -66,7 +65,8 @@ def _values(data: ReportData, ds: str, side: Side, seed: int) -> dict[str, float
             rec = data.records(run)
             rec = rec[rec["attack"] == attack]
             col = "ade" if attack == "none" else "adv_" + S.TABLE_METRIC[attack]
-            per_ta.append(dict(zip(rec["scenario_id"].astype(str), rec[col].astype(float))))
+            ok = np.isfinite(rec[col].astype(float).to_numpy())  # no direction of travel: NaN, left out
+            per_ta.append(dict(zip(rec["scenario_id"].astype(str)[ok], rec[col].astype(float)[ok])))
         ids = set.intersection(*(set(p) for p in per_ta))
         per.append({i: float(np.mean([p[i] for p in per_ta])) for i in ids})
     ids = set.intersection(*(set(p) for p in per))
@@ -103,6 +103,8 @@ def verdict(ci: list[float] | None) -> str:
     if not ci:
         return "not in the store"
     lo, hi = ci
+    if lo is None or hi is None or not (np.isfinite(lo) and np.isfinite(hi)):
+        return "not measurable"
     return "reproduced" if hi < 0 else ("contradicted" if lo > 0 else "inconclusive")
 
 
@@ -117,7 +119,7 @@ def paper_claims() -> list[Claim]:
     for ta in TRAIN_ATTACKS3:
         for a in ATTACKS3:
             out.append(Claim("Tables 3-5", f"SSAT <= Standard AT, both trained on {ta}, under the {a} attack",
-                             Side("ssat", a, ta), Side("standard-at", a, ta), strict=False))
+                             Side("ssat", a, ta), Side("standard-at", a, ta)))
     for a in ATTACKS3:
         out.append(Claim("Adversarial training", f"Standard AT trained on {a} < Original under the {a} attack",
                          Side("standard-at", a, a), Side("original", a)))

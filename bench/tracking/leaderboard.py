@@ -80,7 +80,8 @@ def _per_scenario(data: ReportData, ds: str, defense: str, seed: int,
             rec = data.records(run)
             rec = rec[rec["attack"] == attack]
             value = rec["adv_" + col].astype(float) - (rec[col].astype(float) if added else 0.0)
-            per_ta.append(dict(zip(rec["scenario_id"].astype(str), value)))
+            ok = np.isfinite(value.to_numpy())  # no direction of travel: NaN, left out
+            per_ta.append(dict(zip(rec["scenario_id"].astype(str)[ok], value[ok])))
         ids = set.intersection(*(set(p) for p in per_ta))
         parts.append({i: float(np.mean([p[i] for p in per_ta])) for i in ids})
     ids = set.intersection(*(set(p) for p in parts))
