@@ -7,6 +7,7 @@ second of start-up each).
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,7 +17,13 @@ from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import Scenario
 from trajrobust.registry import DATASETS, registration_decorator
 
-__all__ = ["DatasetOptions", "ScenarioSet", "Dataset", "register_dataset"]
+__all__ = ["DatasetOptions", "ScenarioSet", "Dataset", "register_dataset", "progress_off"]
+
+
+def progress_off() -> bool:
+    """True under ``--quiet`` (``TQDM_DISABLE=1``): tqdm reads that variable only for arguments a
+    call leaves at their default, so bars that pass ``disable=`` themselves must ask."""
+    return os.environ.get("TQDM_DISABLE", "").lower() in ("1", "true", "yes")
 
 
 @dataclass

@@ -219,6 +219,8 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
         raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
     from tqdm.auto import tqdm
 
+    from trajrobust.datasets.base import progress_off
+
     workers = num_workers() if workers is None else max(1, workers)
     min_parallel = PARALLEL_MIN_FILES if min_parallel is None else min_parallel
     out = ParseOutcome([], Counter(), [], [], [], 0, len(files))
@@ -251,14 +253,14 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
                 mp_context.set_forkserver_preload([fn.__module__])
             with ProcessPoolExecutor(workers, mp_context=mp_context, initializer=_worker_init,
                                      initargs=(fn, ctx, on_error, init)) as pool:
-                bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
+                bar = tqdm(total=len(files), desc=desc, unit="file", disable=True if progress_off() else None, leave=False)
                 chunk = max(1, min(16, len(files) // (workers * 8)))
                 for res in pool.map(_run_one, files, chunksize=chunk):
                     if take(_compact(res, restore=True)):
                         pool.shutdown(wait=True, cancel_futures=True)
                         break
         else:
-            bar = tqdm(total=len(files), desc=desc, unit="file", disable=None, leave=False)
+            bar = tqdm(total=len(files), desc=desc, unit="file", disable=True if progress_off() else None, leave=False)
             with gc_paused():
                 for path in files:
                     if take(_guarded(fn, path, ctx, on_error)):

@@ -17,7 +17,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet, register_dataset
+from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet, progress_off, register_dataset
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import LAT_NAMES
 from trajrobust.datasets.synthetic.generator import (GEN_VERSION, ROAD_MIX, WARMUP, generate, limits_of,
@@ -78,7 +78,8 @@ class SyntheticDataset(Dataset):
             raise ValueError(f"synthetic dataset: unknown split {split!r}; splits: {', '.join(self.splits)}")
         n = self.size(split, opts)
         n_lim = self.limits_scenes(opts)
-        with tqdm(total=n, desc=f"synthetic {split}", disable=n < PROGRESS_FROM, leave=False) as bar:
+        with tqdm(total=n, desc=f"synthetic {split}", disable=n < PROGRESS_FROM or progress_off(),
+                  leave=False) as bar:
             scenarios, tracks, found = generate(opts.seed, split, n, self.extract_options(opts), bar,
                                                 keep_tracks=n_lim if split == "train" else 0)
         key = (int(opts.seed), n_lim, opts.limits_percentile)
