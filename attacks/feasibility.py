@@ -48,14 +48,9 @@ THETAS = torch.arange(100, 1, -1, dtype=torch.float64) / 100
 FALLBACK_THETA = 0.01
 #: Future frames a finite difference that touches the history can reach (jerk spans 4 frames).
 FUTURE_FRAMES = 3
-#: The trace each feasibility rule checks (``AttackBudget.feasibility``).
-FEASIBILITY_RULES = ("joined", "history")
-
-
 def checked_future(fut: torch.Tensor | None, rule: str) -> torch.Tensor | None:
-    """The future that rule ``rule`` joins to the perturbed history (``None`` = history only)."""
-    if rule not in FEASIBILITY_RULES:
-        raise ValueError(f"unknown feasibility rule {rule!r}; valid: {', '.join(FEASIBILITY_RULES)}")
+    """The future that rule ``rule`` (``AttackBudget.feasibility``, validated there) joins to the
+    perturbed history (``None`` = history only)."""
     return fut if rule == "joined" else None
 
 

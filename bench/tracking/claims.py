@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.tracking import schema as S
+from trajrobust.tracking.leaderboard import _ci, _over_seeds, scenario_values, seed_draws
 from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, fmt_csv
 
 
@@ -45,39 +45,16 @@ class Claim:
     right: Side
 
 
-def _uses(defense: str) -> bool:
-    from trajrobust.registry import DEFENSES
-
-    return defense in DEFENSES and bool(DEFENSES.get(defense).uses_train_attack)
-
-
 def _values(data: ReportData, ds: str, side: Side, seed: int) -> dict[str, float] | None:
     """scenario id -> the side's value for one seed, None where a record is missing."""
     attacks = ATTACKS3 if side.attack == "robust" else (side.attack,)
-    tas = [side.train_attack] if side.train_attack else (list(TRAIN_ATTACKS3) if _uses(side.defense) else ["none"])
-    per: list[dict[str, float]] = []
-    for attack in attacks:
-        per_ta = []
-        for ta in tas:
-            run = data.run_for(ds, side.defense, ta, seed, None if attack == "none" else attack)
-            if run is None:
-                return None
-            rec = data.records(run)
-            rec = rec[rec["attack"] == attack]
-            col = "ade" if attack == "none" else "adv_" + S.TABLE_METRIC[attack]
-            ok = np.isfinite(rec[col].astype(float).to_numpy())  # no direction of travel: NaN, left out
-            per_ta.append(dict(zip(rec["scenario_id"].astype(str)[ok], rec[col].astype(float)[ok])))
-        ids = set.intersection(*(set(p) for p in per_ta))
-        per.append({i: float(np.mean([p[i] for p in per_ta])) for i in ids})
-    ids = set.intersection(*(set(p) for p in per))
-    return {i: float(np.mean([p[i] for p in per])) for i in ids} if ids else None
+    tas = (side.train_attack,) if side.train_attack else None
+    return scenario_values(data, ds, side.defense, seed, attacks, tas)
 
 
 def paired_difference(data: ReportData, ds: str, left: Side, right: Side, *, resamples: int = 1000,
                       bootstrap_seed: int = 0) -> dict[str, Any]:
     """Mean over seeds of the mean per-scenario left - right, its per-seed values and 95% CI."""
-    from trajrobust.tracking.leaderboard import _ci, _over_seeds, seed_draws
-
     per_seed, samples, sizes = {}, {}, {}
     for s in data.seeds(ds):
         a, b = _values(data, ds, left, s), _values(data, ds, right, s)

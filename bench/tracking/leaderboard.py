@@ -36,7 +36,7 @@ import numpy as np
 
 from trajrobust.io import atomic_write_json, atomic_write_text
 from trajrobust.tracking import schema as S
-from trajrobust.tracking.tables import (ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, Stat,
+from trajrobust.tracking.tables import (ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, Stat, _uses,
                                         load_paper_tables, per_seed, table2_metric)
 
 EXCLUDE = ("ssat-benign",)  # a helper model, not a defense
@@ -59,28 +59,28 @@ def _r(x: float | None) -> float | None:
     return None if x is None or (isinstance(x, float) and math.isnan(x)) else round(float(x), 6)
 
 
-def _uses(defense: str) -> bool:
-    from trajrobust.registry import DEFENSES
-
-    return defense in DEFENSES and bool(DEFENSES.get(defense).uses_train_attack)
-
-
-def _per_scenario(data: ReportData, ds: str, defense: str, seed: int,
-                  added: bool = False) -> dict[str, float] | None:
-    """scenario id -> that scenario's robust error (mean over attacks and train attacks; with
-    ``added`` its added error, attacked minus benign), or None when a needed record is missing."""
+def scenario_values(data: ReportData, ds: str, defense: str, seed: int, attacks: tuple[str, ...] = ATTACKS3,
+                    train_attacks: tuple[str, ...] | None = None, added: bool = False) -> dict[str, float] | None:
+    """scenario id -> the mean over ``attacks`` and train attacks (default: the three for a defense
+    trained under an attack, else none) of each scenario's value: its attacked metric (attack
+    ``"none"``: its benign ADE), with ``added`` minus its benign value of the same metric. NaN values
+    (no direction of travel) are left out; None when a needed record is missing."""
+    tas = train_attacks or (TRAIN_ATTACKS3 if _uses(defense) else ("none",))
     parts = []
-    for attack in ATTACKS3:
-        col = S.TABLE_METRIC[attack]
+    for attack in attacks:
         per_ta = []
-        for ta in (TRAIN_ATTACKS3 if _uses(defense) else ("none",)):
-            run = data.run_for(ds, defense, ta, seed, attack)
+        for ta in tas:
+            run = data.run_for(ds, defense, ta, seed, None if attack == "none" else attack)
             if run is None:
                 return None
             rec = data.records(run)
             rec = rec[rec["attack"] == attack]
-            value = rec["adv_" + col].astype(float) - (rec[col].astype(float) if added else 0.0)
-            ok = np.isfinite(value.to_numpy())  # no direction of travel: NaN, left out
+            if attack == "none":
+                value = rec["ade"].astype(float)
+            else:
+                col = S.TABLE_METRIC[attack]
+                value = rec["adv_" + col].astype(float) - (rec[col].astype(float) if added else 0.0)
+            ok = np.isfinite(value.to_numpy())
             per_ta.append(dict(zip(rec["scenario_id"].astype(str)[ok], value[ok])))
         ids = set.intersection(*(set(p) for p in per_ta))
         parts.append({i: float(np.mean([p[i] for p in per_ta])) for i in ids})
@@ -96,7 +96,7 @@ def _bootstrap(data: ReportData, ds: str, defenses: list[str], seeds: list[int],
     for d in defenses:
         per[d] = {}
         for s in seeds:
-            v = _per_scenario(data, ds, d, s, added)
+            v = scenario_values(data, ds, d, s, added=added)
             if v is not None:
                 per[d][s] = v
     out: dict[str, dict[int, np.ndarray]] = {d: {} for d in defenses}
@@ -220,7 +220,7 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
 def _added_point(data: ReportData, ds: str, defense: str, seed: int) -> float | None:
     """A seed's added error: the mean over attacked scenarios of attacked minus benign (per attack
     in its own metric), averaged over attacks and train attacks as robust error is."""
-    v = _per_scenario(data, ds, defense, seed, added=True)
+    v = scenario_values(data, ds, defense, seed, added=True)
     return None if not v else float(np.mean(list(v.values())))
 
 
