@@ -149,6 +149,10 @@ class Preset:
 
 #: chosen on the quick validation split (README, "Fine-tuning schedules")
 FINETUNE_SCALE_QUICK = 0.25
+#: SSAT's benign AAE stage at quick: 5 epochs left the new latent layers short of trained on some
+#: seeds (validation ADE 3.7 m vs 1.2 for original on seed 1); 10 brought every seed within 1.15x
+#: (README, "SSAT's AAE stage")
+AAE_EPOCHS_QUICK = 10
 
 SMOKE = Preset(
     name="smoke",
@@ -168,8 +172,8 @@ QUICK = Preset(
     sizes={"train": 2400, "val": 200, "test": 300},
     model=ModelConfig(width=32, num_scales=4, actor_blocks=(16, 32), map_layers=2, fusion_layers=1,
                       z_gauss_dim=16, aae_hidden=64),
-    train=TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=2, aae_benign_epochs=5,
-                      finetune_lr_scale=FINETUNE_SCALE_QUICK),
+    train=TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=2,
+                      aae_benign_epochs=AAE_EPOCHS_QUICK, finetune_lr_scale=FINETUNE_SCALE_QUICK),
     eval_attack=AttackBudget(iterations=20, restarts=2, subset=80),
     train_attack=AttackBudget(iterations=3, restarts=1),
     eval_batch_size=80, torch_threads=2,

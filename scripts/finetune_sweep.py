@@ -1,12 +1,15 @@
-"""Choose the fine-tuning start rate on the validation split (never on test).
+"""Choose a fine-tuning field on the validation split (never on test).
 
-For each ``train.finetune_lr_scale`` (start rate = the rate the benign schedule ended at x scale)
-and defense option set, fine-tune the preset's trained ``original`` model with the defense and
-measure on the **validation** split: benign ADE (whole split) and the attacked metric of every
-test attack (the preset's evaluation budget on its seeded validation subset), beside ``original``.
+For each value of a training field (default ``train.finetune_lr_scale``: start rate = the rate the
+benign schedule ended at x scale) and defense option set, fine-tune the preset's trained
+``original`` model with the defense and measure on the **validation** split: benign ADE (whole
+split) and the attacked metric of every test attack (the preset's evaluation budget on its seeded
+validation subset), beside ``original``.
 
     python scripts/finetune_sweep.py --preset quick --defense standard-at --train-attack ade \\
-        --scales 1,5,25 [--option benign_weight=0.5] [--test-attacks ade]
+        --values 1,5,25 [--option benign_weight=0.5] [--test-attacks ade]
+    python scripts/finetune_sweep.py --defense ssat-benign --train-attack none --test-attacks none \\
+        --field train.aae_benign_epochs --values 5,10 --seed 1
 
 The benign ``original`` model does not depend on the fine-tuning fields, so every value reuses it
 (trained once, from the cache); each fine-tuned model is cached under its own key.
@@ -43,28 +46,31 @@ def main() -> None:
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--defense", default="standard-at")
     ap.add_argument("--train-attack", default="ade")
-    ap.add_argument("--scales", default="1,5,25")
+    ap.add_argument("--field", default="train.finetune_lr_scale", help="a train.* field the benign model ignores")
+    ap.add_argument("--values", "--scales", dest="values", default="1,5,25")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--test-attacks", default=None, help="default: the train attack")
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--json", default=None, help="also write the rows here")
     args = ap.parse_args()
     options = {k: json.loads(v) for k, v in (o.split("=", 1) for o in args.option)}
-    attacks = parse_test_attacks(args.test_attacks or args.train_attack)
-    base_cfg = RunConfig(preset=args.preset, progress=False, **({"cache_dir": args.cache_dir} if args.cache_dir else {}))
+    attacks = [] if (args.test_attacks or args.train_attack) == "none" else \
+        parse_test_attacks(args.test_attacks or args.train_attack)
+    base_cfg = RunConfig(preset=args.preset, seed=args.seed, progress=False, **({"cache_dir": args.cache_dir} if args.cache_dir else {}))
     base = Runner(base_cfg)
     original = base.model("original", "none")
-    rows = [{"defense": "original", "scale": None, **_measure(base, "original", "none", attacks)}]
+    rows = [{"defense": "original", "seed": args.seed, **_measure(base, "original", "none", attacks)}]
     print(json.dumps(rows[-1]), flush=True)
-    for scale in [float(s) for s in args.scales.split(",")]:
+    for value in [json.loads(v) for v in args.values.split(",")]:
         cfg = RunConfig(**{**base_cfg.__dict__, "defense": args.defense, "defense_options": options,
-                           "overrides": [f"train.finetune_lr_scale={scale}"]})
+                           "overrides": [f"{args.field}={value}"]})
         runner = Runner(cfg)
         runner._sets = base._sets  # same data
         # the benign model's weights do not depend on the fine-tuning fields: reuse it under this key
         runner._models[run_key(runner.spec("original", "none", {}), "model")] = original
         t0 = time.time()
-        row = {"defense": args.defense, "options": options, "scale": scale,
+        row = {"defense": args.defense, "options": options, "seed": args.seed, args.field: value,
                "start_lr": runner.preset.train.finetune_lr, **_measure(runner, args.defense, args.train_attack, attacks),
                "seconds": time.time() - t0}
         rows.append(row)
