@@ -156,7 +156,7 @@ def test_tables_from_a_matrix(seq, tmp_path):
     from trajrobust.cli import main
 
     out = tmp_path / "out"
-    assert main(["tables", "--out", str(out), "--tracking-uri", seq.uri, "--bootstrap", "50"]) == 0
+    assert main(["tables", "--out", str(out), "--tracking-uri", seq.uri, "--bootstrap", "50", "--allow-dirty"]) == 0
     for n in range(1, 6):
         assert (out / f"table{n}.md").exists() and (out / f"table{n}.csv").exists()
     assert (out / "fig2.png").exists() and (out / "fig3.png").exists() and (out / "leaderboard.html").exists()

@@ -107,7 +107,7 @@ def read_csv(path: Path) -> pd.DataFrame:
 @pytest.fixture(scope="module")
 def out(fake_store, tmp_path_factory):
     d = tmp_path_factory.mktemp("tables")
-    T.write_all(d, tracking_uri=fake_store, preset="smoke", bootstrap=200)
+    T.write_all(d, tracking_uri=fake_store, preset="smoke", bootstrap=200, allow_dirty=True, allow_mixed=True)
     return d
 
 
@@ -191,7 +191,7 @@ def test_at_tables_use_each_defenses_own_benign_model(out):
 
 
 def test_csvs_are_deterministic_and_free_of_provenance(fake_store, out, tmp_path):
-    T.write_all(tmp_path, tracking_uri=fake_store, preset="smoke", bootstrap=200)
+    T.write_all(tmp_path, tracking_uri=fake_store, preset="smoke", bootstrap=200, allow_dirty=True, allow_mixed=True)
     meta = json.loads((out / "meta.json").read_text())
     for name in [f"table{n}.csv" for n in range(1, 6)] + ["fig2.csv", "fig3.csv"]:
         text = (out / name).read_text()

@@ -1,7 +1,8 @@
 """The ``bench matrix``, ``bench tables`` and ``bench leaderboard`` commands (docs/TRACKING.md).
 
     bench matrix --dataset synthetic --preset smoke [--seeds 0,1] [--executor process --jobs 2]
-    bench tables --out results/smoke [--dataset synthetic] [--preset smoke]
+    bench tables --out results/smoke [--dataset synthetic] [--preset smoke] [--export-runs]
+    bench tables --from results/smoke/runs --out /tmp/smoke
     bench leaderboard [--dataset synthetic] [--preset smoke]
 """
 
@@ -53,6 +54,16 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p.add_argument("--preset", default=None,
                    help="preset to report, e.g. smoke or smoke[train.epochs=6] (default: the only one in the store)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the leaderboard's CIs")
+    p.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
+                   help="read a committed run export (e.g. results/quick/runs) instead of the store")
+    p.add_argument("--export-runs", action="store_true",
+                   help="also write OUT/runs/: the runs behind the tables, for bench tables --from")
+    p.add_argument("--where", action="append", default=[], metavar="PARAM=VALUE",
+                   help="keep only runs with this logged parameter (repeatable), e.g. --where result_key=KEY")
+    p.add_argument("--allow-dirty", action="store_true",
+                   help="accept cells or tables code with uncommitted changes (the tables say so)")
+    p.add_argument("--allow-mixed", action="store_true",
+                   help="accept cells from several commits (the tables list every commit)")
     common(p)
     p.set_defaults(func=cmd_tables)
 
@@ -61,6 +72,8 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p.add_argument("--preset", default=None, help="preset (default: the only one in the store)")
     p.add_argument("--bootstrap", type=int, default=1000)
     p.add_argument("--json", action="store_true", help="print the JSON entries instead of the table")
+    p.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
+                   help="read a committed run export (e.g. results/quick/runs) instead of the store")
     common(p)
     p.set_defaults(func=cmd_leaderboard)
 
@@ -69,6 +82,16 @@ def _datasets(values: list[str] | None) -> list[str] | None:
     if not values:
         return None
     return [d.strip() for v in values for d in v.split(",") if d.strip()]
+
+
+def _where(pairs: list[str]) -> dict[str, str]:
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ValueError(f"--where {pair!r}: expected PARAM=VALUE")
+        k, v = pair.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
 
 
 def cmd_matrix(args: argparse.Namespace) -> int:
@@ -106,10 +129,13 @@ def cmd_matrix(args: argparse.Namespace) -> int:
 
 
 def cmd_tables(args: argparse.Namespace) -> int:
+    from trajrobust.tracking.source import ExportSource
     from trajrobust.tracking.tables import write_all
 
+    source = ExportSource(args.from_dir) if args.from_dir is not None else None
     paths = write_all(args.out, tracking_uri=args.tracking_uri, datasets=_datasets(args.dataset), preset=args.preset,
-                      bootstrap=args.bootstrap)
+                      bootstrap=args.bootstrap, source=source, where=_where(args.where),
+                      allow_dirty=args.allow_dirty, allow_mixed=args.allow_mixed, export_runs=args.export_runs)
     for p in paths:
         print(f"wrote {p}")
     return 0
@@ -121,7 +147,10 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     from trajrobust.tracking.leaderboard import build_entries, render_markdown
     from trajrobust.tracking.tables import load_report_data
 
-    data = load_report_data(args.tracking_uri, _datasets(args.dataset), args.preset)
+    from trajrobust.tracking.source import ExportSource
+
+    source = ExportSource(args.from_dir) if args.from_dir is not None else None
+    data = load_report_data(args.tracking_uri, _datasets(args.dataset), args.preset, source=source)
     entries = build_entries(data, bootstrap=args.bootstrap)
     if args.json:
         json.dump(entries, sys.stdout, indent=1, sort_keys=True)

@@ -68,6 +68,18 @@ def pick_scenario(arrays: dict[str, np.ndarray]) -> int | None:
     return int(order[(len(order) - 1) // 2])
 
 
+def fig2_runs(data: ReportData) -> list[tuple[str, str]]:
+    """The (run id, attack) pairs whose exported arrays Figure 2 draws: ``original``, first seed."""
+    out = []
+    for ds in data.datasets:
+        seeds = data.seeds(ds)
+        for attack in ATTACKS3:
+            run = data.run_for(ds, "original", "none", seeds[0], attack) if seeds else None
+            if run is not None:
+                out.append((run, attack))
+    return out
+
+
 def fig2(data: ReportData, out: Path) -> list[Path]:
     plt = _plt()
     datasets = data.datasets
@@ -125,11 +137,7 @@ def fig2(data: ReportData, out: Path) -> list[Path]:
 
 
 def _export(data: ReportData, run_id: str | None, attack: str) -> dict[str, np.ndarray] | None:
-    if run_id is None:
-        return None
-    from trajrobust.tracking import store
-
-    return store.download_export(data.uri, run_id, attack)
+    return None if run_id is None else data.source.export(run_id, attack)
 
 
 def fig3(data: ReportData, out: Path) -> list[Path]:

@@ -105,6 +105,7 @@ class ReportData:
     cells: pd.DataFrame  # the chosen run per cell, metrics merged over runs of the same model
     runs: pd.DataFrame  # every finished cell run of the preset (for records of extra attacks)
     matrix_runs: list[dict[str, Any]] = field(default_factory=list)
+    source: Any = None  # a trajrobust.tracking.source.RunSource (default: the store at ``uri``)
     _records: dict[str, pd.DataFrame] = field(default_factory=dict)
 
     @property
@@ -124,6 +125,10 @@ class ReportData:
         return None if idx is None else self.cells.iloc[idx]
 
     def __post_init__(self) -> None:
+        if self.source is None:
+            from trajrobust.tracking.source import StoreSource
+
+            self.source = StoreSource(self.uri)
         self._index = {(r.dataset, r.defense, r.train_attack, int(r.seed)): i
                        for i, r in enumerate(self.cells[["dataset", "defense", "train_attack", "seed"]].itertuples())}
 
@@ -150,7 +155,7 @@ class ReportData:
 
     def records(self, run_id: str) -> pd.DataFrame:
         if run_id not in self._records:
-            self._records[run_id] = store.download_records(self.uri, run_id)
+            self._records[run_id] = self.source.records(run_id)
         return self._records[run_id]
 
     # -- provenance ---------------------------------------------------------------------------
@@ -179,8 +184,23 @@ class ReportData:
             "last_run": _iso(df["end_time"].max()) if len(df) else None,
             "wall_seconds": float(sum(walls)) if walls else None, "matrix_runs": matrix,
             "cells_wall_seconds": float(cell_wall), "metric_schema": S.SCHEMA,
-            "tables_code": store.git_info(), "tracking_uri": self.uri,
+            "tables_code": store.git_info(), "tracking_uri": self.uri, "cells": self.cell_provenance(),
         }
+
+    def cell_provenance(self) -> list[dict[str, Any]]:
+        """Per table cell: its run, keys, dataset cache keys, and the resolved preset and budgets it
+        ran under (from the run's logged config.json)."""
+        out = []
+        for r in self.cells.to_dict("records"):
+            spec = (self.source.config(str(r["run_id"])) or {}).get("spec") or {}
+            out.append({"dataset": r["dataset"], "defense": r["defense"], "train_attack": r["train_attack"],
+                        "seed": int(r["seed"]), "run_id": r["run_id"], "result_key": r["result_key"],
+                        "model_key": r["model_key"], "git_commit": r.get(S.tag("git_commit")) or None,
+                        "dataset_cache_keys": spec.get("dataset_cache_keys"), "preset": spec.get("preset"),
+                        "eval_budget": spec.get("eval_budget"), "train_budget": spec.get("train_budget"),
+                        "limits": spec.get("limits"), "label_fraction": spec.get("label_fraction"),
+                        "success_tau_m": spec.get("success_tau_m"), "defense_config": spec.get("defense_config")})
+        return out
 
     def provenance_line(self, prov: dict[str, Any] | None = None) -> str:
         p = prov or self.provenance()
@@ -188,7 +208,8 @@ class ReportData:
         wall = f"{p['wall_seconds']:.0f} s" if p["wall_seconds"] is not None else "unknown"
         seeds = "; ".join(f"{d}: {','.join(map(str, s))}" for d, s in p["seeds"].items()) or "none"
         v = p["versions"]
-        return (f"Provenance: commit {commits}{' (uncommitted changes)' if p['git_dirty'] else ''}, "
+        dirty = p["git_dirty"] or p.get("tables_code", {}).get("git_dirty") == "true"
+        return (f"Provenance: commit {commits}{' (uncommitted changes)' if dirty else ''}, "
                 f"preset {p['preset']}, seeds {seeds}, {p['runs']} runs up to {p['last_run']}, "
                 f"matrix wall time {wall}, "
                 f"trajrobust {'/'.join(v['version']) or '?'}, torch {'/'.join(v['torch_version']) or '?'}, "
@@ -201,12 +222,57 @@ def _iso(ms: Any) -> str | None:
     return _dt.datetime.fromtimestamp(float(ms) / 1000, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def _select(runs: pd.DataFrame) -> pd.DataFrame:
-    """Per (dataset, defense, train attack, seed): the latest run, its metrics completed by older
-    runs of the same trained model (e.g. a ``bench run`` that tested one more attack)."""
+CELL_KEYS = ["dataset", "defense", "train_attack", "seed"]
+
+
+class MixedConfigurationError(ValueError):
+    """Runs of one table cell under different configurations (result keys)."""
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def differing_fields(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Dotted names of the fields in which two logged run specs differ."""
+    fa, fb = _flat(a), _flat(b)
+    return sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+
+
+def _check_one_configuration(runs: pd.DataFrame, source: Any) -> None:
+    """Every (dataset, defense, train attack, seed) must come from one result key (one model and
+    one evaluation); otherwise name the fields that differ and how to pick one."""
+    problems = []
+    for key, grp in runs.groupby(CELL_KEYS, sort=True, dropna=False):
+        keys = sorted(grp["result_key"].dropna().unique())
+        if len(keys) < 2:
+            continue
+        first = {k: grp[grp["result_key"] == k].iloc[0] for k in keys}
+        specs = {k: (source.config(str(r["run_id"])) if source is not None else {}).get("spec") or {}
+                 for k, r in first.items()}
+        fields = sorted({f for k in keys[1:] for f in differing_fields(specs[keys[0]], specs[k])})
+        runs_txt = ", ".join(f"{first[k]['run_id']} (result_key {k})" for k in keys)
+        problems.append(f"{'/'.join(str(v) for v in key)}: {len(keys)} configurations, runs {runs_txt}; "
+                        f"they differ in {', '.join(fields) or 'fields not logged'}")
+    if problems:
+        raise MixedConfigurationError(
+            "the store holds several configurations of the same table cell (tables would mix them):\n  "
+            + "\n  ".join(problems) + "\npick one with --where result_key=KEY (or another logged parameter, "
+            "e.g. --where label_fraction=0.5), or report each from its own store")
+
+
+def _select(runs: pd.DataFrame, source: Any = None) -> pd.DataFrame:
+    """Per (dataset, defense, train attack, seed): its one configuration's latest run, metrics
+    completed by older runs of it (e.g. a ``bench run`` that tested one more attack)."""
     if runs.empty:
         return runs
-    keys = ["dataset", "defense", "train_attack", "seed"]
+    _check_one_configuration(runs, source)
+    keys = CELL_KEYS
     runs = runs.sort_values(["end_time", "run_id"], ascending=False, kind="mergesort")
     chosen = runs.drop_duplicates(keys, keep="first")[keys + ["model_key"]]
     same = runs.merge(chosen, on=keys + ["model_key"], how="inner")
@@ -214,32 +280,44 @@ def _select(runs: pd.DataFrame) -> pd.DataFrame:
     return merged.sort_values(keys, kind="mergesort").reset_index(drop=True)
 
 
+def apply_filters(runs: pd.DataFrame, where: dict[str, str] | None) -> pd.DataFrame:
+    """Keep the runs whose logged parameter (or column) ``name`` equals ``value`` for every pair."""
+    for name, value in (where or {}).items():
+        if name not in runs.columns:
+            raise ValueError(f"--where {name}=...: no such logged parameter (have: {', '.join(sorted(map(str, runs.columns))[:40])})")
+        runs = runs[runs[name].astype(str) == str(value)]
+    return runs.reset_index(drop=True)
+
+
 def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None,
-                     preset: str | None = None) -> ReportData:
-    """Read the store: the finished cells of ``preset`` (default: the only preset present)."""
-    uri = store.resolve_uri(tracking_uri)
-    path = store.sqlite_path(uri)
-    if path is not None and not path.exists():
-        raise FileNotFoundError(f"no MLflow store at {path} (run bench matrix first, or pass --tracking-uri)")
-    runs = store.load_cells(uri, datasets, None)
+                     preset: str | None = None, *, source: Any = None,
+                     where: dict[str, str] | None = None) -> ReportData:
+    """Read the finished cells of ``preset`` (default: the only preset present) from the store at
+    ``tracking_uri``, or from ``source`` (a :mod:`trajrobust.tracking.source` run source, e.g. a
+    committed export); ``where`` keeps the runs with those logged parameters."""
+    from trajrobust.tracking.source import StoreSource
+
+    source = StoreSource(tracking_uri) if source is None else source
+    where_txt = getattr(source, "folder", None) or source.uri
+    runs = source.cells(datasets)
     if datasets:
         unknown = sorted(set(datasets) - set(runs["dataset"].unique() if len(runs) else []))
         if unknown:
-            raise ValueError(f"the store {uri} has no finished runs of dataset(s) {', '.join(unknown)}")
+            raise ValueError(f"{where_txt} has no finished runs of dataset(s) {', '.join(unknown)}")
     presets = sorted(runs["preset"].dropna().unique()) if len(runs) else []
     if preset is None:
         if len(presets) > 1:
-            raise ValueError(f"the store holds several presets ({', '.join(presets)}); choose one with --preset")
+            raise ValueError(f"{where_txt} holds several presets ({', '.join(presets)}); choose one with --preset")
         if not presets:
-            raise ValueError(f"the store {uri} holds no finished runs")
+            raise ValueError(f"{where_txt} holds no finished runs")
         preset = presets[0]
     elif preset not in presets:
-        raise ValueError(f"the store {uri} has no finished runs of preset {preset!r} "
+        raise ValueError(f"{where_txt} has no finished runs of preset {preset!r} "
                          f"(it has: {', '.join(presets) or 'none'})")
-    runs = runs[runs["preset"] == preset].reset_index(drop=True)
-    cells = _select(runs)
-    return ReportData(uri=uri, preset=preset, cells=cells, runs=runs,
-                      matrix_runs=store.load_matrix_runs(uri, datasets, preset))
+    runs = apply_filters(runs[runs["preset"] == preset].reset_index(drop=True), where)
+    cells = _select(runs, source)
+    return ReportData(uri=source.uri, preset=preset, cells=cells, runs=runs,
+                      matrix_runs=source.matrix_runs(datasets, preset), source=source)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -467,16 +545,44 @@ def paper_reference_markdown() -> str:
 # ---------------------------------------------------------------------------------------------
 # Everything
 
+class ProvenanceError(ValueError):
+    """Tables that would not say truthfully which code made them."""
+
+
+def check_provenance(prov: dict[str, Any], *, allow_dirty: bool, allow_mixed: bool) -> None:
+    """Refuse cells or tables code with uncommitted changes, and cells from several commits,
+    unless allowed (then every provenance line says so)."""
+    tables_dirty = prov.get("tables_code", {}).get("git_dirty") == "true"
+    if (prov["git_dirty"] or tables_dirty) and not allow_dirty:
+        what = " and ".join(w for w, d in (("cells in the store", prov["git_dirty"]), ("the tables code (this checkout)", tables_dirty)) if d)
+        raise ProvenanceError(f"{what}: made by uncommitted code; commit first, or pass --allow-dirty "
+                              "(the tables then say 'uncommitted changes')")
+    if len(prov["commits"]) > 1 and not allow_mixed:
+        raise ProvenanceError(f"the cells come from {len(prov['commits'])} commits ({', '.join(c[:10] for c in prov['commits'])}): "
+                              "rerun them at one commit, or pass --allow-mixed (the tables then list every commit)")
+
+
 def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets: list[str] | None = None,
-              preset: str | None = None, bootstrap: int = 1000) -> list[Path]:
-    """Write the tables, figures, leaderboard, reference tables and meta.json; returns the paths."""
+              preset: str | None = None, bootstrap: int = 1000, source: Any = None,
+              where: dict[str, str] | None = None, allow_dirty: bool = False, allow_mixed: bool = False,
+              export_runs: bool = False) -> list[Path]:
+    """Write the tables, figures, leaderboard, claims, reference tables and meta.json; returns the
+    paths. ``source`` (default: the store at ``tracking_uri``) may be a committed run export;
+    ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.tracking.source`)."""
     from trajrobust.tracking import claims, figures, leaderboard
+    from trajrobust.tracking.source import write_export
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    data = load_report_data(tracking_uri, datasets, preset)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, not a folder")
+    data = load_report_data(tracking_uri, datasets, preset, source=source, where=where)
     prov = data.provenance()
+    check_provenance(prov, allow_dirty=allow_dirty, allow_mixed=allow_mixed)
+    prov["bootstrap"] = {"resamples": int(bootstrap), "levels": "seeds, then scenarios within each seed",
+                         "seed": 0, "interval": "95 % percentile"}
+    prov["where"] = dict(where or {})
     line = data.provenance_line(prov)
+    out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     for t in all_tables(data):
         for ext, text in (("md", t.markdown(line)), ("tex", t.tex(line)), ("csv", t.csv())):
@@ -493,8 +599,9 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     for name, text in (("claims.md", claims.render_markdown(rows, line)), ("claims.csv", claims.render_csv(rows))):
         atomic_write_text(out / name, text)
         written.append(out / name)
-    prov["files"] = sorted(str(p.relative_to(out)) for p in written) + ["meta.json"]
+    if export_runs:
+        written += write_export(data, out / "runs", figures.fig2_runs(data))
+    prov["files"] = sorted(str(p.relative_to(out)) for p in written if p.parent.name != "runs") + ["meta.json"]
     atomic_write_json(out / "meta.json", prov)
     written.append(out / "meta.json")
     return written
-

@@ -1,0 +1,193 @@
+"""Where ``bench tables`` reads its runs from: an MLflow store, or a committed export of one.
+
+An export (``results/<preset>/runs/``) holds exactly what the tables, figures, claims and
+leaderboard read from a store, in plain files (no pickle), so that a reader can rebuild
+``results/<preset>/`` from a clone with ``bench tables --from results/<preset>/runs``:
+
+- ``manifest.json``: format, the store it came from, preset, datasets, run count, the records file
+  of each run and a SHA-256 of every file;
+- ``runs.parquet``: one row per finished cell run of the preset (run info, params, provenance tags,
+  every summary metric), as :func:`trajrobust.tracking.store.load_cells` returns them;
+- ``configs.json``: each run's logged ``config.json`` (run configuration, full spec with the
+  resolved preset and budgets, keys, physical limits);
+- ``records-<n>.parquet``: the per-scenario records of every run, with a ``run_id`` column (one
+  file per column layout, so no column is padded with nulls and every dtype survives);
+- ``exports.npz``: the example trajectories the figures draw (``<run>/<attack>/<array>``);
+- ``matrix_runs.json``: the ``bench matrix`` invocations (wall times, executors).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import tempfile
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+
+from trajrobust.io import atomic_write_bytes, atomic_write_json
+from trajrobust.tracking import store
+
+FORMAT = "trajrobust-runs/1"
+MANIFEST = "manifest.json"
+
+
+class RunSource(Protocol):
+    """What the report reads: finished cell runs, their records, configs and exports."""
+
+    uri: str  # the store the runs were logged to (an export keeps its origin's)
+
+    def cells(self, datasets: list[str] | None) -> pd.DataFrame: ...
+
+    def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
+
+    def records(self, run_id: str) -> pd.DataFrame: ...
+
+    def config(self, run_id: str) -> dict[str, Any]: ...
+
+    def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None: ...
+
+
+class StoreSource:
+    """An MLflow tracking store (``sqlite:///mlflow.db``, a server URL, ...)."""
+
+    def __init__(self, uri: str | None):
+        self.uri = store.resolve_uri(uri)
+        path = store.sqlite_path(self.uri)
+        if path is not None and not path.exists():
+            raise FileNotFoundError(f"no MLflow store at {path} (run bench matrix first, or pass --tracking-uri)")
+        self._configs: dict[str, dict[str, Any]] = {}
+
+    def cells(self, datasets: list[str] | None) -> pd.DataFrame:
+        return store.load_cells(self.uri, datasets, None)
+
+    def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        return store.load_matrix_runs(self.uri, datasets, preset)
+
+    def records(self, run_id: str) -> pd.DataFrame:
+        return store.download_records(self.uri, run_id)
+
+    def config(self, run_id: str) -> dict[str, Any]:
+        if run_id not in self._configs:
+            c = store.client(self.uri)
+            with tempfile.TemporaryDirectory(prefix="trajrobust-config-") as tmp:
+                try:
+                    path = c.download_artifacts(run_id, "config.json", tmp)
+                    self._configs[run_id] = json.loads(Path(path).read_text())
+                except Exception:  # a run logged before config.json existed
+                    self._configs[run_id] = {}
+        return self._configs[run_id]
+
+    def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
+        return store.download_export(self.uri, run_id, attack)
+
+
+class ExportSource:
+    """A folder written by :func:`write_export` (checked against its manifest on open)."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        mpath = self.folder / MANIFEST
+        if not mpath.is_file():
+            raise FileNotFoundError(f"{mpath}: no run export here (write one with bench tables --export-runs)")
+        try:
+            self.manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{mpath}: not JSON ({exc.msg} at line {exc.lineno})") from None
+        if self.manifest.get("format") != FORMAT:
+            raise ValueError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
+        for name, digest in sorted(self.manifest.get("files", {}).items()):
+            path = self.folder / name
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: listed in {mpath} but missing")
+            if _sha256(path.read_bytes()) != digest:
+                raise ValueError(f"{path}: its SHA-256 differs from {mpath} (the export was changed or truncated)")
+        self.uri = str(self.manifest.get("tracking_uri", ""))
+        self._configs: dict[str, Any] | None = None
+        self._records: dict[str, pd.DataFrame] = {}
+        self._exports: dict[str, np.ndarray] | None = None
+
+    def cells(self, datasets: list[str] | None) -> pd.DataFrame:
+        df = pd.read_parquet(self.folder / "runs.parquet")
+        return df[df["dataset"].isin(datasets)].reset_index(drop=True) if datasets else df
+
+    def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        runs = json.loads((self.folder / "matrix_runs.json").read_text())
+        return [m for m in runs if (not datasets or m.get("dataset") in datasets) and m.get("preset") == preset]
+
+    def records(self, run_id: str) -> pd.DataFrame:
+        files = self.manifest.get("records", {})
+        if run_id not in files:
+            raise KeyError(f"{self.folder}: no records of run {run_id}")
+        name = files[run_id]
+        if name not in self._records:
+            self._records[name] = pd.read_parquet(self.folder / name)
+        df = self._records[name]
+        return df[df["run_id"] == run_id].drop(columns="run_id").reset_index(drop=True)
+
+    def config(self, run_id: str) -> dict[str, Any]:
+        if self._configs is None:
+            self._configs = json.loads((self.folder / "configs.json").read_text())
+        return self._configs.get(run_id, {})
+
+    def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
+        if self._exports is None:
+            with np.load(self.folder / "exports.npz", allow_pickle=False) as z:
+                self._exports = {k: z[k] for k in z.files}
+        prefix = f"{run_id}/{attack}/"
+        arrays = {k[len(prefix):]: v for k, v in self._exports.items() if k.startswith(prefix)}
+        return arrays or None
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _parquet_bytes(df: pd.DataFrame) -> bytes:
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False, compression="zstd")
+    return buf.getvalue()
+
+
+def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) -> list[Path]:
+    """Write the runs behind ``data`` (a :class:`trajrobust.tracking.tables.ReportData`) to
+    ``folder``; ``exports`` are the (run id, attack) pairs whose example arrays the figures draw."""
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob("records-*.parquet"):  # a re-export may have fewer layouts
+        stale.unlink()
+    runs = data.runs.sort_values("run_id", kind="mergesort").reset_index(drop=True)
+    blobs: dict[str, bytes] = {"runs.parquet": _parquet_bytes(data.runs)}
+    layouts: dict[tuple[str, ...], list[tuple[str, pd.DataFrame]]] = {}
+    for run_id in map(str, runs["run_id"]):
+        rec = data.records(run_id)
+        layout = tuple(f"{c}:{rec[c].dtype}" for c in rec.columns)
+        layouts.setdefault(layout, []).append((run_id, rec.assign(run_id=run_id)))
+    record_files: dict[str, str] = {}
+    for n, (_, frames) in enumerate(sorted(layouts.items())):
+        name = f"records-{n}.parquet"
+        blobs[name] = _parquet_bytes(pd.concat([f for _, f in frames], ignore_index=True))
+        record_files.update({run_id: name for run_id, _ in frames})
+    configs = {str(r): data.source.config(str(r)) for r in runs["run_id"]}
+    blobs["configs.json"] = (json.dumps(configs, indent=1, sort_keys=True, default=str) + "\n").encode()
+    arrays = {}
+    for run_id, attack in sorted(set(exports)):
+        for k, v in (data.source.export(run_id, attack) or {}).items():
+            arrays[f"{run_id}/{attack}/{k}"] = v
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    blobs["exports.npz"] = buf.getvalue()
+    matrix = [{**m, "preset": m.get("preset", data.preset)} for m in data.matrix_runs]
+    blobs["matrix_runs.json"] = (json.dumps(matrix, indent=1, sort_keys=True, default=str) + "\n").encode()
+    written = []
+    for name, blob in blobs.items():
+        atomic_write_bytes(out / name, blob)
+        written.append(out / name)
+    manifest = {"format": FORMAT, "tracking_uri": data.uri, "preset": data.preset, "datasets": data.datasets,
+                "runs": int(len(runs)), "records": dict(sorted(record_files.items())),
+                "files": {name: _sha256(blob) for name, blob in sorted(blobs.items())}}
+    atomic_write_json(out / MANIFEST, manifest)
+    return [*written, out / MANIFEST]

@@ -1,0 +1,124 @@
+"""The run export behind results/<preset>/ (`bench tables --export-runs`, `--from`), the one
+configuration per table rule, and the provenance refusals."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+import _tracking_fixture
+from test_tables import CELLS, fake_result
+from trajrobust.cli import main
+from trajrobust.tracking import store
+from trajrobust.tracking import tables as T
+from trajrobust.tracking.compare import compare_exact
+from trajrobust.tracking.source import ExportSource
+
+
+@pytest.fixture(scope="module")
+def smoke_store(tmp_path_factory):
+    uri = _tracking_fixture.fresh_store(tmp_path_factory.mktemp("store"))
+    for cell in CELLS:
+        store.log_run(fake_result(*cell), tracking_uri=uri)
+    return uri
+
+
+@pytest.fixture(scope="module")
+def published(smoke_store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("published")
+    T.write_all(out, tracking_uri=smoke_store, preset="smoke", bootstrap=100, allow_dirty=True, allow_mixed=True,
+                export_runs=True)
+    return out
+
+
+def test_export_rebuilds_every_file_byte_for_byte(published, tmp_path):
+    runs = published / "runs"
+    manifest = json.loads((runs / "manifest.json").read_text())
+    assert manifest["runs"] == len(CELLS) and manifest["preset"] == "smoke"
+    assert sum(p.stat().st_size for p in runs.iterdir()) < 5_000_000
+    # through the command a user types, reading nothing but the export
+    assert main(["tables", "--from", str(runs), "--out", str(tmp_path / "q"), "--bootstrap", "100",
+                 "--allow-dirty", "--allow-mixed", "--tracking-uri", f"sqlite:///{tmp_path}/absent.db"]) == 0
+    assert compare_exact(published, tmp_path / "q") == []
+    # and a changed number would be caught
+    t2 = tmp_path / "q" / "table2.csv"
+    t2.write_text(t2.read_text().replace("3.", "4.", 1))
+    assert any("table2.csv" in p for p in compare_exact(published, tmp_path / "q"))
+
+
+def test_a_changed_export_file_is_refused_by_name(published, tmp_path):
+    import shutil
+
+    bad = tmp_path / "runs"
+    shutil.copytree(published / "runs", bad)
+    (bad / "configs.json").write_text((bad / "configs.json").read_text() + " ")
+    with pytest.raises(ValueError, match=r"configs\.json: its SHA-256 differs"):
+        ExportSource(bad)
+    (bad / "manifest.json").unlink()
+    with pytest.raises(FileNotFoundError, match="no run export here"):
+        ExportSource(bad)
+
+
+def test_meta_lists_each_cell_with_its_keys_and_budgets(published):
+    meta = json.loads((published / "meta.json").read_text())
+    cells = meta["cells"]
+    assert len(cells) == len(CELLS)
+    c = next(x for x in cells if (x["defense"], x["train_attack"], x["seed"]) == ("ssat", "ade", 1))
+    assert c["result_key"] == "r-smoke-ssat-ade-1" and c["model_key"] == "m-smoke-ssat-ade-1" and c["run_id"]
+    assert c["preset"] == {"name": "smoke"} and "dataset_cache_keys" in c
+    assert meta["bootstrap"]["resamples"] == 100
+
+
+def test_two_configurations_of_one_cell_are_an_error_naming_the_difference(tmp_path):
+    uri = _tracking_fixture.fresh_store(tmp_path)
+    a = fake_result("original", "none", 0)
+    b = fake_result("original", "none", 0)
+    b = replace(b, result_key="r-other", model_key="m-other", spec=replace(b.spec, label_fraction=0.5))
+    run_a = store.log_run(a, tracking_uri=uri)
+    store.log_run(b, tracking_uri=uri)
+    with pytest.raises(T.MixedConfigurationError, match=r"original/none/0: 2 configurations.*label_fraction"):
+        T.load_report_data(uri, preset="smoke")
+    data = T.load_report_data(uri, preset="smoke", where={"result_key": a.result_key})
+    assert list(data.cells["run_id"]) == [run_a]
+    with pytest.raises(ValueError, match="no such logged parameter"):
+        T.load_report_data(uri, preset="smoke", where={"colour": "red"})
+
+
+def test_dirty_or_mixed_cells_are_refused_unless_allowed():
+    prov = {"git_dirty": True, "commits": ["a" * 40], "tables_code": {"git_dirty": "false"}}
+    with pytest.raises(T.ProvenanceError, match="uncommitted code.*--allow-dirty"):
+        T.check_provenance(prov, allow_dirty=False, allow_mixed=False)
+    T.check_provenance(prov, allow_dirty=True, allow_mixed=False)
+    prov = {"git_dirty": False, "commits": ["a" * 40, "b" * 40], "tables_code": {"git_dirty": "false"}}
+    with pytest.raises(T.ProvenanceError, match="2 commits.*--allow-mixed"):
+        T.check_provenance(prov, allow_dirty=False, allow_mixed=False)
+    T.check_provenance(prov, allow_dirty=False, allow_mixed=True)
+    prov = {"git_dirty": False, "commits": ["a" * 40], "tables_code": {"git_dirty": "true"}}
+    with pytest.raises(T.ProvenanceError, match="the tables code"):
+        T.check_provenance(prov, allow_dirty=False, allow_mixed=False)
+
+
+def test_allowed_dirty_cells_say_so_in_every_provenance_line(published):
+    meta = json.loads((published / "meta.json").read_text())
+    if not meta["git_dirty"] and meta["tables_code"].get("git_dirty") != "true":
+        pytest.skip("made from a clean checkout: nothing to say")
+    for name in ("table2.md", "leaderboard.md", "claims.md"):
+        assert "(uncommitted changes)" in (published / name).read_text()
+
+
+def test_the_numeric_comparison_covers_the_leaderboard_entries(published, tmp_path):
+    import shutil
+
+    from trajrobust.tracking.compare import compare_leaderboard
+
+    copy = tmp_path / "copy"
+    shutil.copytree(published, copy)
+    assert compare_leaderboard(published, copy, 1e-3) == []
+    entry = next((copy / "leaderboard").rglob("ssat.json"))
+    doc = json.loads(entry.read_text())
+    doc["robust_error"]["mean"] += 0.01
+    entry.write_text(json.dumps(doc))
+    problems = compare_leaderboard(published, copy, 1e-3)
+    assert problems and "robust_error.mean" in problems[0]
