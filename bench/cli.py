@@ -88,21 +88,33 @@ def cmd_run(args: argparse.Namespace) -> int:
     DEFENSES.entry(args.defense)
     cfg = run_config_from_args(args)
     runner = Runner(cfg)
-    result = runner.run()
+    store = None
+    if not args.no_track:
+        try:
+            from trajrobust.tracking import store
+        except ImportError:  # mlflow not installed: the run is only printed
+            store = None
+    # the run is created before the work, so MLflow shows its real start time and duration
+    run_id = store.begin_run(runner, args.tracking_uri, list(cfg.test_attacks)) if store is not None else None
+    try:
+        if run_id is None:
+            result = runner.run()
+        else:
+            with store.Heartbeat(store.resolve_uri(args.tracking_uri), run_id):  # alive to a matrix that looks
+                result = runner.run()
+            store.finish_run(args.tracking_uri, run_id, result, runner.epoch_log)
+    except BaseException as exc:
+        if run_id is not None:
+            store.fail_run(args.tracking_uri, run_id, exc)
+        raise
     print(format_result(result))
     if cfg.export_dir is not None:
         from trajrobust.export import write_exports
 
         for path in write_exports(result, cfg.export_dir):
             print(f"wrote {path}")
-    if not args.no_track:
-        try:
-            from trajrobust.tracking.store import log_run
-        except ImportError:
-            log_run = None
-        if log_run is not None:
-            run_id = log_run(result, tracking_uri=args.tracking_uri, epoch_log=runner.epoch_log)
-            print(f"tracked in {args.tracking_uri} (run {run_id})")
+    if run_id is not None:
+        print(f"tracked in {args.tracking_uri} (run {run_id})")
     return 0
 
 

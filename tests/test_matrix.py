@@ -262,3 +262,17 @@ def test_sigkill_mid_matrix_then_rerun_completes_without_duplicates(tmp_path):
     fin = next(r for r in mruns if r.info.status == "FINISHED")
     assert fin.data.metrics["v1/run/cells_reused"] == len(before)
     assert "INFO" not in rerun.stderr  # MLflow stays quiet
+
+
+def test_the_mlflow_ui_sees_model_training_nested_cells_and_their_source(seq):
+    c = store.client(seq.uri)
+    exp = c.get_experiment_by_name(store.experiment_name(DS))
+    assert exp.tags.get("mlflow.experimentKind") == "custom_model_development"
+    matrix_id = store.load_matrix_runs(seq.uri, [DS], "tiny")[0]["run_id"]
+    for r in cell_runs(seq.uri):
+        t = r.data.tags
+        assert t["mlflow.parentRunId"] == matrix_id  # nested under the bench matrix run
+        assert t["mlflow.source.name"] == "bench"
+        assert t.get("mlflow.source.git.commit", "") == t.get("trajrobust.git_commit", "")
+        assert r.data.params["defense"] in t["mlflow.note.content"]
+        assert r.info.run_name.startswith(f"{r.data.params['defense']}/") and " tiny " in r.info.run_name

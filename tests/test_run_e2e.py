@@ -97,3 +97,17 @@ def test_interrupted_training_resumes_from_its_last_epoch(tmp_path):
         return next(line for line in text.splitlines() if line.startswith("all "))
 
     assert ade_line(rerun.stdout) == ade_line(fresh.stdout)
+
+
+def test_a_tracked_run_lasts_as_long_as_its_work(tmp_path, capsys):
+    from trajrobust.tracking import store
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    rc = main(["run", "--preset", "smoke", "--test-attack", "ade", "--cache-dir", str(tmp_path / "c"), "--quiet",
+               "--tracking-uri", uri])
+    assert rc == 0
+    run = store.client(uri).get_run(capsys.readouterr().out.strip().split("(run ")[-1].rstrip(")"))
+    assert run.info.status == "FINISHED"
+    # created before training and attacks: its duration covers the run's own wall time
+    wall = run.data.metrics["v1/run/wall_seconds"]
+    assert (run.info.end_time - run.info.start_time) / 1000 >= 0.9 * wall > 0

@@ -82,6 +82,11 @@ def test_two_configurations_of_one_cell_are_an_error_naming_the_difference(tmp_p
         T.load_report_data(uri, preset="smoke")
     data = T.load_report_data(uri, preset="smoke", where={"result_key": a.result_key})
     assert list(data.cells["run_id"]) == [run_a]
+    # the same configuration tested on fewer attacks (another result key) merges, it is no conflict
+    c = fake_result("original", "none", 0)
+    store.log_run(replace(c, result_key="r-fewer-attacks"), tracking_uri=uri)
+    data = T.load_report_data(uri, preset="smoke", where={"model_key": a.model_key})
+    assert len(data.cells) == 1
     with pytest.raises(ValueError, match="no such logged parameter"):
         T.load_report_data(uri, preset="smoke", where={"colour": "red"})
 

@@ -232,6 +232,7 @@ class Task:
     uri: str
     experiment_id: str
     result_key: str = ""
+    parent_run_id: str = ""  # the bench matrix run the cell runs nest under
     sys_path: list[str] = field(default_factory=list)
     plugins: list[str] = field(default_factory=list)
 
@@ -338,10 +339,10 @@ def _run_cell(task: Task, runner) -> dict[str, Any]:
         if result_key != task.result_key:
             raise RuntimeError(f"cell {task.cell.name}: the worker computed result key {result_key}, the planner "
                                f"{task.result_key}; the dataset cache or code changed during the matrix")
-        run_id = store.start_run(uri, task.experiment_id, run_name=task.cell.name,
+        run_id = store.start_run(uri, task.experiment_id, run_name=store.spec_run_name(spec, runner.cfg),
                                  params=store.run_params(spec, runner.cfg, task.test_attacks, result_key, model_key),
                                  tags=store.cell_tags(spec, runner.cfg, task.test_attacks, result_key, model_key,
-                                                      lock=lock.path))
+                                                      lock=lock.path, parent_run_id=task.parent_run_id or None))
         with store.Heartbeat(uri, run_id):
             result = runner.run(task.defense, task.train_attack, task.test_attacks)
             store.finish_run(uri, run_id, result, runner.epoch_log)
@@ -610,6 +611,8 @@ def run_matrix(mc: MatrixConfig, *, echo: Callable[[str], None] = print) -> Matr
         executor = _Sequential()
     matrix_run, matrix_lock = _start_matrix_run(mc, uri, experiment_id, threads, len(planned))
     report.run_id = matrix_run
+    for t in tasks:
+        t.parent_run_id = matrix_run
     bar = tqdm(total=len(planned), initial=report.reused + report.busy, desc=f"matrix {mc.dataset}/{mc.preset}",
                unit="cell", disable=not mc.progress, dynamic_ncols=True)
 

@@ -96,6 +96,10 @@ def experiment_name(dataset: str) -> str:
     return f"trajrobust-{dataset}"
 
 
+#: MLflow 3 opens an experiment without this tag on its GenAI page ("Send your first trace")
+EXPERIMENT_KIND_TAG, EXPERIMENT_KIND = "mlflow.experimentKind", "custom_model_development"
+
+
 def ensure_experiment(uri: str, dataset: str) -> str:
     """The id of the dataset's experiment, creating the store and the experiment when missing.
 
@@ -110,12 +114,15 @@ def ensure_experiment(uri: str, dataset: str) -> str:
     name = experiment_name(dataset)
     exp = c.get_experiment_by_name(name)
     if exp is not None:
+        if exp.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:  # a store made before the tag existed
+            _retry(c.set_experiment_tag, exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
         return exp.experiment_id
     artifact_location = None
     if path is not None:  # keep artifacts beside the database, not in ./mlruns of whatever cwd
         artifact_location = (path.parent / "mlartifacts" / name).resolve().as_uri()
     try:
-        return c.create_experiment(name, artifact_location=artifact_location)
+        return c.create_experiment(name, artifact_location=artifact_location,
+                                   tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
     except Exception:  # created meanwhile by another process
         exp = c.get_experiment_by_name(name)
         if exp is None:
@@ -184,6 +191,10 @@ def versions() -> dict[str, str]:
 
 def environment_tags(device: str) -> dict[str, str]:
     tags = {S.tag(k): val for k, val in {**git_info(), **versions()}.items()}
+    # MLflow's own source tags, so its UI shows the command and commit of every run
+    tags.update({"mlflow.source.name": "bench", "mlflow.source.type": "LOCAL"})
+    if git_info().get("git_commit"):
+        tags["mlflow.source.git.commit"] = git_info()["git_commit"]
     tags.update({S.tag("device"): str(device), S.tag("host"): socket.gethostname(), S.tag("pid"): str(os.getpid()),
                  S.tag("metric_schema"): S.SCHEMA})
     return tags
@@ -342,9 +353,24 @@ def run_params(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, mo
             "success_tau_m": str(spec.success_tau_m), "device": str(cfg.device)}
 
 
+def cell_note(spec: Any, cfg: Any, test_attacks: list[str]) -> str:
+    """The run's description in MLflow's UI (``mlflow.note.content``): what it trained and tested."""
+    label = preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or []))
+    trained = f"trained under the {spec.train_attack} attack" if spec.train_attack != "none" else "no train-time attack"
+    b = spec.eval_budget or {}
+    budget = (f"{b.get('iterations')} iterations x {b.get('restarts')} restarts on {b.get('subset')} test scenarios, "
+              f"eps {b.get('eps_m')} m, {b.get('optimizer')} optimiser, {b.get('feasibility')} feasibility") if b else "no budget"
+    return (f"**{spec.defense}** on {spec.dataset}, preset `{label}`, seed {spec.seed}, {trained}; "
+            f"tested with {', '.join(test_attacks) or 'no attack'} ({budget}). "
+            f"Label fraction {spec.label_fraction}, success threshold {spec.success_tau_m} m.")
+
+
 def cell_tags(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, model_key: str,
-              lock: Path | None = None) -> dict[str, str]:
+              lock: Path | None = None, parent_run_id: str | None = None) -> dict[str, str]:
     tags = environment_tags(cfg.device)
+    tags["mlflow.note.content"] = cell_note(spec, cfg, test_attacks)
+    if parent_run_id:  # nested under its bench matrix run in the UI
+        tags["mlflow.parentRunId"] = parent_run_id
     tags.update(plugin_tags(spec.dataset, [spec.defense], test_attacks))
     tags.update({S.tag("kind"): KIND_CELL, S.tag("result_key"): result_key, S.tag("model_key"): model_key,
                  S.tag("heartbeat"): f"{time.time():.3f}"})
@@ -443,8 +469,36 @@ def fail_run(uri: str, run_id: str, error: BaseException | str) -> None:
     _retry(c.set_terminated, run_id, "FAILED")
 
 
-def run_name_of(defense: str, train_attack: str, seed: int) -> str:
-    return f"{defense}/{train_attack}/seed{seed}"
+def run_name_of(defense: str, train_attack: str, seed: int, preset: str | None = None,
+                budget: dict[str, Any] | None = None) -> str:
+    """``ssat/ade/seed0 quick 20x2@80``: cell, preset label and evaluation budget (iterations x
+    restarts @ subset), so runs that differ in either are told apart in the UI."""
+    name = f"{defense}/{train_attack}/seed{seed}"
+    if preset:
+        name += f" {preset}"
+    if budget:
+        name += f" {budget.get('iterations')}x{budget.get('restarts')}@{budget.get('subset')}"
+    return name
+
+
+def spec_run_name(spec: Any, cfg: Any) -> str:
+    return run_name_of(spec.defense, spec.train_attack, spec.seed,
+                       preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or [])), spec.eval_budget)
+
+
+def begin_run(runner: Any, tracking_uri: str | None, test_attacks: list[str]) -> str:
+    """A RUNNING cell run for ``runner``'s configured cell, created before the work starts (so the
+    UI's start time and duration are the work's); end it with :func:`finish_run` or :func:`fail_run`."""
+    from trajrobust.runkey import run_key
+
+    uri = resolve_uri(tracking_uri)
+    cfg = runner.cfg
+    spec = runner.spec(cfg.defense, cfg.train_attack)
+    exp = ensure_experiment(uri, spec.dataset)
+    model_key, result_key = run_key(spec, "model"), run_key(spec, "result", ",".join(test_attacks))
+    return start_run(uri, exp, run_name=spec_run_name(spec, cfg),
+                     params=run_params(spec, cfg, test_attacks, result_key, model_key),
+                     tags=cell_tags(spec, cfg, test_attacks, result_key, model_key))
 
 
 def log_run(result: Any, tracking_uri: str | None = None, epoch_log: list[dict[str, Any]] | None = None) -> str:
@@ -453,7 +507,7 @@ def log_run(result: Any, tracking_uri: str | None = None, epoch_log: list[dict[s
     spec = result.spec
     exp = ensure_experiment(uri, spec.dataset)
     tests = list(result.attacks)
-    run_id = start_run(uri, exp, run_name=run_name_of(spec.defense, spec.train_attack, spec.seed),
+    run_id = start_run(uri, exp, run_name=spec_run_name(spec, result.config),
                        params=run_params(spec, result.config, tests, result.result_key, result.model_key),
                        tags=cell_tags(spec, result.config, tests, result.result_key, result.model_key))
     try:

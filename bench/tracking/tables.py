@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import io
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -245,25 +246,29 @@ def differing_fields(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
 
 
 def _check_one_configuration(runs: pd.DataFrame, source: Any) -> None:
-    """Every (dataset, defense, train attack, seed) must come from one result key (one model and
-    one evaluation); otherwise name the fields that differ and how to pick one."""
+    """Every (dataset, defense, train attack, seed) must come from one configuration (one logged
+    spec: model, evaluation budget, threshold; the attacks tested may differ); otherwise name the
+    fields that differ and how to pick one."""
     problems = []
     for key, grp in runs.groupby(CELL_KEYS, sort=True, dropna=False):
-        keys = sorted(grp["result_key"].dropna().unique())
-        if len(keys) < 2:
+        if len(grp) < 2:
             continue
-        first = {k: grp[grp["result_key"] == k].iloc[0] for k in keys}
-        specs = {k: (source.config(str(r["run_id"])) if source is not None else {}).get("spec") or {}
-                 for k, r in first.items()}
-        fields = sorted({f for k in keys[1:] for f in differing_fields(specs[keys[0]], specs[k])})
-        runs_txt = ", ".join(f"{first[k]['run_id']} (result_key {k})" for k in keys)
-        problems.append(f"{'/'.join(str(v) for v in key)}: {len(keys)} configurations, runs {runs_txt}; "
-                        f"they differ in {', '.join(fields) or 'fields not logged'}")
+        specs: dict[str, tuple[str, dict[str, Any]]] = {}  # canonical spec -> (first run id, spec)
+        for r in grp.sort_values("run_id").itertuples():
+            spec = (source.config(str(r.run_id)) if source is not None else {}).get("spec") or {"model_key": r.model_key}
+            specs.setdefault(json.dumps(spec, sort_keys=True, default=str), (str(r.run_id), spec))
+        if len(specs) < 2:
+            continue
+        (first_id, first), *others = specs.values()
+        fields = sorted({f for _, spec in others for f in differing_fields(first, spec)})
+        ids = ", ".join([first_id, *(rid for rid, _ in others)])
+        problems.append(f"{'/'.join(str(v) for v in key)}: {len(specs)} configurations (runs {ids}); "
+                        f"they differ in {', '.join(fields)}")
     if problems:
         raise MixedConfigurationError(
             "the store holds several configurations of the same table cell (tables would mix them):\n  "
-            + "\n  ".join(problems) + "\npick one with --where result_key=KEY (or another logged parameter, "
-            "e.g. --where label_fraction=0.5), or report each from its own store")
+            + "\n  ".join(problems) + "\npick one with --where PARAM=VALUE (a logged parameter, e.g. "
+            "--where model_key=KEY or --where label_fraction=0.5), or report each from its own store")
 
 
 def _select(runs: pd.DataFrame, source: Any = None) -> pd.DataFrame:
