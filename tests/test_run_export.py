@@ -127,3 +127,27 @@ def test_the_numeric_comparison_covers_the_leaderboard_entries(published, tmp_pa
     entry.write_text(json.dumps(doc))
     problems = compare_leaderboard(published, copy, 1e-3)
     assert problems and "robust_error.mean" in problems[0]
+
+
+def test_option_runs_stay_out_of_the_tables_and_draw_the_mixup_sweep(tmp_path):
+    from trajrobust.tracking import figures
+
+    uri = _tracking_fixture.fresh_store(tmp_path)
+    for d, ta in (("original", "none"), ("standard-at", "ade"), ("ssat", "ade")):
+        store.log_run(fake_result(d, ta, 0), tracking_uri=uri)
+    for ratio, opts in ((2.0, {}), (4.0, {"mixup_ratio": 4.0}), (0.5, {"mixup_ratio": 0.5})):
+        r = fake_result("mixup-ssat", "ade", 0)
+        r = replace(r, result_key=f"r-mix-{ratio}", model_key=f"m-mix-{ratio}",
+                    config=replace(r.config, defense_options=opts),
+                    spec=replace(r.spec, defense_config={"mixup_ratio": ratio}))
+        store.log_run(r, tracking_uri=uri)
+    data = T.load_report_data(uri, preset="smoke")  # no conflict: the option runs are set aside
+    mix = data.cells[data.cells["defense"] == "mixup-ssat"]
+    assert len(mix) == 1 and mix.iloc[0]["result_key"] == "r-mix-2.0"
+    assert sorted(data.option_runs["result_key"]) == ["r-mix-0.5", "r-mix-4.0"]
+    rows = figures.mixup_sweep(data)
+    assert [r["mixup_ratio"] for r in rows if r["series"] == "mixup-ssat"] == [0.5, 2.0, 4.0]
+    assert {r["series"] for r in rows} == {"mixup-ssat", "original", "standard-at", "ssat"}
+    paths = figures.fig_mixup(data, tmp_path)
+    assert [p.name for p in paths] == ["fig_mixup.png", "fig_mixup.csv"]
+    assert (tmp_path / "fig_mixup.csv").read_text().count("\n") == 1 + 3 + 3

@@ -11,6 +11,9 @@ numbers it draws.
 - ``fig3.png`` / ``fig3.csv``: bars of Original / Standard AT / SSAT under each test attack (the
   table metric of that attack), one panel per train attack (rows: datasets); error bars are the
   standard deviation over seeds; a missing value is drawn as no bar and labelled "missing".
+- ``fig_mixup.png`` / ``fig_mixup.csv`` (only when the store holds Mixup-SSAT at two mixup ratios or
+  more, e.g. from ``bench run --defense mixup-ssat --option mixup_ratio=R``): benign ADE vs robust
+  error per ratio, the paper's robustness/accuracy knob, with reference points.
 """
 
 from __future__ import annotations
@@ -186,7 +189,84 @@ def fig3(data: ReportData, out: Path) -> list[Path]:
     return [png, path]
 
 
+MIXUP_REFERENCE = ("original", "standard-at", "ssat")
+
+
+def _robust_and_benign(row: Any) -> tuple[float, float]:
+    """(benign ADE, robust error = mean of the three Table 2 attack metrics) of one run row."""
+    benign = float(row.get(S.benign_metric("ade"), float("nan")))
+    robust = float(np.mean([float(row.get(S.table_value_metric(a), float("nan"))) for a in ATTACKS3]))
+    return benign, robust
+
+
+def mixup_sweep(data: ReportData) -> list[dict[str, Any]]:
+    """Mixup-SSAT per mixup ratio (the default runs of the tables and the option runs of a sweep,
+    e.g. ``bench run --defense mixup-ssat --option mixup_ratio=4``), each on the (seed, train
+    attack) pairs that every ratio has, with Original, Standard AT and SSAT on the same pairs."""
+    rows: dict[float, dict[tuple[int, str], Any]] = {}
+    mixup = [r for r in data.cells.to_dict("records") if r["defense"] == "mixup-ssat"]
+    mixup += [r for r in data.option_runs.to_dict("records") if r.get("defense") == "mixup-ssat"]
+    for r in mixup:
+        cfg = (data.source.config(str(r["run_id"])) or {}).get("spec") or {}
+        ratio = (cfg.get("defense_config") or {}).get("mixup_ratio")
+        if ratio is not None:
+            rows.setdefault(float(ratio), {})[(int(r["seed"]), str(r["train_attack"]))] = r
+    if len(rows) < 2:
+        return []
+    common = sorted(set.intersection(*(set(v) for v in rows.values())))
+    out = []
+    for ratio, by_pair in sorted(rows.items()):
+        vals = [_robust_and_benign(by_pair[p]) for p in common]
+        out.append({"series": "mixup-ssat", "mixup_ratio": ratio, "pairs": len(common),
+                    "benign_ade": float(np.mean([v[0] for v in vals])) if vals else None,
+                    "robust_error": float(np.mean([v[1] for v in vals])) if vals else None})
+    for defense in MIXUP_REFERENCE:
+        vals = []
+        for seed, ta in common:
+            r = data._row(data.datasets[0] if data.datasets else "", defense,
+                          "none" if defense == "original" else ta, seed)
+            if r is not None:
+                vals.append(_robust_and_benign(r.to_dict()))
+        if vals:
+            out.append({"series": defense, "mixup_ratio": None, "pairs": len(vals),
+                        "benign_ade": float(np.mean([v[0] for v in vals])),
+                        "robust_error": float(np.mean([v[1] for v in vals]))})
+    return out
+
+
+def fig_mixup(data: ReportData, out: Path) -> list[Path]:
+    """``fig_mixup.png``/``.csv``: benign ADE vs robust error per mixup ratio (the paper's
+    robustness/accuracy knob), only when the store holds Mixup-SSAT at two ratios or more."""
+    rows = mixup_sweep(data)
+    if not rows:
+        return []
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.2, 4.0))
+    sweep = [r for r in rows if r["series"] == "mixup-ssat"]
+    ax.plot([r["benign_ade"] for r in sweep], [r["robust_error"] for r in sweep], "-o", color="tab:purple",
+            label="Mixup-SSAT")
+    for r in sweep:
+        ax.annotate(f"ratio {r['mixup_ratio']:g}", (r["benign_ade"], r["robust_error"]), textcoords="offset points",
+                    xytext=(5, 4), fontsize=8)
+    for r, marker in zip([r for r in rows if r["series"] != "mixup-ssat"], ("s", "^", "D")):
+        ax.plot([r["benign_ade"]], [r["robust_error"]], marker, label=METHOD_NAMES.get(r["series"], r["series"]))
+    ax.set_xlabel("benign ADE (m)")
+    ax.set_ylabel("robust error (m, mean of the three attacks)")
+    ax.set_title(f"Mixup ratio: accuracy vs robustness ({sweep[0]['pairs']} seed x train-attack pairs)", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    png = out / "fig_mixup.png"
+    _save(fig, png)
+    plt.close(fig)
+    path = out / "fig_mixup.csv"
+    atomic_write_text(path, _csv(["series", "mixup_ratio", "pairs", "benign_ade", "robust_error"],
+                                 [{**r, "benign_ade": fmt_csv(r["benign_ade"]), "robust_error": fmt_csv(r["robust_error"]),
+                                   "mixup_ratio": "" if r["mixup_ratio"] is None else f"{r['mixup_ratio']:g}"}
+                                  for r in rows]))
+    return [png, path]
+
+
 def write_figures(data: ReportData, out: str | Path) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    return fig2(data, out) + fig3(data, out)
+    return fig2(data, out) + fig3(data, out) + fig_mixup(data, out)

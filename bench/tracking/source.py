@@ -159,8 +159,9 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("records-*.parquet"):  # a re-export may have fewer layouts
         stale.unlink()
-    runs = data.runs.sort_values("run_id", kind="mergesort").reset_index(drop=True)
-    blobs: dict[str, bytes] = {"runs.parquet": _parquet_bytes(data.runs)}
+    every = pd.concat([data.runs, data.option_runs], ignore_index=True) if len(data.option_runs) else data.runs
+    runs = every.sort_values("run_id", kind="mergesort").reset_index(drop=True)
+    blobs: dict[str, bytes] = {"runs.parquet": _parquet_bytes(every)}
     layouts: dict[tuple[str, ...], list[tuple[str, pd.DataFrame]]] = {}
     for run_id in map(str, runs["run_id"]):
         rec = data.records(run_id)

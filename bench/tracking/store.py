@@ -350,7 +350,9 @@ def run_params(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, mo
     return {"dataset": spec.dataset, "preset": label, "seed": str(spec.seed), "defense": spec.defense,
             "train_attack": spec.train_attack, "test_attacks": ",".join(test_attacks) or "none",
             "result_key": result_key, "model_key": model_key, "label_fraction": str(spec.label_fraction),
-            "success_tau_m": str(spec.success_tau_m), "device": str(cfg.device)}
+            "success_tau_m": str(spec.success_tau_m), "device": str(cfg.device),
+            # non-default --option values of the cell's defense: tables report the default ("{}") only
+            "defense_options": json.dumps(dict(getattr(cfg, "defense_options", None) or {}), sort_keys=True)}
 
 
 def cell_note(spec: Any, cfg: Any, test_attacks: list[str]) -> str:
@@ -560,7 +562,7 @@ def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None =
     """One row per FINISHED cell run: run info, params and every schema metric as a column.
 
     Columns: ``run_id dataset preset seed defense train_attack test_attacks result_key model_key
-    start_time end_time`` then the metric names. Sorted deterministically.
+    defense_options start_time end_time`` then the metric names. Sorted deterministically.
     """
     uri = resolve_uri(uri)
     exps = experiments(uri)
@@ -577,7 +579,8 @@ def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None =
         row = {"run_id": run.info.run_id, "dataset": p.get("dataset"), "preset": p.get("preset"),
                "seed": int(p.get("seed", 0)), "defense": p.get("defense"), "train_attack": p.get("train_attack"),
                "test_attacks": p.get("test_attacks"), "result_key": p.get("result_key"),
-               "model_key": p.get("model_key"), "start_time": run.info.start_time, "end_time": run.info.end_time}
+               "model_key": p.get("model_key"), "defense_options": p.get("defense_options", "{}"),
+               "start_time": run.info.start_time, "end_time": run.info.end_time}
         row.update({S.tag(k): run.data.tags.get(S.tag(k), "") for k in ("git_commit", "git_dirty", "version",
                                                                           "torch_version", "mlflow_version",
                                                                           "python_version", "device")})

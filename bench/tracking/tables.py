@@ -107,6 +107,9 @@ class ReportData:
     runs: pd.DataFrame  # every finished cell run of the preset (for records of extra attacks)
     matrix_runs: list[dict[str, Any]] = field(default_factory=list)
     source: Any = None  # a trajrobust.tracking.source.RunSource (default: the store at ``uri``)
+    # finished runs of the preset whose defense ran with non-default --option values (sweeps): kept
+    # out of the tables, drawn by the figures that sweep an option
+    option_runs: pd.DataFrame = field(default_factory=pd.DataFrame)
     _records: dict[str, pd.DataFrame] = field(default_factory=dict)
 
     @property
@@ -320,9 +323,13 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
         raise ValueError(f"{where_txt} has no finished runs of preset {preset!r} "
                          f"(it has: {', '.join(presets) or 'none'})")
     runs = apply_filters(runs[runs["preset"] == preset].reset_index(drop=True), where)
+    option_runs = runs.iloc[0:0]
+    if "defense_options" in runs.columns and "defense_options" not in (where or {}):
+        default = runs["defense_options"].fillna("{}").isin(["{}", ""])
+        runs, option_runs = runs[default].reset_index(drop=True), runs[~default].reset_index(drop=True)
     cells = _select(runs, source)
     return ReportData(uri=source.uri, preset=preset, cells=cells, runs=runs,
-                      matrix_runs=source.matrix_runs(datasets, preset), source=source)
+                      matrix_runs=source.matrix_runs(datasets, preset), source=source, option_runs=option_runs)
 
 
 # ---------------------------------------------------------------------------------------------
