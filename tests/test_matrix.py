@@ -276,3 +276,6 @@ def test_the_mlflow_ui_sees_model_training_nested_cells_and_their_source(seq):
         assert t.get("mlflow.source.git.commit", "") == t.get("trajrobust.git_commit", "")
         assert r.data.params["defense"] in t["mlflow.note.content"]
         assert r.info.run_name.startswith(f"{r.data.params['defense']}/") and " tiny " in r.info.run_name
+        splits = {i.dataset.name: i for i in r.inputs.dataset_inputs}  # the UI's Dataset column
+        assert set(splits) == {f"{DS}-train", f"{DS}-val", f"{DS}-test"}
+        assert {t.value for i in splits.values() for t in i.tags if t.key == "mlflow.data.context"} == {"train", "val", "test"}

@@ -151,3 +151,15 @@ def test_option_runs_stay_out_of_the_tables_and_draw_the_mixup_sweep(tmp_path):
     paths = figures.fig_mixup(data, tmp_path)
     assert [p.name for p in paths] == ["fig_mixup.png", "fig_mixup.csv"]
     assert (tmp_path / "fig_mixup.csv").read_text().count("\n") == 1 + 3 + 3
+
+
+def test_bench_tables_logs_its_files_as_a_tables_run_and_splits_as_inputs(smoke_store, tmp_path):
+    out = tmp_path / "t"
+    assert main(["tables", "--out", str(out), "--tracking-uri", smoke_store, "--preset", "smoke", "--bootstrap", "20",
+                 "--allow-dirty", "--allow-mixed"]) == 0
+    c = store.client(smoke_store)
+    exp = c.get_experiment_by_name(store.experiment_name("tiny-tracking"))
+    runs = c.search_runs([exp.experiment_id], "tags.`trajrobust.kind` = 'tables'")
+    assert len(runs) == 1
+    names = {f.path for f in c.list_artifacts(runs[0].info.run_id)}
+    assert {"table2.md", "meta.json", "leaderboard.html"} <= names and "runs" not in names

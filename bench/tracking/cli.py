@@ -64,6 +64,8 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="accept cells or tables code with uncommitted changes (the tables say so)")
     p.add_argument("--allow-mixed", action="store_true",
                    help="accept cells from several commits (the tables list every commit)")
+    p.add_argument("--no-track", action="store_true",
+                   help="do not log the written files to the store as a 'tables' run (never done with --from)")
     common(p)
     p.set_defaults(func=cmd_tables)
 
@@ -138,6 +140,14 @@ def cmd_tables(args: argparse.Namespace) -> int:
                       allow_dirty=args.allow_dirty, allow_mixed=args.allow_mixed, export_runs=args.export_runs)
     for p in paths:
         print(f"wrote {p}")
+    if source is None and not args.no_track:
+        import json
+
+        from trajrobust.tracking import store
+
+        meta = json.loads((args.out / "meta.json").read_text())
+        run_id = store.log_tables_run(store.resolve_uri(args.tracking_uri), meta["datasets"], args.out, meta)
+        print(f"logged the files as tables run {run_id} in {args.tracking_uri}")
     return 0
 
 

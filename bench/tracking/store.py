@@ -44,6 +44,7 @@ from trajrobust.tracking import schema as S
 DEFAULT_URI = "sqlite:///mlflow.db"
 KIND_CELL = "cell"
 KIND_MATRIX = "matrix"
+KIND_TABLES = "tables"
 
 log = logging.getLogger(__name__)
 
@@ -448,6 +449,8 @@ def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any
     for i in range(0, len(metrics), 900):  # MLflow takes at most 1000 metrics per batch
         _retry(c.log_batch, run_id, metrics=metrics[i:i + 900])
     _retry(c.log_batch, run_id, params=[Param("num_parameters", str(result.num_parameters))])
+    if result.spec is not None and result.spec.dataset_cache_keys:
+        _retry(c.log_inputs, run_id, datasets=split_inputs(result.spec))
     with tempfile.TemporaryDirectory(prefix="trajrobust-artifacts-") as tmp:
         d = Path(tmp)
         (d / "config.json").write_text(json.dumps(_config_json(result), indent=1, sort_keys=True, default=str))
@@ -461,6 +464,49 @@ def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any
                 (d / "exports" / f"{name}.npz").write_bytes(buf.getvalue())
         _retry(c.log_artifacts, run_id, str(d))
     _retry(c.set_terminated, run_id, "FINISHED")
+
+
+def split_inputs(spec: Any) -> list[Any]:
+    """The run's dataset splits as MLflow inputs (the UI's Dataset column): name, cache key as the
+    digest, the split as context, and its requested size where the preset gives one."""
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+
+    sizes = (spec.preset or {}).get("sizes") or {}
+    out = []
+    for split, key in sorted(spec.dataset_cache_keys.items()):
+        source = json.dumps({"dataset": spec.dataset, "split": split, "cache_key": key}, sort_keys=True)
+        profile = json.dumps({"num_scenarios": sizes[split]}) if split in sizes else None
+        ds = Dataset(name=f"{spec.dataset}-{split}", digest=str(key)[:36], source_type="trajrobust", source=source,
+                     profile=profile)
+        out.append(DatasetInput(ds, tags=[InputTag("mlflow.data.context", split)]))
+    return out
+
+
+def log_tables_run(uri: str, datasets: list[str], out_dir: Path, prov: dict[str, Any]) -> str:
+    """A ``tables`` run (tag ``trajrobust.kind = tables``) holding the generated tables, figures,
+    claims and leaderboard as artifacts, in the first dataset's experiment; returns its id."""
+    from mlflow.entities import Param
+
+    exp = ensure_experiment(uri, datasets[0])
+    tags = environment_tags("cpu")
+    tags.update({S.tag("kind"): KIND_TABLES,
+                 "mlflow.note.content": f"`bench tables` for preset `{prov.get('preset')}`, "
+                                        f"{prov.get('runs')} cells of {', '.join(datasets)}, "
+                                        f"cells' commits {', '.join(c[:10] for c in prov.get('commits', []))}"})
+    c = client(uri)
+    run = _retry(c.create_run, exp, run_name=f"tables {prov.get('preset')} {time.strftime('%Y-%m-%d %H:%M')}",
+                 tags=tags)
+    _retry(c.log_batch, run.info.run_id, params=[Param("preset", str(prov.get("preset"))),
+                                                  Param("datasets", ",".join(datasets))])
+    files = [p for p in Path(out_dir).rglob("*") if p.is_file() and "runs" not in p.relative_to(out_dir).parts]
+    with tempfile.TemporaryDirectory(prefix="trajrobust-tables-") as tmp:
+        for p in files:
+            dest = Path(tmp) / p.relative_to(out_dir)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(p.read_bytes())
+        _retry(c.log_artifacts, run.info.run_id, tmp)
+    _retry(c.set_terminated, run.info.run_id, "FINISHED")
+    return run.info.run_id
 
 
 def fail_run(uri: str, run_id: str, error: BaseException | str) -> None:
