@@ -268,10 +268,12 @@ def test_the_mlflow_ui_sees_model_training_nested_cells_and_their_source(seq):
     c = store.client(seq.uri)
     exp = c.get_experiment_by_name(store.experiment_name(DS))
     assert exp.tags.get("mlflow.experimentKind") == "custom_model_development"
-    matrix_id = store.load_matrix_runs(seq.uri, [DS], "tiny")[0]["run_id"]
+    matrix_ids = {m["run_id"] for m in store.load_matrix_runs(seq.uri, [DS], "tiny")}
     for r in cell_runs(seq.uri):
         t = r.data.tags
-        assert t["mlflow.parentRunId"] == matrix_id  # nested under the bench matrix run
+        if r.info.status != "FINISHED":  # a run a test made by hand as another worker's
+            continue
+        assert t["mlflow.parentRunId"] in matrix_ids  # nested under the bench matrix run that ran it
         assert t["mlflow.source.name"] == "bench"
         assert t.get("mlflow.source.git.commit", "") == t.get("trajrobust.git_commit", "")
         assert r.data.params["defense"] in t["mlflow.note.content"]
