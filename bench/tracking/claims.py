@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.tracking.leaderboard import _ci, _over_seeds, scenario_values, seed_draws
+from trajrobust.tracking.leaderboard import BOOTSTRAP_SEED, _ci, _over_seeds, scenario_values, seed_draws
 from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, fmt_csv
 
 
@@ -53,7 +53,7 @@ def _values(data: ReportData, ds: str, side: Side, seed: int) -> dict[str, float
 
 
 def paired_difference(data: ReportData, ds: str, left: Side, right: Side, *, resamples: int = 1000,
-                      bootstrap_seed: int = 0) -> dict[str, Any]:
+                      bootstrap_seed: int = BOOTSTRAP_SEED) -> dict[str, Any]:
     """Mean over seeds of the mean per-scenario left - right, its per-seed values and 95% CI."""
     per_seed, samples, sizes = {}, {}, {}
     for s in data.seeds(ds):
@@ -111,7 +111,7 @@ def paper_claims() -> list[Claim]:
     return out
 
 
-def build_claims(data: ReportData, *, resamples: int = 1000, bootstrap_seed: int = 0) -> list[dict[str, Any]]:
+def build_claims(data: ReportData, *, resamples: int = 1000, bootstrap_seed: int = BOOTSTRAP_SEED) -> list[dict[str, Any]]:
     rows = []
     for ds in data.datasets:
         for c in paper_claims():

@@ -155,9 +155,8 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     import json
 
     from trajrobust.tracking.leaderboard import build_entries, render_markdown
-    from trajrobust.tracking.tables import load_report_data
-
     from trajrobust.tracking.source import ExportSource
+    from trajrobust.tracking.tables import load_report_data
 
     source = ExportSource(args.from_dir) if args.from_dir is not None else None
     data = load_report_data(args.tracking_uri, _datasets(args.dataset), args.preset, source=source)

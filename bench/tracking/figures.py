@@ -202,15 +202,15 @@ def _robust_and_benign(row: Any) -> tuple[float, float]:
 def mixup_sweep(data: ReportData) -> list[dict[str, Any]]:
     """Mixup-SSAT per mixup ratio (the default runs of the tables and the option runs of a sweep,
     e.g. ``bench run --defense mixup-ssat --option mixup_ratio=4``), each on the (seed, train
-    attack) pairs that every ratio has, with Original, Standard AT and SSAT on the same pairs."""
-    rows: dict[float, dict[tuple[int, str], Any]] = {}
+    attack, dataset) triples that every ratio has, with Original, Standard AT and SSAT on the same."""
+    rows: dict[float, dict[tuple[str, int, str], Any]] = {}  # ratio -> (dataset, seed, train attack) -> run
     mixup = [r for r in data.cells.to_dict("records") if r["defense"] == "mixup-ssat"]
     mixup += [r for r in data.option_runs.to_dict("records") if r.get("defense") == "mixup-ssat"]
     for r in mixup:
         cfg = (data.source.config(str(r["run_id"])) or {}).get("spec") or {}
         ratio = (cfg.get("defense_config") or {}).get("mixup_ratio")
         if ratio is not None:
-            rows.setdefault(float(ratio), {})[(int(r["seed"]), str(r["train_attack"]))] = r
+            rows.setdefault(float(ratio), {})[(str(r["dataset"]), int(r["seed"]), str(r["train_attack"]))] = r
     if len(rows) < 2:
         return []
     common = sorted(set.intersection(*(set(v) for v in rows.values())))
@@ -222,9 +222,8 @@ def mixup_sweep(data: ReportData) -> list[dict[str, Any]]:
                     "robust_error": float(np.mean([v[1] for v in vals])) if vals else None})
     for defense in MIXUP_REFERENCE:
         vals = []
-        for seed, ta in common:
-            r = data._row(data.datasets[0] if data.datasets else "", defense,
-                          "none" if defense == "original" else ta, seed)
+        for ds, seed, ta in common:
+            r = data._row(ds, defense, "none" if defense == "original" else ta, seed)
             if r is not None:
                 vals.append(_robust_and_benign(r.to_dict()))
         if vals:
@@ -252,7 +251,7 @@ def fig_mixup(data: ReportData, out: Path) -> list[Path]:
         ax.plot([r["benign_ade"]], [r["robust_error"]], marker, label=METHOD_NAMES.get(r["series"], r["series"]))
     ax.set_xlabel("benign ADE (m)")
     ax.set_ylabel("robust error (m, mean of the three attacks)")
-    ax.set_title(f"Mixup ratio: accuracy vs robustness ({sweep[0]['pairs']} seed x train-attack pairs)", fontsize=9)
+    ax.set_title(f"Mixup ratio: accuracy vs robustness ({sweep[0]['pairs']} seed x train-attack cells)", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     png = out / "fig_mixup.png"

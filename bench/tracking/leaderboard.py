@@ -46,6 +46,10 @@ COLUMNS = (("ade_attack", "ade"), ("lateral_attack", "lateral"), ("longitudinal_
            ("benign_ade", "benign"))
 
 
+#: seeds the paired bootstrap of the leaderboard and the claims (``default_rng([seed, ...])``)
+BOOTSTRAP_SEED = 0
+
+
 def _order(defenses: list[str]) -> list[str]:
     known = [d for d in ORDER if d in defenses]
     return known + sorted(d for d in defenses if d not in ORDER and d not in EXCLUDE)
@@ -160,7 +164,7 @@ def _reported(paper, ds: str, defense: str) -> dict[str, Any] | None:
             "robust_error": _r(re), "mitigation_pct": _r(mit)}
 
 
-def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: int = 0) -> list[dict[str, Any]]:
+def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: int = BOOTSTRAP_SEED) -> list[dict[str, Any]]:
     """The leaderboard entries of every dataset in ``data``, ranked within each dataset."""
     paper = load_paper_tables()
     entries: list[dict[str, Any]] = []

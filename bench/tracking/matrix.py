@@ -339,10 +339,8 @@ def _run_cell(task: Task, runner) -> dict[str, Any]:
         if result_key != task.result_key:
             raise RuntimeError(f"cell {task.cell.name}: the worker computed result key {result_key}, the planner "
                                f"{task.result_key}; the dataset cache or code changed during the matrix")
-        run_id = store.start_run(uri, task.experiment_id, run_name=store.spec_run_name(spec, runner.cfg),
-                                 params=store.run_params(spec, runner.cfg, task.test_attacks, result_key, model_key),
-                                 tags=store.cell_tags(spec, runner.cfg, task.test_attacks, result_key, model_key,
-                                                      lock=lock.path, parent_run_id=task.parent_run_id or None))
+        run_id = store.start_cell_run(uri, task.experiment_id, spec, runner.cfg, task.test_attacks, result_key,
+                                      model_key, lock=lock.path, parent_run_id=task.parent_run_id or None)
         with store.Heartbeat(uri, run_id):
             result = runner.run(task.defense, task.train_attack, task.test_attacks)
             store.finish_run(uri, run_id, result, runner.epoch_log)

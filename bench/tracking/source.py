@@ -21,7 +21,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import tempfile
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -71,14 +70,8 @@ class StoreSource:
         return store.download_records(self.uri, run_id)
 
     def config(self, run_id: str) -> dict[str, Any]:
-        if run_id not in self._configs:
-            c = store.client(self.uri)
-            with tempfile.TemporaryDirectory(prefix="trajrobust-config-") as tmp:
-                try:
-                    path = c.download_artifacts(run_id, "config.json", tmp)
-                    self._configs[run_id] = json.loads(Path(path).read_text())
-                except Exception:  # a run logged before config.json existed
-                    self._configs[run_id] = {}
+        if run_id not in self._configs:  # read per cell by the checks, provenance and export
+            self._configs[run_id] = store.download_config(self.uri, run_id)
         return self._configs[run_id]
 
     def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None:

@@ -534,6 +534,15 @@ def spec_run_name(spec: Any, cfg: Any) -> str:
                        preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or [])), spec.eval_budget)
 
 
+def start_cell_run(uri: str, experiment_id: str, spec: Any, cfg: Any, test_attacks: list[str], result_key: str,
+                   model_key: str, lock: Path | None = None, parent_run_id: str | None = None) -> str:
+    """A RUNNING cell run with its name, params and tags (``bench run`` and matrix cells alike)."""
+    return start_run(uri, experiment_id, run_name=spec_run_name(spec, cfg),
+                     params=run_params(spec, cfg, test_attacks, result_key, model_key),
+                     tags=cell_tags(spec, cfg, test_attacks, result_key, model_key, lock=lock,
+                                    parent_run_id=parent_run_id))
+
+
 def begin_run(runner: Any, tracking_uri: str | None, test_attacks: list[str]) -> str:
     """A RUNNING cell run for ``runner``'s configured cell, created before the work starts (so the
     UI's start time and duration are the work's); end it with :func:`finish_run` or :func:`fail_run`."""
@@ -542,11 +551,8 @@ def begin_run(runner: Any, tracking_uri: str | None, test_attacks: list[str]) ->
     uri = resolve_uri(tracking_uri)
     cfg = runner.cfg
     spec = runner.spec(cfg.defense, cfg.train_attack)
-    exp = ensure_experiment(uri, spec.dataset)
-    model_key, result_key = run_key(spec, "model"), run_key(spec, "result", ",".join(test_attacks))
-    return start_run(uri, exp, run_name=spec_run_name(spec, cfg),
-                     params=run_params(spec, cfg, test_attacks, result_key, model_key),
-                     tags=cell_tags(spec, cfg, test_attacks, result_key, model_key))
+    return start_cell_run(uri, ensure_experiment(uri, spec.dataset), spec, cfg, test_attacks,
+                          run_key(spec, "result", ",".join(test_attacks)), run_key(spec, "model"))
 
 
 def log_run(result: Any, tracking_uri: str | None = None, epoch_log: list[dict[str, Any]] | None = None) -> str:
@@ -554,10 +560,7 @@ def log_run(result: Any, tracking_uri: str | None = None, epoch_log: list[dict[s
     uri = resolve_uri(tracking_uri)
     spec = result.spec
     exp = ensure_experiment(uri, spec.dataset)
-    tests = list(result.attacks)
-    run_id = start_run(uri, exp, run_name=spec_run_name(spec, result.config),
-                       params=run_params(spec, result.config, tests, result.result_key, result.model_key),
-                       tags=cell_tags(spec, result.config, tests, result.result_key, result.model_key))
+    run_id = start_cell_run(uri, exp, spec, result.config, list(result.attacks), result.result_key, result.model_key)
     try:
         finish_run(uri, run_id, result, epoch_log)
     except BaseException as exc:
@@ -663,6 +666,17 @@ def download_records(uri: str, run_id: str) -> pd.DataFrame:
     with tempfile.TemporaryDirectory(prefix="trajrobust-records-") as tmp:
         path = c.download_artifacts(run_id, "records.parquet", tmp)
         return pd.read_parquet(path)
+
+
+def download_config(uri: str, run_id: str) -> dict[str, Any]:
+    """A cell's logged ``config.json`` (empty for a run logged before it existed)."""
+    c = client(resolve_uri(uri))
+    with tempfile.TemporaryDirectory(prefix="trajrobust-config-") as tmp:
+        try:
+            path = c.download_artifacts(run_id, "config.json", tmp)
+        except Exception:
+            return {}
+        return json.loads(Path(path).read_text())
 
 
 def download_export(uri: str, run_id: str, attack: str) -> dict[str, np.ndarray] | None:

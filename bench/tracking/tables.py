@@ -591,7 +591,7 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     prov = data.provenance()
     check_provenance(prov, allow_dirty=allow_dirty, allow_mixed=allow_mixed)
     prov["bootstrap"] = {"resamples": int(bootstrap), "levels": "seeds, then scenarios within each seed",
-                         "seed": 0, "interval": "95 % percentile"}
+                         "seed": leaderboard.BOOTSTRAP_SEED, "interval": "95 % percentile"}
     prov["where"] = dict(where or {})
     line = data.provenance_line(prov)
     out.mkdir(parents=True, exist_ok=True)
