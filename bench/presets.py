@@ -132,7 +132,7 @@ class Preset:
     eval_attack: AttackBudget
     train_attack: AttackBudget
     eval_batch_size: int = 64
-    torch_threads: int = 2
+    torch_threads: int = 1  # part of the model key on a CPU (runkey.RunSpec.compute)
     label_fraction: float = 1.0
     # passed to the dataset (DatasetOptions.extra): e.g. the synthetic world's lane crop radius and
     # segment length, which set the lane-graph size and so most of the model's cost
@@ -176,7 +176,10 @@ QUICK = Preset(
                       aae_benign_epochs=AAE_EPOCHS_QUICK, finetune_lr_scale=FINETUNE_SCALE_QUICK),
     eval_attack=AttackBudget(iterations=20, restarts=2, subset=80),
     train_attack=AttackBudget(iterations=3, restarts=1),
-    eval_batch_size=80, torch_threads=2,
+    # one thread: bit-identical weights in any process under any load (two threads trained three
+    # different models when the cores were busy) and, with one matrix worker per core, 1.6x the
+    # throughput (README, "Determinism")
+    eval_batch_size=80, torch_threads=1,
     dataset_options={"lane_radius_m": 40.0, "segment_m": 4.0, "max_neighbours": 10},
 )
 

@@ -3,7 +3,8 @@
 ``run_key(spec, scope="model")`` covers what determines the trained weights (dataset and its cache
 key, preset, seed, model configuration and code version, defense and its configuration, train
 attack (``none`` for defenses that do not train under one) and its budget, physical limits, label
-fraction); ``scope="result"`` adds the evaluation: the test attack and its budget, the success
+fraction, and where it is computed: the device, and on a CPU the torch thread count);
+``scope="result"`` adds the evaluation: the test attack and its budget, the success
 threshold. Checkpoints are keyed by the model scope (testing on more attacks never retrains);
 tracking and resumption use the result scope.
 """
@@ -34,6 +35,9 @@ class RunSpec:
     eval_budget: dict[str, Any] = field(default_factory=dict)
     success_tau_m: float = 0.5
     precision: str = "fp32"  # "bf16-autocast" when training used --amp
+    # where the weights were computed: "cpu-1t" (CPU, torch threads), "cuda". Float reductions split
+    # across threads add in another order, so two thread counts train two different models.
+    compute: str | None = None
 
 
 def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None) -> str:
@@ -49,6 +53,8 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
     }
     if spec.precision != "fp32":  # keeps every fp32 key as it was
         model_part["precision"] = spec.precision
+    if spec.compute is not None:
+        model_part["compute"] = spec.compute
     if scope == "model":
         return stable_hash(model_part)
     if scope != "result":

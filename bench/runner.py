@@ -93,6 +93,7 @@ class RunResult:
     exports: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     spec: RunSpec | None = None
     training: list[dict[str, Any]] = field(default_factory=list)  # this model's per-epoch stage metrics
+    trained_weights: dict[str, Path] = field(default_factory=dict)  # model key -> weights trained by this run
 
 
 class Runner:
@@ -102,10 +103,15 @@ class Runner:
         DATASETS.entry(cfg.dataset)
         self.cfg = cfg
         self.preset: Preset = apply_overrides(get_preset(cfg.preset), cfg.overrides)
-        torch.set_num_threads(cfg.threads or self.preset.torch_threads)
+        self.threads = int(cfg.threads or self.preset.torch_threads)
+        torch.set_num_threads(self.threads)
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise RuntimeError("--device cuda was asked for, but torch sees no CUDA device")
+        if self.device.type == "cpu":
+            # CPU kernels PyTorch marks non-deterministic (indexing backward, index_put accumulate)
+            # take their ordered versions, for plugin models too (README, "Determinism")
+            torch.use_deterministic_algorithms(True, warn_only=True)
         self.cache_dir = Path(cfg.cache_dir)
         ds_cls = DATASETS.get(cfg.dataset)
         splits = cfg.split_names or getattr(ds_cls, "default_splits", None) or ("train", "val", "test")
@@ -118,6 +124,7 @@ class Runner:
                                    on_error=cfg.on_error, cache_dir=self.cache_dir,
                                    extra={"num_scales": 6, **self.preset.dataset_options})
         self._sets: dict[str, ScenarioSet] = {}
+        self.trained_now: dict[str, Path] = {}  # models trained (not loaded) since run() began
         self._models: dict[str, torch.nn.Module] = {}
         self.epoch_log: list[dict[str, Any]] = []
 
@@ -159,7 +166,8 @@ class Runner:
             train_budget=self.preset.train_attack.to_json() if ta != "none" else None,
             limits=test.limits.as_dict(), label_fraction=self.label_fraction,
             eval_budget=self.preset.eval_attack.to_json(), success_tau_m=self.cfg.success_tau_m,
-            precision="bf16-autocast" if self.cfg.amp and self.device.type == "cuda" else "fp32")
+            precision="bf16-autocast" if self.cfg.amp and self.device.type == "cuda" else "fp32",
+            compute=f"cpu-{self.threads}t" if self.device.type == "cpu" else self.device.type)
 
     def _defense_options(self, defense: str) -> dict[str, Any]:
         return self.cfg.defense_options if defense == self.cfg.defense else {}
@@ -204,6 +212,7 @@ class Runner:
             model.load_state_dict(trained.state_dict())
             save_weights(model, final, {"model_key": key, "defense": defense, "train_attack": spec.train_attack,
                                         "spec": spec.__dict__})
+            self.trained_now[key] = final
         model.eval()
         self._models[key] = model
         return model
@@ -230,6 +239,7 @@ class Runner:
             test_attacks: list[str] | None = None) -> RunResult:
         t0 = time.time()
         self.epoch_log = []
+        self.trained_now = {}
         defense = defense or self.cfg.defense
         train_attack = train_attack or self.cfg.train_attack
         test_attacks = self.cfg.test_attacks if test_attacks is None else test_attacks
@@ -257,7 +267,8 @@ class Runner:
                          records=pd.concat(recs, ignore_index=True), num_parameters=num_parameters(model),
                          wall_seconds=time.time() - t0, train_seconds=train_seconds,
                          limits=test.limits.as_dict(), exports=exports, spec=spec,
-                         training=read_epoch_logs(self.cache_dir / "models" / run_key(spec, "model")))
+                         training=read_epoch_logs(self.cache_dir / "models" / run_key(spec, "model")),
+                         trained_weights=dict(self.trained_now))
 
 
 def hide_labels(s: ScenarioSet, fraction: float, seed: int) -> ScenarioSet:

@@ -281,3 +281,17 @@ def test_the_mlflow_ui_sees_model_training_nested_cells_and_their_source(seq):
         splits = {i.dataset.name: i for i in r.inputs.dataset_inputs}  # the UI's Dataset column
         assert set(splits) == {f"{DS}-train", f"{DS}-val", f"{DS}-test"}
         assert {t.value for i in splits.values() for t in i.tags if t.key == "mlflow.data.context"} == {"train", "val", "test"}
+
+
+def test_auto_executor_is_one_worker_per_threads_cores_on_a_cpu(monkeypatch):
+    from trajrobust.tracking.matrix import MatrixConfig, resolve_executor
+
+    monkeypatch.setattr("os.cpu_count", lambda: 4)
+    r = resolve_executor(MatrixConfig(), threads=1, n_tasks=10)
+    assert (r.executor, r.jobs) == ("process", 4)
+    assert (resolve_executor(MatrixConfig(), threads=2, n_tasks=10).jobs) == 2
+    assert resolve_executor(MatrixConfig(), threads=4, n_tasks=10).executor == "sequential"
+    assert resolve_executor(MatrixConfig(), threads=1, n_tasks=1).executor == "sequential"
+    assert resolve_executor(MatrixConfig(device="cuda"), threads=1, n_tasks=10).executor == "sequential"
+    assert resolve_executor(MatrixConfig(jobs=3), threads=1, n_tasks=10).jobs == 3
+    assert resolve_executor(MatrixConfig(executor="sequential"), threads=1, n_tasks=10).jobs == 1

@@ -152,6 +152,27 @@ def test_artifacts_config_records_and_exports(logged, tmp_path):
     assert store.download_export(logged.uri, logged.run_id, "longitudinal") is None
 
 
+def test_the_run_that_trained_a_model_holds_its_weights_once(logged, tmp_path):
+    from safetensors.torch import load_file
+
+    from trajrobust.runner import RunConfig, Runner
+
+    c = store.client(store.resolve_uri(logged.uri))
+    key = logged.result.model_key
+    assert [f.path for f in c.list_artifacts(logged.run_id, "models")] == [f"models/{key}"]
+    got = Path(c.download_artifacts(logged.run_id, f"models/{key}/model.safetensors", str(tmp_path)))
+    cached = logged.dir / "cache" / "models" / key / "model.safetensors"
+    assert got.read_bytes() == cached.read_bytes()
+    meta = Path(c.download_artifacts(logged.run_id, f"models/{key}/model.json", str(tmp_path)))
+    assert set(load_file(str(got))) and json.loads(meta.read_text())["model_key"] == key
+    # the same cell again loads the cached model: its run logs no weights
+    again = Runner(RunConfig(dataset="tiny-tracking", preset="tiny", cache_dir=logged.dir / "cache", progress=False,
+                             defense="original", test_attacks=["ade"])).run()
+    assert again.trained_weights == {}
+    rid = store.log_run(again, tracking_uri=logged.uri)
+    assert c.list_artifacts(rid, "models") == []
+
+
 def test_logging_is_quiet(tmp_path, capfd):
     """No MLflow/alembic INFO lines, even when the store is created."""
     uri = f"sqlite:///{tmp_path}/quiet.db"

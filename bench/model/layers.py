@@ -95,9 +95,13 @@ class Att(nn.Module):
         res = agts
         out = self.agt(agts)
         if hi.numel():
-            d = self.dist(agt_ctrs[hi] - ctx_ctrs[wi])
-            q = self.query(agts[hi])
-            c = self.ctx(torch.cat([d, q, ctx[wi]], dim=1))
+            # index_select, not x[idx]: the backward of tensor indexing on a CPU adds the gradients of
+            # repeated indices in an order that depends on thread timing (PyTorch lists it as
+            # non-deterministic; index_select adds in index order): two threads under load trained
+            # different weights in every process
+            d = self.dist(agt_ctrs.index_select(0, hi) - ctx_ctrs.index_select(0, wi))
+            q = self.query(agts.index_select(0, hi))
+            c = self.ctx(torch.cat([d, q, ctx.index_select(0, wi)], dim=1))
             out = out.index_add(0, hi, c)
         out = self.linear(torch.relu(self.norm(out)))
         return torch.relu(out + res)
@@ -124,7 +128,7 @@ class GraphFuse(nn.Module):
             for r in self.relations:
                 e = edges.get(r)
                 if e is not None and e.shape[1]:
-                    temp = temp.index_add(0, e[0], m["rel"][r](feat[e[1]]))
+                    temp = temp.index_add(0, e[0], m["rel"][r](feat.index_select(0, e[1])))  # see Att
             feat = m["ctr2"](torch.relu(m["norm"](temp)))
             feat = torch.relu(feat + res)
             res = feat

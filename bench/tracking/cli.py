@@ -26,8 +26,10 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p.add_argument("--test-attacks", default="all", help="NAME[,NAME...] | all (ade, lateral, longitudinal)")
     p.add_argument("--preset", default="quick", help="smoke | quick | paper (or a preset a plugin registered)")
     p.add_argument("--seeds", default="0", help="0 | 0,1,2 | 0-4")
-    p.add_argument("--executor", default="sequential", choices=["sequential", "process", "submitit"])
-    p.add_argument("--jobs", type=int, default=1, help="parallel workers (process, submitit)")
+    p.add_argument("--executor", default="auto", choices=["auto", "sequential", "process", "submitit"],
+                   help="auto (default): process workers on a CPU, one per --threads cores; sequential on a GPU")
+    p.add_argument("--jobs", type=int, default=0,
+                   help="parallel workers (process, submitit; default 0 = cores // threads)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads per cell (default: the preset's torch_threads), the same for every executor")
     p.add_argument("--label-fraction", type=float, default=None, help="share of semantic labels used in training")

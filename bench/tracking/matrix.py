@@ -24,8 +24,10 @@ around loading and training makes sure no two workers train the same model at on
 
 Executors: ``sequential`` (this process), ``process`` (``--jobs N`` spawned worker processes) and
 ``submitit`` (Slurm through submitit's AutoExecutor, local processes where there is no Slurm).
-Each cell runs with the same torch thread count (the preset's ``torch_threads`` or ``--threads``)
-whatever the executor, so its numbers do not depend on it.
+``auto`` (the default) is ``process`` with one worker per ``torch_threads`` cores on a CPU and
+``sequential`` on a GPU or for a single task. Each cell runs with the same torch thread count (the
+preset's ``torch_threads`` or ``--threads``) whatever the executor, so its numbers do not depend on
+it (the thread count is part of the model key).
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ PAPER_TRAIN_ATTACKS = ("ade", "lateral", "longitudinal")
 # Which trained models a defense starts from, besides `original` (a defense class may say so itself
 # with a ``requires`` tuple of defense names).
 STARTS_FROM = {"ssat": ("ssat-benign",), "mixup-ssat": ("ssat-benign",), "unsup-ssat": ("ssat-benign",)}
-EXECUTORS = ("sequential", "process", "submitit")
+EXECUTORS = ("auto", "sequential", "process", "submitit")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -159,8 +161,8 @@ class MatrixConfig:
     device: str = "cpu"
     cache_dir: Path = Path(".trajrobust_cache")
     tracking_uri: str | None = None
-    executor: str = "sequential"
-    jobs: int = 1
+    executor: str = "auto"  # "process" with one worker per free core on a CPU, else "sequential"
+    jobs: int = 0  # 0 = cores // threads
     threads: int | None = None  # None = the preset's torch_threads
     label_fraction: float | None = None
     on_error: str = "raise"
@@ -598,6 +600,7 @@ def run_matrix(mc: MatrixConfig, *, echo: Callable[[str], None] = print) -> Matr
     report.busy = sum(p.status == "running" for p in planned)
     tasks = _tasks(mc, planned, runners, uri, experiment_id)
     threads = _threads(mc)
+    mc = resolve_executor(mc, threads, len(tasks))
     executor: Any
     if mc.executor == "process":
         executor = _ProcessPool(max(1, int(mc.jobs)))
@@ -645,6 +648,20 @@ def run_matrix(mc: MatrixConfig, *, echo: Callable[[str], None] = print) -> Matr
         _finish_matrix_run(uri, matrix_run, report, ok and not report.failed)
         matrix_lock.release()
     return report
+
+
+def resolve_executor(mc: MatrixConfig, threads: int, n_tasks: int) -> MatrixConfig:
+    """``auto`` executor and ``jobs=0`` made concrete: on a CPU one worker per ``threads`` cores
+    (more threads than cores makes OpenMP spin: 2-thread cells ran 7x slower next to one busy
+    core here), on a GPU one cell at a time."""
+    from dataclasses import replace
+
+    jobs = int(mc.jobs) or max(1, (os.cpu_count() or 1) // max(1, threads))
+    executor = mc.executor
+    if executor == "auto":
+        on_cpu = str(mc.device).startswith("cpu")
+        executor = "process" if on_cpu and jobs > 1 and n_tasks > 1 else "sequential"
+    return replace(mc, executor=executor, jobs=jobs if executor != "sequential" else 1)
 
 
 def _start_matrix_run(mc: MatrixConfig, uri: str, experiment_id: str, threads: int, n: int):

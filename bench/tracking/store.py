@@ -462,6 +462,14 @@ def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any
                 buf = io.BytesIO()
                 np.savez(buf, **export_subset(arrays))
                 (d / "exports" / f"{name}.npz").write_bytes(buf.getvalue())
+        # the weights this run trained (a model loaded from the cache was logged by the run that
+        # trained it), once each: models/<model key>/model.safetensors + model.json
+        for key, weights in sorted(getattr(result, "trained_weights", {}).items()):
+            dest = d / "models" / key
+            dest.mkdir(parents=True)
+            for f in (Path(weights), Path(weights).with_suffix(".json")):
+                if f.exists():
+                    (dest / f.name).write_bytes(f.read_bytes())
         _retry(c.log_artifacts, run_id, str(d))
     _retry(c.set_terminated, run_id, "FINISHED")
 
