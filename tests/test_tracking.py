@@ -259,3 +259,21 @@ def test_model_lock_serialises_two_processes(tmp_path):
         spans.append(tuple(float(x) for x in out.split()))
     (a0, a1), (b0, b1) = sorted(spans)
     assert b0 >= a1 - 1e-3  # no overlap
+
+
+def test_a_split_logged_by_two_workers_at_once_is_retried_not_failed():
+    # MLflow's log_inputs looks a dataset up and then inserts it: two workers logging the same split
+    # at once make the slower one hit the unique index (seen in a 2-worker smoke matrix)
+    calls = []
+
+    def log_inputs():
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.experiment_id, "
+                               "datasets.name, datasets.digest")
+        return "ok"
+
+    assert store._retry(log_inputs, races=store.INSERT_RACES) == "ok" and len(calls) == 2
+    calls.clear()
+    with pytest.raises(RuntimeError, match="UNIQUE"):  # elsewhere a unique-index error is a real error
+        store._retry(log_inputs)

@@ -141,13 +141,20 @@ def experiments(uri: str) -> dict[str, str]:
     return dict(sorted(out.items()))
 
 
-def _retry(fn, *args, attempts: int = 8, **kw):
+RACES = ("locked",)
+#: two workers logging the same split at once: MLflow looks the dataset up, then inserts it, so the
+#: slower one hits the unique index; a retry finds the row and only links it to its run
+INSERT_RACES = ("locked", "unique constraint", "integrityerror")
+
+
+def _retry(fn, *args, attempts: int = 8, races: tuple[str, ...] = RACES, **kw):
     """sqlite answers 'database is locked' while another process writes; wait and retry."""
     for i in range(attempts):
         try:
             return fn(*args, **kw)
         except Exception as exc:  # MlflowException wraps sqlalchemy's OperationalError
-            if "locked" not in str(exc).lower() or i == attempts - 1:
+            text = str(exc).lower()
+            if not any(r in text for r in races) or i == attempts - 1:
                 raise
             time.sleep(0.2 * 2 ** i)
     raise AssertionError("unreachable")
@@ -450,7 +457,7 @@ def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any
         _retry(c.log_batch, run_id, metrics=metrics[i:i + 900])
     _retry(c.log_batch, run_id, params=[Param("num_parameters", str(result.num_parameters))])
     if result.spec is not None and result.spec.dataset_cache_keys:
-        _retry(c.log_inputs, run_id, datasets=split_inputs(result.spec))
+        _retry(c.log_inputs, run_id, datasets=split_inputs(result.spec), races=INSERT_RACES)
     with tempfile.TemporaryDirectory(prefix="trajrobust-artifacts-") as tmp:
         d = Path(tmp)
         (d / "config.json").write_text(json.dumps(_config_json(result), indent=1, sort_keys=True, default=str))
