@@ -456,8 +456,6 @@ def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any
     for i in range(0, len(metrics), 900):  # MLflow takes at most 1000 metrics per batch
         _retry(c.log_batch, run_id, metrics=metrics[i:i + 900])
     _retry(c.log_batch, run_id, params=[Param("num_parameters", str(result.num_parameters))])
-    if result.spec is not None and result.spec.dataset_cache_keys:
-        _retry(c.log_inputs, run_id, datasets=split_inputs(result.spec), races=INSERT_RACES)
     with tempfile.TemporaryDirectory(prefix="trajrobust-artifacts-") as tmp:
         d = Path(tmp)
         (d / "config.json").write_text(json.dumps(_config_json(result), indent=1, sort_keys=True, default=str))
@@ -551,11 +549,15 @@ def spec_run_name(spec: Any, cfg: Any) -> str:
 
 def start_cell_run(uri: str, experiment_id: str, spec: Any, cfg: Any, test_attacks: list[str], result_key: str,
                    model_key: str, lock: Path | None = None, parent_run_id: str | None = None) -> str:
-    """A RUNNING cell run with its name, params and tags (``bench run`` and matrix cells alike)."""
-    return start_run(uri, experiment_id, run_name=spec_run_name(spec, cfg),
-                     params=run_params(spec, cfg, test_attacks, result_key, model_key),
-                     tags=cell_tags(spec, cfg, test_attacks, result_key, model_key, lock=lock,
-                                    parent_run_id=parent_run_id))
+    """A RUNNING cell run with its name, params, tags and dataset splits (``bench run`` and matrix
+    cells alike; the splits at the start, so the UI's Dataset column shows them while it runs)."""
+    run_id = start_run(uri, experiment_id, run_name=spec_run_name(spec, cfg),
+                       params=run_params(spec, cfg, test_attacks, result_key, model_key),
+                       tags=cell_tags(spec, cfg, test_attacks, result_key, model_key, lock=lock,
+                                      parent_run_id=parent_run_id))
+    if spec.dataset_cache_keys:
+        _retry(client(uri).log_inputs, run_id, datasets=split_inputs(spec), races=INSERT_RACES)
+    return run_id
 
 
 def begin_run(runner: Any, tracking_uri: str | None, test_attacks: list[str]) -> str:
@@ -622,37 +624,61 @@ def latest(runs: list[Any]) -> Any:
     return max(runs, key=lambda r: (r.info.end_time or 0, r.info.start_time or 0, r.info.run_id))
 
 
+def search_frame(uri: str, experiment_ids: list[str], filter_string: str) -> pd.DataFrame:
+    """``mlflow.search_runs`` on the store at ``uri``: one row per run, columns ``run_id status
+    start_time end_time`` and ``params.*``, ``tags.*``, ``metrics.*`` (times as epoch milliseconds,
+    as the runs' own ``info`` has them)."""
+    import mlflow
+
+    previous = mlflow.get_tracking_uri() if mlflow.is_tracking_uri_set() else None
+    mlflow.set_tracking_uri(uri)  # search_runs reads the global store
+    try:
+        df = _retry(mlflow.search_runs, experiment_ids=list(experiment_ids), filter_string=filter_string,
+                    output_format="pandas")
+    finally:
+        if previous is not None:
+            mlflow.set_tracking_uri(previous)
+    for col in ("start_time", "end_time"):
+        if col in df:
+            ms = pd.to_datetime(df[col], utc=True).map(lambda t: None if pd.isna(t) else int(t.timestamp() * 1000))
+            df[col] = ms.astype(object)
+    return df
+
+
+def _column(df: pd.DataFrame, name: str, default: Any = None) -> pd.Series:
+    return df[name] if name in df else pd.Series([default] * len(df), index=df.index, dtype=object)
+
+
 def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None = None) -> pd.DataFrame:
     """One row per FINISHED cell run: run info, params and every schema metric as a column.
 
     Columns: ``run_id dataset preset seed defense train_attack test_attacks result_key model_key
-    defense_options start_time end_time`` then the metric names. Sorted deterministically.
+    defense_options start_time end_time``, the provenance tags, then the metric names (sorted).
+    Sorted deterministically.
     """
     uri = resolve_uri(uri)
     exps = experiments(uri)
     if datasets:
         exps = {d: e for d, e in exps.items() if d in datasets}
+    empty = pd.DataFrame(columns=["run_id", "dataset", "preset", "seed", "defense", "train_attack"])
     if not exps:
-        return pd.DataFrame(columns=["run_id", "dataset", "preset", "seed", "defense", "train_attack"])
+        return empty
     filt = f"attributes.status = 'FINISHED' and tags.`{S.tag('kind')}` = '{KIND_CELL}'"
     if preset:
         filt += f" and params.preset = '{preset}'"
-    rows = []
-    for run in _search(uri, list(exps.values()), filt):
-        p = run.data.params
-        row = {"run_id": run.info.run_id, "dataset": p.get("dataset"), "preset": p.get("preset"),
-               "seed": int(p.get("seed", 0)), "defense": p.get("defense"), "train_attack": p.get("train_attack"),
-               "test_attacks": p.get("test_attacks"), "result_key": p.get("result_key"),
-               "model_key": p.get("model_key"), "defense_options": p.get("defense_options", "{}"),
-               "start_time": run.info.start_time, "end_time": run.info.end_time}
-        row.update({S.tag(k): run.data.tags.get(S.tag(k), "") for k in ("git_commit", "git_dirty", "version",
-                                                                          "torch_version", "mlflow_version",
-                                                                          "python_version", "device")})
-        row.update(run.data.metrics)
-        rows.append(row)
-    df = pd.DataFrame(rows)
-    if df.empty:
-        return pd.DataFrame(columns=["run_id", "dataset", "preset", "seed", "defense", "train_attack"])
+    runs = search_frame(uri, list(exps.values()), filt)
+    if runs.empty:
+        return empty
+    df = pd.DataFrame({"run_id": runs["run_id"]})
+    for name in ("dataset", "preset", "seed", "defense", "train_attack", "test_attacks", "result_key", "model_key"):
+        df[name] = _column(runs, f"params.{name}")
+    df["seed"] = df["seed"].fillna(0).astype(int)
+    df["defense_options"] = _column(runs, "params.defense_options").fillna("{}")
+    df["start_time"], df["end_time"] = runs["start_time"], runs["end_time"]
+    for k in ("git_commit", "git_dirty", "version", "torch_version", "mlflow_version", "python_version", "device"):
+        df[S.tag(k)] = _column(runs, f"tags.{S.tag(k)}").fillna("")
+    metrics = sorted(c for c in runs.columns if c.startswith("metrics."))
+    df = pd.concat([df, runs[metrics].rename(columns=lambda c: c[len("metrics."):])], axis=1)
     return df.sort_values(["dataset", "preset", "defense", "train_attack", "seed", "end_time", "run_id"],
                           kind="mergesort").reset_index(drop=True)
 
@@ -669,10 +695,21 @@ def load_matrix_runs(uri: str, datasets: list[str] | None = None, preset: str | 
     filt = f"tags.`{S.tag('kind')}` = '{KIND_MATRIX}'"
     if preset:
         filt += f" and params.preset = '{preset}'"
-    runs = [r for r in _search(uri, list(exps.values()), filt) if r.info.status in ("FINISHED", "FAILED")]
-    runs.sort(key=lambda r: (r.info.start_time or 0, r.info.run_id))
-    return [{"run_id": r.info.run_id, "status": r.info.status, "start_time": r.info.start_time,
-             "end_time": r.info.end_time, **r.data.params, **r.data.metrics} for r in runs]
+    runs = search_frame(uri, list(exps.values()), filt)
+    out = []
+    for r in runs.to_dict("records"):
+        if r["status"] not in ("FINISHED", "FAILED"):
+            continue
+        row = {"run_id": r["run_id"], "status": r["status"], "start_time": r["start_time"], "end_time": r["end_time"]}
+        for prefix in ("params.", "metrics."):  # a run has only the params and metrics it logged
+            row.update({k[len(prefix):]: v for k, v in r.items() if k.startswith(prefix) and not _missing(v)})
+        out.append(row)
+    out.sort(key=lambda r: (r["start_time"] or 0, r["run_id"]))
+    return out
+
+
+def _missing(v: Any) -> bool:
+    return v is None or (isinstance(v, float) and np.isnan(v))
 
 
 def download_records(uri: str, run_id: str) -> pd.DataFrame:
