@@ -244,9 +244,11 @@ def fig_mixup(data: ReportData, out: Path) -> list[Path]:
     sweep = [r for r in rows if r["series"] == "mixup-ssat"]
     ax.plot([r["benign_ade"] for r in sweep], [r["robust_error"] for r in sweep], "-o", color="tab:purple",
             label="Mixup-SSAT")
-    for r in sweep:
-        ax.annotate(f"ratio {r['mixup_ratio']:g}", (r["benign_ade"], r["robust_error"]), textcoords="offset points",
-                    xytext=(5, 4), fontsize=8)
+    # a flat sweep's points sit within a few centimetres: labels in a column to the right, with leaders
+    for i, r in enumerate(sweep):
+        ax.annotate(f"ratio {r['mixup_ratio']:g}", (r["benign_ade"], r["robust_error"]), textcoords="axes fraction",
+                    xytext=(0.30, 0.62 - 0.07 * i), fontsize=8, color="tab:purple",
+                    arrowprops={"arrowstyle": "-", "color": "tab:purple", "lw": 0.6, "alpha": 0.7})
     for r, marker in zip([r for r in rows if r["series"] != "mixup-ssat"], ("s", "^", "D")):
         ax.plot([r["benign_ade"]], [r["robust_error"]], marker, label=METHOD_NAMES.get(r["series"], r["series"]))
     ax.set_xlabel("benign ADE (m)")
