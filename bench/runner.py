@@ -10,7 +10,7 @@ import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
@@ -125,6 +125,7 @@ class Runner:
                                    extra={"num_scales": 6, **self.preset.dataset_options})
         self._sets: dict[str, ScenarioSet] = {}
         self.trained_now: dict[str, Path] = {}  # models trained (not loaded) since run() began
+        self.on_epoch: Callable[[dict[str, Any]], None] | None = None  # called with each epoch_log row
         self._models: dict[str, torch.nn.Module] = {}
         self.epoch_log: list[dict[str, Any]] = []
 
@@ -233,6 +234,8 @@ class Runner:
 
     def _log(self, stage: str, metrics: dict[str, float], step: int) -> None:
         self.epoch_log.append({"stage": stage, "epoch": step, **metrics})
+        if self.on_epoch is not None:  # e.g. store.LiveMetrics: the epoch's metrics to MLflow now
+            self.on_epoch(self.epoch_log[-1])
 
     # -- evaluation -----------------------------------------------------------------------------
     def run(self, defense: str | None = None, train_attack: str | None = None,

@@ -277,3 +277,21 @@ def test_a_split_logged_by_two_workers_at_once_is_retried_not_failed():
     calls.clear()
     with pytest.raises(RuntimeError, match="UNIQUE"):  # elsewhere a unique-index error is a real error
         store._retry(log_inputs)
+
+
+def test_training_epochs_reach_the_run_while_it_trains_and_once(logged):
+    uri = store.resolve_uri(logged.uri)
+    c = store.client(uri)
+    exp = c.get_run(logged.run_id).info.experiment_id
+    run_id = store.start_run(uri, exp, run_name="live", params={}, tags={})
+    runner = SimpleNamespace(on_epoch=None)
+    rows = [{"stage": "original", "epoch": e, "train_total": 3.0 - e, "val_ade": 2.0 - e / 10} for e in (1, 2)]
+    name = S.train_metric("original", "train_total")
+    with store.LiveMetrics(uri, run_id, runner) as live:
+        runner.on_epoch(rows[0])
+        assert [h.value for h in c.get_metric_history(run_id, name)] == [2.0]  # before the run ends
+        runner.on_epoch(rows[1])
+    assert runner.on_epoch is None and live.logged == 2
+    store.finish_run(uri, run_id, logged.result, rows, steps_logged=live.logged)
+    hist = c.get_metric_history(run_id, name)
+    assert [(h.step, h.value) for h in hist] == [(1, 2.0), (2, 1.0)]  # not logged twice

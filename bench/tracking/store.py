@@ -324,6 +324,37 @@ class Heartbeat:
         self._thread.join(timeout=5)
 
 
+class LiveMetrics:
+    """While the block runs, each training epoch's metrics go to the run as step metrics at once
+    (``runner.on_epoch``), so the UI's charts follow a ten-minute training live; ``logged`` counts
+    the epoch rows sent, and :func:`finish_run` logs only the rest. A store that refuses a write
+    leaves the row to :func:`finish_run` (training never stops for the UI)."""
+
+    def __init__(self, uri: str, run_id: str, runner: Any):
+        self.uri, self.run_id, self.runner, self.logged = uri, run_id, runner, 0
+        self._failed = False
+
+    def _send(self, row: dict[str, Any]) -> None:
+        from mlflow.entities import Metric
+
+        if self._failed:
+            return
+        now = int(time.time() * 1000)
+        try:
+            metrics = [Metric(k, v, now, step) for k, v, step in S.step_metrics([row])]
+            _retry(client(self.uri).log_batch, self.run_id, metrics=metrics)
+            self.logged += 1
+        except Exception:  # noqa: BLE001 (finish_run logs what was not sent)
+            self._failed = True
+
+    def __enter__(self) -> "LiveMetrics":
+        self.runner.on_epoch = self._send
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.runner.on_epoch = None
+
+
 def run_is_alive(run: Any, now: float | None = None) -> bool:
     """Whether a RUNNING run's process is still working on it (see the module docstring)."""
     tags = run.data.tags
@@ -441,8 +472,10 @@ def _config_json(result: Any) -> dict[str, Any]:
             "result_key": result.result_key, "limits": result.limits, "num_parameters": result.num_parameters}
 
 
-def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any]] | None = None) -> None:
-    """Log a :class:`trajrobust.runner.RunResult`'s metrics and artifacts and end the run FINISHED."""
+def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any]] | None = None,
+               steps_logged: int = 0) -> None:
+    """Log a :class:`trajrobust.runner.RunResult`'s metrics and artifacts and end the run FINISHED
+    (the epoch log's first ``steps_logged`` rows went to the run live, see :class:`LiveMetrics`)."""
     from mlflow.entities import Metric, Param
 
     c = client(uri)
@@ -452,7 +485,7 @@ def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any
              S.run_metric("num_parameters"): float(result.num_parameters)}
     values = S.result_metrics(result.benign, _attack_extras(result.records, result.attacks), extra)
     metrics = [Metric(k, v, now, 0) for k, v in sorted(values.items())]
-    metrics += [Metric(k, v, now, step) for k, v, step in S.step_metrics(epoch_log or [])]
+    metrics += [Metric(k, v, now, step) for k, v, step in S.step_metrics((epoch_log or [])[steps_logged:])]
     for i in range(0, len(metrics), 900):  # MLflow takes at most 1000 metrics per batch
         _retry(c.log_batch, run_id, metrics=metrics[i:i + 900])
     _retry(c.log_batch, run_id, params=[Param("num_parameters", str(result.num_parameters))])
