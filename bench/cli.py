@@ -103,7 +103,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             uri = store.resolve_uri(args.tracking_uri)
             with store.Heartbeat(uri, run_id), store.LiveMetrics(uri, run_id, runner) as live:  # alive to a matrix
                 result = runner.run()
-            store.finish_run(args.tracking_uri, run_id, result, runner.epoch_log, steps_logged=live.logged)
+            store.finish_run(uri, run_id, result, runner.epoch_log, steps_logged=live.logged)
     except BaseException as exc:
         if run_id is not None:
             store.fail_run(args.tracking_uri, run_id, exc)

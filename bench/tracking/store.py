@@ -502,7 +502,7 @@ def finish_run(uri: str, run_id: str, result: Any, epoch_log: list[dict[str, Any
                 (d / "exports" / f"{name}.npz").write_bytes(buf.getvalue())
         # the weights this run trained (a model loaded from the cache was logged by the run that
         # trained it), once each: models/<model key>/model.safetensors + model.json
-        for key, weights in sorted(getattr(result, "trained_weights", {}).items()):
+        for key, weights in sorted(result.trained_weights.items()):
             dest = d / "models" / key
             dest.mkdir(parents=True)
             for f in (Path(weights), Path(weights).with_suffix(".json")):
@@ -671,10 +671,10 @@ def search_frame(uri: str, experiment_ids: list[str], filter_string: str) -> pd.
     finally:
         if previous is not None:
             mlflow.set_tracking_uri(previous)
-    for col in ("start_time", "end_time"):
+    for col in ("start_time", "end_time"):  # integer ns -> ms: exact, unlike float seconds x 1000
         if col in df:
-            ms = pd.to_datetime(df[col], utc=True).map(lambda t: None if pd.isna(t) else int(t.timestamp() * 1000))
-            df[col] = ms.astype(object)
+            df[col] = pd.Series([None if pd.isna(t) else t.value // 1_000_000 for t in pd.to_datetime(df[col], utc=True)],
+                                index=df.index, dtype=object)
     return df
 
 
@@ -735,14 +735,10 @@ def load_matrix_runs(uri: str, datasets: list[str] | None = None, preset: str | 
             continue
         row = {"run_id": r["run_id"], "status": r["status"], "start_time": r["start_time"], "end_time": r["end_time"]}
         for prefix in ("params.", "metrics."):  # a run has only the params and metrics it logged
-            row.update({k[len(prefix):]: v for k, v in r.items() if k.startswith(prefix) and not _missing(v)})
+            row.update({k[len(prefix):]: v for k, v in r.items() if k.startswith(prefix) and not pd.isna(v)})
         out.append(row)
     out.sort(key=lambda r: (r["start_time"] or 0, r["run_id"]))
     return out
-
-
-def _missing(v: Any) -> bool:
-    return v is None or (isinstance(v, float) and np.isnan(v))
 
 
 def download_records(uri: str, run_id: str) -> pd.DataFrame:
