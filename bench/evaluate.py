@@ -18,6 +18,8 @@ from tqdm.auto import tqdm
 from trajrobust.api import Attack, ScenarioSet
 from trajrobust.hashing import stable_hash
 from trajrobust.metrics import Truth, constant_velocity, directions, per_scenario
+from trajrobust.planning import PlanningRule, lane_impact
+from trajrobust.planning import summarise as summarise_planning
 from trajrobust.presets import AttackBudget
 from trajrobust.train import batches
 
@@ -77,9 +79,11 @@ class AttackOutcome:
 
 def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | Attack", budget: AttackBudget, *,
                     seed: int, batch_size: int, num_scales: int, device: torch.device | str,
-                    tau_m: float = 0.5, progress: bool = True, audit: bool = False) -> AttackOutcome:
+                    tau_m: float = 0.5, progress: bool = True, audit: bool = False,
+                    planning: PlanningRule | None = None) -> AttackOutcome:
     """Run one attack (a registered name or an instance) on the seeded subset of ``test_set`` and
-    measure its effect. ``audit``: also the budget curves (arrays ``metric_by_iteration``,
+    measure its effect, on the road too (``planning``, default :class:`PlanningRule`: lane invasion
+    and off-road columns, :mod:`trajrobust.planning`). ``audit``: also the budget curves (arrays ``metric_by_iteration``,
     ``metric_by_restarts``) and a re-check that each applied perturbation is feasible as it is
     (record ``feasible``), which the audit's worst case requires."""
     from trajrobust.attacks.pgd import attack_success, run_attack
@@ -87,6 +91,7 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
 
     attack = ATTACKS.get(attack_name)() if isinstance(attack_name, str) else attack_name
     attack_name = attack.name
+    planning = planning or PlanningRule()
     usable = np.array([i for i, s in enumerate(test_set.scenarios) if s.has_future])
     idx_all = usable[attack_subset([test_set.scenarios[i].scenario_id for i in usable], budget, seed)]
     sub = ScenarioSet(**{**test_set.__dict__, "scenarios": [test_set.scenarios[i] for i in idx_all]})
@@ -109,6 +114,7 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
             success = attack_success(attack, mb_att, ma_att, tau=tau_m)
         eff = (res.adv_hist - b.hist).norm(dim=-1).mean(-1)
         feasible = _feasible_as_is(b, res.adv_hist, budget, test_set.limits) if audit else None
+        road = lane_impact(b, pb.top(), pa.top(), planning)
         anchor = b.anchor.cpu().numpy()[:, None]
         for k, li in enumerate(local_idx):
             i = int(idx_all[li])
@@ -122,6 +128,7 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
                         "max_deviation_m": float((res.adv_hist - b.hist).norm(dim=-1).max(-1).values[k]),
                         "iterations": int(res.iterations[k]), "objective": float(res.objective[k]),
                         "benign_objective": float(res.benign_objective[k])})
+            row.update({name: float(v[k]) for name, v in road.items()})
             if feasible is not None:
                 row["feasible"] = bool(feasible[k])
             rows.append(row)
@@ -158,8 +165,9 @@ def _feasible_as_is(b: Any, adv_hist: torch.Tensor, budget: AttackBudget, limits
     return ((theta >= 1.0) | ~delta.flatten(1).any(dim=1)).cpu().numpy()
 
 
-def summarise_attack(rec: pd.DataFrame, attack_name: str, seconds: float) -> dict[str, float]:
-    """The per-attack line of ``bench run``'s table."""
+def summarise_attack(rec: pd.DataFrame, attack_name: str, seconds: float,
+                     planning: PlanningRule | None = None) -> dict[str, float]:
+    """The per-attack line of ``bench run``'s table, with the lane invasion and off-road rates."""
     out: dict[str, float] = {"attack": attack_name, "scenarios": len(rec)}
     for name in ("ade", "fde", "lateral", "longitudinal", "min_ade", "miss"):
         out[f"{name}_benign"] = float(rec[name].mean())
@@ -168,6 +176,7 @@ def summarise_attack(rec: pd.DataFrame, attack_name: str, seconds: float) -> dic
     out["limited_share"] = float(rec["limited"].mean())
     out["effective_deviation_m"] = float(rec["effective_deviation_m"].mean())
     out["seconds_per_scenario"] = seconds / max(len(rec), 1)
+    out.update(summarise_planning(rec, planning or PlanningRule()))
     return out
 
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from trajrobust.planning import PlanningRule
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -162,9 +164,17 @@ class Preset:
     # segment length, which set the lane-graph size and so most of the model's cost
     dataset_options: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    # lane invasion / off-road rule of the evaluation (trajrobust.planning; ours)
+    planning: PlanningRule = field(default_factory=PlanningRule)
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
+        # the default rule stays out of the resolved preset (and so out of every run key and logged
+        # spec): runs made before the rule existed keep their keys; a changed rule gets new ones
+        if self.planning == PlanningRule():
+            d.pop("planning")
+        else:
+            d["planning"] = self.planning.to_json()
         return d
 
     def with_overrides(self, **kw: Any) -> "Preset":
@@ -253,7 +263,7 @@ def apply_overrides(preset: Preset, items: list[str]) -> Preset:
         if len(parts) == 1 and hasattr(preset, parts[0]):
             preset = replace(preset, **{parts[0]: _typed(preset, parts[0], value, item)})
             continue
-        if len(parts) == 2 and parts[0] in ("model", "train", "eval_attack", "train_attack"):
+        if len(parts) == 2 and parts[0] in ("model", "train", "eval_attack", "train_attack", "planning"):
             sub = getattr(preset, parts[0])
             if not hasattr(sub, parts[1]):
                 valid = ", ".join(f.name for f in fields(sub))

@@ -59,5 +59,8 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
         return stable_hash(model_part)
     if scope != "result":
         raise ValueError(f"scope must be 'model' or 'result', not {scope!r}")
-    return stable_hash({"model": model_part, "eval_budget": spec.eval_budget, "test_attack": test_attack,
-                        "success_tau_m": spec.success_tau_m, "eval_batch_size": None})
+    result = {"model": model_part, "eval_budget": spec.eval_budget, "test_attack": test_attack,
+              "success_tau_m": spec.success_tau_m, "eval_batch_size": None}
+    if "planning" in preset:  # a non-default lane rule (Preset.to_json leaves the default out)
+        result["planning"] = preset["planning"]
+    return stable_hash(result)

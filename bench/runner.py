@@ -274,8 +274,8 @@ class Runner:
         for name in tqdm(test_attacks, desc="test attacks", disable=not self.cfg.progress or len(test_attacks) < 2,
                          leave=False):
             out = evaluate_attack(predictor, test, name, self.preset.eval_attack, seed=self.cfg.seed,
-                                  tau_m=self.cfg.success_tau_m, **ev)
-            attacks[name] = summarise_attack(out.records, name, out.seconds)
+                                  tau_m=self.cfg.success_tau_m, planning=self.preset.planning, **ev)
+            attacks[name] = summarise_attack(out.records, name, out.seconds, self.preset.planning)
             recs.append(out.records)
             exports[name] = out.arrays
         return RunResult(config=self.cfg, model_key=run_key(spec, "model"),

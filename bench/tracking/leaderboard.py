@@ -209,6 +209,7 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
                 "bootstrap": {"resamples": bootstrap, "seed": bootstrap_seed,
                               "scenarios_per_seed": {str(s): n for s, n in sorted(sizes.items())}},
                 "metric_schema": S.SCHEMA,
+                "planning": _planning(data, ds, d),
                 "card": card_for(data, ds, d),
             })
         by_added = sorted(group, key=lambda e: (e["added_error"]["mean"] is None, e["added_error"]["mean"] or 0.0,
@@ -222,6 +223,20 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
             e["ranked_by"] = RANKED_BY_TABLE2
         entries += _rank_by_audit(data, ds, ranked)
     return entries
+
+
+def _planning(data: ReportData, ds: str, defense: str) -> dict[str, dict[str, Any]]:
+    """Per test attack, the lane invasion and off-road rates over seeds (trajrobust.planning); an
+    attack whose runs predate the rule is left out."""
+    from trajrobust.planning import COLUMNS, PlanningRule, horizon_label
+
+    out: dict[str, dict[str, Any]] = {}
+    for a in ATTACKS3:
+        rates = {f"{c}_{horizon_label(h)}": Stat.of(per_seed(data, ds, defense, S.attack_metric(a, f"{c}_{horizon_label(h)}")).values())
+                 for h in PlanningRule().horizons_s for c in COLUMNS}
+        if any(not st.missing for st in rates.values()):
+            out[a] = {k: _stat_json(st) for k, st in rates.items()}
+    return out
 
 
 RANKED_BY_TABLE2 = "robust error under the paper's three attacks (the default evaluation attack)"

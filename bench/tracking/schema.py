@@ -19,6 +19,14 @@ Metrics (``<attack>`` is a registered attack name, e.g. ``ade``, ``lateral``, ``
 ``v1/<attack>/effective_deviation_m``  mean over scenarios of mean_t ||theta * delta_t||
 ``v1/<attack>/seconds``                wall time of the attack; ``.../seconds_per_scenario``
 ``v1/<attack>/scenarios``              number of attacked scenarios
+``v1/<attack>/lane_invasion_<h>``      share of the attacked scenarios whose attacked top-1 prediction
+                                       at horizon ``<h>`` (``1s 2s 3s``) leaves the benign prediction's
+                                       lane by more than 0.3 m laterally (:mod:`trajrobust.planning`);
+                                       ``.../benign_lane_invasion_<h>``: the benign prediction against
+                                       the ground truth's lane; ``.../offroad_<h>`` and
+                                       ``.../benign_offroad_<h>``: off every lane corridor, attacked and
+                                       benign; ``.../measured_<that name>``: the share of scenarios the
+                                       rule could measure (a lane graph, a reference lane)
 ``v1/benign/<b>``                      benign metrics on the whole test split, ``<b>`` one of
                                        ``ade fde lateral longitudinal min_ade min_fde miss cv_ade
                                        cv_fde ade_over_cv min_ade_over_cv scenarios`` (``cv`` = the
@@ -70,6 +78,8 @@ ATTACK_EXTRAS = ("attack_metric", "benign_attack_metric", "success_rate", "limit
                  "seconds", "seconds_per_scenario", "scenarios")
 BENIGN_METRICS = ("ade", "fde", "lateral", "longitudinal", "min_ade", "min_fde", "miss", "cv_ade", "cv_fde",
                   "ade_over_cv", "min_ade_over_cv", "scenarios")
+#: the planning rates' names (trajrobust.planning.COLUMNS with a horizon, and their measured shares)
+PLANNING_PREFIXES = ("lane_invasion_", "benign_lane_invasion_", "offroad_", "benign_offroad_", "measured_")
 RESERVED_SCOPES = ("benign", "run")  # no attack may be called this
 
 # The metric each of the paper's attacks is judged by in its tables (METHOD.md section 7).
@@ -156,6 +166,9 @@ def result_metrics(benign: dict[str, dict[str, Any]], attacks: dict[str, dict[st
                             ("benign_attack_metric", "benign_attack_metric")):
             if key in a:
                 out[attack_metric(name, metric)] = float(a[key])
+        for key, value in a.items():
+            if key.startswith(PLANNING_PREFIXES):
+                out[attack_metric(name, key)] = float(value)
     out.update(extra or {})
     return out
 

@@ -500,7 +500,9 @@ def _uses(defense: str) -> bool:
 
 
 def all_tables(data: ReportData) -> list[Table]:
-    return [table1(data), table2(data)] + [table_at(data, n) for n in AT_TABLES]
+    from trajrobust.tracking.planning_table import table_planning
+
+    return [table1(data), table2(data)] + [table_at(data, n) for n in AT_TABLES] + [table_planning(data)]
 
 
 # ---------------------------------------------------------------------------------------------
