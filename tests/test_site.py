@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from trajrobust.tracking.cards import safe_name, validate_entry
-from trajrobust.tracking.site import load_cards, render_site, write_site
+from trajrobust.tracking.site import load_cards, mlflow_base, render_site, run_links, write_site
 
 ROOT = Path(__file__).resolve().parents[1]
 EVIL = '<script>window.__pwned = 1</script><img src=x onerror="window.__pwned = 2">'
@@ -48,7 +48,7 @@ def test_the_schema_rejects_a_broken_card_naming_the_field():
 
 
 def _cards_with_evil() -> list[dict]:
-    cards = [json.loads(p.read_text()) for p in committed_cards() if "/quick/" in str(p)]
+    cards = [c for c in load_cards(ROOT / "results") if c["preset"] == "quick"]
     evil = copy.deepcopy(cards[0])
     evil["name"], evil["defense"], evil["rank"] = EVIL, EVIL, None
     evil["card"]["source"] = EVIL
@@ -88,7 +88,7 @@ def test_the_site_sorts_filters_and_opens_cards_in_a_real_browser(tmp_path):
     from selenium.webdriver.common.by import By
 
     cards = _cards_with_evil()
-    index = write_site(cards, tmp_path / "site")
+    index = write_site(cards, tmp_path / "site", mlflow_url="http://127.0.0.1:5000")
     browser = _browser()
     try:
         browser.get(index.as_uri())
@@ -125,6 +125,12 @@ def test_the_site_sorts_filters_and_opens_cards_in_a_real_browser(tmp_path):
         first.click()  # opens its model card
         card = browser.find_elements(By.CSS_SELECTOR, "tr.card")[0]
         assert card.is_displayed() and '"threat_model"' in card.text
+        # its worst-scenario picture, decoded from the page itself, and links to its MLflow runs
+        img = card.find_element(By.TAG_NAME, "img")
+        assert browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth", img) > 300
+        assert "hurt most by" in card.find_element(By.TAG_NAME, "figcaption").text
+        links = [a.get_attribute("href") for a in card.find_elements(By.CSS_SELECTOR, "p.runs a")]
+        assert links and all(h.startswith("http://127.0.0.1:5000/#/experiments/") for h in links)
 
         shot = tmp_path / "site.png"
         browser.save_screenshot(str(shot))
@@ -144,3 +150,39 @@ def test_bench_leaderboard_site_builds_from_the_committed_cards(tmp_path, capsys
     assert "http://" not in page.replace("http://www.w3.org", "") and "https://cdn" not in page  # no network
     assert len(load_cards(ROOT / "results")) == len(committed_cards())
     assert "entries from" in capsys.readouterr().out
+
+
+def test_run_links_need_an_http_server_and_well_formed_ids(monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    card = {"card": {"experiment_id": "1", "run_ids": ["0123456789abcdef0123456789abcdef", "../../evil"]}}
+    assert mlflow_base(None) is None and mlflow_base("sqlite:///mlflow.db") is None
+    base = mlflow_base("https://mlflow.example.org/")
+    assert run_links(card, base) == [{"run": "0123456789abcdef0123456789abcdef",
+                                      "href": "https://mlflow.example.org/#/experiments/1/runs/"
+                                              "0123456789abcdef0123456789abcdef"}]
+    assert run_links({"card": {**card["card"], "experiment_id": "1 onclick=x"}}, base) == []
+    with pytest.raises(ValueError, match="http"):
+        mlflow_base("javascript://alert(1)")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
+    assert mlflow_base(None) == "http://127.0.0.1:5000"
+
+
+def test_every_quick_card_has_its_worst_scenario_picture_and_planning_rates():
+    cards = [c for c in load_cards(ROOT / "results") if c["preset"] == "quick"]
+    assert len(cards) == 9
+    for c in cards:
+        w = c["worst_scenario"]
+        assert c.get("_figure") and w["added_ade_m"] > 0 and w["among"] == 8, c["defense"]
+        assert set(c["planning"]) == {"ade", "lateral", "longitudinal"}, c["defense"]
+        rate = c["planning"]["longitudinal"]["lane_invasion_1s"]
+        assert 0.0 <= rate["mean"] <= 1.0 and rate["n_seeds"] == 3
+
+
+def test_a_card_file_beside_a_picture_that_is_not_png_is_refused(tmp_path):
+    folder = tmp_path / "leaderboard" / "synthetic" / "quick"
+    folder.mkdir(parents=True)
+    src = next(p for p in committed_cards() if "/quick/" in str(p))
+    (folder / src.name).write_text(src.read_text())
+    (folder / src.with_suffix(".png").name).write_text("<svg onload=alert(1)>")
+    with pytest.raises(ValueError, match="not a PNG"):
+        load_cards(tmp_path)

@@ -81,8 +81,16 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
                          "iterations": budget.get("iterations"), "restarts": budget.get("restarts"),
                          "subset": budget.get("subset"), "success_tau_m": spec.get("success_tau_m")},
         "run_ids": [str(r) for r in cells["run_id"]],
+        # for links to the runs on a tracking server (bench leaderboard --site --mlflow-url)
+        "experiment_id": _one(cells.get("experiment_id")),
         "commits": sorted({str(c) for c in cells.get(S.tag("git_commit"), []) if str(c)}),
     }
+
+
+def _one(values: Any) -> str | None:
+    """The single non-empty value of a column, else None (runs from two experiments have no one id)."""
+    found = {str(v) for v in (values if values is not None else []) if v is not None and str(v) not in ("", "nan")}
+    return found.pop() if len(found) == 1 else None
 
 
 @lru_cache(maxsize=1)

@@ -4,6 +4,8 @@
     bench tables --out results/smoke [--dataset synthetic] [--preset smoke] [--export-runs]
     bench tables --from results/smoke/runs --out /tmp/smoke
     bench leaderboard [--dataset synthetic] [--preset smoke]
+    bench leaderboard --site /tmp/site [--cards results] [--mlflow-url http://127.0.0.1:5000]
+    bench leaderboard --add my-defense --cards results/quick   (a plugin's entry beside the committed ones)
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 
 def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -82,9 +84,16 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="read a committed run export (e.g. results/quick/runs) instead of the store")
     p.add_argument("--site", type=Path, default=None, metavar="DIR",
                    help="write DIR/index.html, a sortable, filterable, self-contained page built from the cards only")
-    p.add_argument("--cards", type=Path, default=Path("results"), metavar="DIR",
+    p.add_argument("--cards", type=Path, default=None, metavar="DIR",
                    help="with --site: where the cards are (every leaderboard/<dataset>/<preset>/*.json under DIR; "
-                        "default results)")
+                        "default results); with --add: the tables folder whose leaderboard/ gets the entries "
+                        "(e.g. results/quick)")
+    p.add_argument("--mlflow-url", default=None, metavar="URL",
+                   help="with --site: link each entry's runs to this MLflow server (default MLFLOW_TRACKING_URI "
+                        "when it is an http(s) server; none for a sqlite store)")
+    p.add_argument("--add", default=None, metavar="DEFENSE[,DEFENSE]",
+                   help="put these defenses' entries (built from the store or --from) into --cards DIR's "
+                        "leaderboard/<dataset>/<preset>/ beside the cards there and re-rank them all")
     common(p)
     p.set_defaults(func=cmd_leaderboard)
 
@@ -139,6 +148,32 @@ def cmd_matrix(args: argparse.Namespace) -> int:
     return 1 if report.failed else 0
 
 
+def _add(args: argparse.Namespace, data: Any, entries: list[dict[str, Any]]) -> int:
+    """``bench leaderboard --add``: the named defenses' cards (and pictures) into ``--cards``."""
+    import tempfile
+
+    from trajrobust.tracking.leaderboard import add_entries
+    from trajrobust.tracking.worst_scenario import figure_path, write_worst_figures
+
+    if args.cards is None:
+        raise ValueError("--add needs --cards DIR: the tables folder whose leaderboard/ gets the entries "
+                         "(e.g. results/quick)")
+    names = [d.strip() for d in args.add.split(",") if d.strip()]
+    have = sorted({e["defense"] for e in entries})
+    missing = [d for d in names if d not in have]
+    if missing:
+        raise ValueError(f"--add {', '.join(missing)}: no finished cells of it in the store (it has: {', '.join(have)})")
+    chosen = [e for e in entries if e["defense"] in names]
+    with tempfile.TemporaryDirectory(prefix="trajrobust-add-") as tmp:
+        write_worst_figures(data, chosen, tmp)
+        figures = {e["defense"]: figure_path(Path(tmp), e).read_bytes() for e in chosen
+                   if figure_path(Path(tmp), e).exists()}
+        paths = add_entries(chosen, args.cards, figures)
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
 def cmd_tables(args: argparse.Namespace) -> int:
     from trajrobust.tracking.source import ExportSource
     from trajrobust.tracking.tables import write_all
@@ -171,12 +206,15 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     if args.site is not None:
         from trajrobust.tracking.site import load_cards, write_site
 
-        cards = load_cards(args.cards)
-        print(f"wrote {write_site(cards, args.site)} ({len(cards)} entries from {args.cards})")
+        folder = args.cards or Path("results")
+        cards = load_cards(folder)
+        print(f"wrote {write_site(cards, args.site, args.mlflow_url)} ({len(cards)} entries from {folder})")
         return 0
     source = ExportSource(args.from_dir) if args.from_dir is not None else None
     data = load_report_data(args.tracking_uri, _datasets(args.dataset), args.preset, source=source)
     entries = build_entries(data, bootstrap=args.bootstrap)
+    if args.add is not None:
+        return _add(args, data, entries)
     if args.json:
         json.dump(entries, sys.stdout, indent=1, sort_keys=True)
         print()

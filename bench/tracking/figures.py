@@ -107,36 +107,7 @@ def fig2(data: ReportData, out: Path) -> list[Path]:
                     ax.text(0.5, 0.5, "missing", ha="center", va="center", transform=ax.transAxes)
                     ax.set_xticks([]), ax.set_yticks([])
                 continue
-            origin = arrays["hist"][k][-1]
-            sid = str(arrays["scenario_id"][k])
-            travel = arrays["hist"][k][-1] - arrays["hist"][k][0]
-            u = travel / max(float(np.linalg.norm(travel)), 1e-9)
-            frame = np.array([[u[0], u[1]], [-u[1], u[0]]])  # rows: along travel, to the left
-            for name in SERIES:
-                xy = arrays[name][k] - origin
-                for t, (x, y) in enumerate(xy):
-                    rows.append({"dataset": ds, "attack": attack, "seed": seeds[0], "scenario_id": sid,
-                                 "series": name, "t": t, "x_m": fmt_csv(float(x)), "y_m": fmt_csv(float(y))})
-                if name in ("hist", "adv_hist"):
-                    # the top row in the frame of travel, its lateral axis stretched: a 1 m
-                    # perturbation on a 30 m history is otherwise invisible
-                    local = xy @ frame.T
-                    top.plot(local[:, 0], local[:, 1], marker=".", ms=4, **STYLE[name])
-                    bottom.plot(xy[:, 0], xy[:, 1], **STYLE[name])
-                    continue
-                start = (arrays["adv_hist"] if name == "pred_adv" else arrays["hist"])[k][-1] - origin
-                xy_draw = np.concatenate([start[None], xy])  # a future starts at its history's end
-                bottom.plot(xy_draw[:, 0], xy_draw[:, 1], **STYLE[name])
-            dev = np.linalg.norm(arrays["adv_hist"][k] - arrays["hist"][k], axis=-1)
-            theta = float(arrays["theta"][k]) if "theta" in arrays else float("nan")
-            top.set_xlabel(f"along the direction of travel (m)\n{sid}: theta {theta:.2f}, deviation mean "
-                           f"{dev.mean():.2f} m, max {dev.max():.2f} m", fontsize=8)
-            top.set_ylabel("lateral (m, stretched)")
-            top.grid(alpha=0.3)
-            bottom.set_xlabel("x (m), relative to the last observed benign position", fontsize=8)
-            bottom.set_ylabel("y (m)")
-            bottom.set_aspect("equal", adjustable="datalim")
-            bottom.grid(alpha=0.3)
+            rows += draw_attack(top, bottom, arrays, k, {"dataset": ds, "attack": attack, "seed": seeds[0]})
     handles, labels = [], []
     for ax in axes.flat:
         h, lab = ax.get_legend_handles_labels()
@@ -156,6 +127,45 @@ def fig2(data: ReportData, out: Path) -> list[Path]:
     atomic_write_text(path, _csv(["dataset", "attack", "seed", "scenario_id", "series", "t", "x_m", "y_m"],
                                  rows))
     return [png, path]
+
+
+def draw_attack(top: Any, bottom: Any, arrays: dict[str, np.ndarray], k: int,
+                label: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Draw exported scenario ``k`` as Figure 2 does (``top``: the observed histories in the frame of
+    travel, lateral axis stretched; ``bottom``: the predictions and the ground truth, relative to the
+    last benign observed point); returns the CSV rows of what it drew (``label`` prefixes each)."""
+    rows: list[dict[str, Any]] = []
+    origin = arrays["hist"][k][-1]
+    sid = str(arrays["scenario_id"][k])
+    travel = arrays["hist"][k][-1] - arrays["hist"][k][0]
+    u = travel / max(float(np.linalg.norm(travel)), 1e-9)
+    frame = np.array([[u[0], u[1]], [-u[1], u[0]]])  # rows: along travel, to the left
+    for name in SERIES:
+        xy = arrays[name][k] - origin
+        for t, (x, y) in enumerate(xy):
+            rows.append({**(label or {}), "scenario_id": sid, "series": name, "t": t, "x_m": fmt_csv(float(x)),
+                         "y_m": fmt_csv(float(y))})
+        if name in ("hist", "adv_hist"):
+            # the top row in the frame of travel, its lateral axis stretched: a 1 m
+            # perturbation on a 30 m history is otherwise invisible
+            local = xy @ frame.T
+            top.plot(local[:, 0], local[:, 1], marker=".", ms=4, **STYLE[name])
+            bottom.plot(xy[:, 0], xy[:, 1], **STYLE[name])
+            continue
+        start = (arrays["adv_hist"] if name == "pred_adv" else arrays["hist"])[k][-1] - origin
+        xy_draw = np.concatenate([start[None], xy])  # a future starts at its history's end
+        bottom.plot(xy_draw[:, 0], xy_draw[:, 1], **STYLE[name])
+    dev = np.linalg.norm(arrays["adv_hist"][k] - arrays["hist"][k], axis=-1)
+    theta = float(arrays["theta"][k]) if "theta" in arrays else float("nan")
+    top.set_xlabel(f"along the direction of travel (m)\n{sid}: theta {theta:.2f}, deviation mean "
+                   f"{dev.mean():.2f} m, max {dev.max():.2f} m", fontsize=8)
+    top.set_ylabel("lateral (m, stretched)")
+    top.grid(alpha=0.3)
+    bottom.set_xlabel("x (m), relative to the last observed benign position", fontsize=8)
+    bottom.set_ylabel("y (m)")
+    bottom.set_aspect("equal", adjustable="datalim")
+    bottom.grid(alpha=0.3)
+    return rows
 
 
 def _export(data: ReportData, run_id: str | None, attack: str) -> dict[str, np.ndarray] | None:

@@ -34,9 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.io import atomic_write_json, atomic_write_text
+from trajrobust.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from trajrobust.tracking import schema as S
 from trajrobust.tracking.cards import card_for, preset_dir, safe_name, validate_entry
+from trajrobust.tracking.worst_scenario import worst_scenario
 from trajrobust.tracking.tables import (ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, Stat, _uses,
                                         load_paper_tables, per_seed, table2_metric)
 
@@ -210,18 +211,11 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
                               "scenarios_per_seed": {str(s): n for s, n in sorted(sizes.items())}},
                 "metric_schema": S.SCHEMA,
                 "planning": _planning(data, ds, d),
+                "worst_scenario": worst_scenario(data, ds, d),
                 "card": card_for(data, ds, d),
             })
-        by_added = sorted(group, key=lambda e: (e["added_error"]["mean"] is None, e["added_error"]["mean"] or 0.0,
-                                                e["defense"]))
-        for i, e in enumerate(by_added):
-            e["rank_added_error"] = i + 1 if e["added_error"]["mean"] is not None else None
-        ranked = sorted(group, key=lambda e: (e["robust_error"]["mean"] is None, e["robust_error"]["mean"] or 0.0,
-                                              e["defense"]))
-        for i, e in enumerate(ranked):
-            e["rank"] = e["rank_table2"] = i + 1 if e["robust_error"]["mean"] is not None else None
-            e["ranked_by"] = RANKED_BY_TABLE2
-        entries += _rank_by_audit(data, ds, ranked)
+        _attach_audits(data, ds, group)
+        entries += rank_group(group)
     return entries
 
 
@@ -249,9 +243,8 @@ def _same_seeds(entry: dict[str, Any], seeds: list[int]) -> float | None:
     return _r(float(np.mean([per[s] for s in seeds])))
 
 
-def _rank_by_audit(data: ReportData, ds: str, group: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Add each entry's audit (worst-case robust error, flags); when every entry has one, rank by it
-    (RobustBench's rule: the strongest attack set decides) and say so in ``ranked_by``."""
+def _attach_audits(data: ReportData, ds: str, group: list[dict[str, Any]]) -> None:
+    """Add each entry's audit (worst-case robust error, flags, the seeds it covers) or None."""
     from trajrobust.tracking.audit_report import worst_case_robust_error
 
     for e in group:
@@ -261,11 +254,28 @@ def _rank_by_audit(data: ReportData, ds: str, group: list[dict[str, Any]]) -> li
             "seeds": sorted(au["per_seed"]), "flagged": au["flagged"], "members": au["members"],
             # Table 2's robust error on the same seeds, for a like-for-like comparison
             "robust_error_same_seeds": _same_seeds(e, sorted(au["per_seed"]))}
-    audited = sorted((e for e in group if e["audit"]), key=lambda e: (e["audit"]["worst_case_robust_error"], e["defense"]))
+
+
+def rank_group(group: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rank the entries of one (dataset, preset) in place and return them in rank order: by added
+    error (``rank_added_error``), by Table 2's robust error (``rank_table2``) and, when every entry
+    has an audit, by its worst-case robust error (RobustBench's rule: the strongest attack set
+    decides), else by robust error (``rank``; ``ranked_by`` says which)."""
+    by_added = sorted(group, key=lambda e: (e["added_error"]["mean"] is None, e["added_error"]["mean"] or 0.0,
+                                            e["defense"]))
+    for i, e in enumerate(by_added):
+        e["rank_added_error"] = i + 1 if e["added_error"]["mean"] is not None else None
+    ranked = sorted(group, key=lambda e: (e["robust_error"]["mean"] is None, e["robust_error"]["mean"] or 0.0,
+                                          e["defense"]))
+    for i, e in enumerate(ranked):
+        e["rank"] = e["rank_table2"] = i + 1 if e["robust_error"]["mean"] is not None else None
+        e["ranked_by"] = RANKED_BY_TABLE2
+    audited = sorted((e for e in group if e.get("audit")),
+                     key=lambda e: (e["audit"]["worst_case_robust_error"], e["defense"]))
     for i, e in enumerate(audited):
         e["audit"]["rank"] = i + 1
     if not group or len(audited) < len(group):
-        return group
+        return ranked
     members = sorted({m for e in group for m in e["audit"]["members"]})
     for e in group:
         e["rank"] = e["audit"]["rank"]
@@ -399,3 +409,47 @@ def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance
         atomic_write_text(out / name, text)
         paths.append(out / name)
     return paths
+
+
+#: threat-model fields two cards must share to be ranked together (bench leaderboard --add)
+COMPARABLE = ("eps_m", "feasibility", "limits", "optimizer", "iterations", "restarts", "subset", "success_tau_m")
+
+
+def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[str, bytes] | None = None) -> list[Path]:
+    """Put ``new`` entries (from :func:`build_entries` on the adder's own store) into the leaderboard
+    folder ``cards_dir`` (``leaderboard/<dataset>/<preset>/`` below it, created if missing) beside
+    the cards already there, then re-rank every card of each touched (dataset, preset) by
+    :func:`rank_group`'s rule and rewrite them. ``figures``: defense -> PNG bytes to write beside
+    its card. Refuses an entry whose threat model (:data:`COMPARABLE`) or seeds differ from the
+    cards it would be ranked with: those numbers do not measure the same thing."""
+    import json
+
+    out = Path(cards_dir)
+    written: list[Path] = []
+    for (ds, preset) in sorted({(e["dataset"], e["preset"]) for e in new}):
+        folder = out / "leaderboard" / safe_name(ds, "dataset") / preset_dir(preset)
+        existing = {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
+        mine = {e["defense"]: e for e in new if (e["dataset"], e["preset"]) == (ds, preset)}
+        for d, e in mine.items():
+            for other, card in existing.items():
+                if other in mine:
+                    continue
+                a, b = e["card"]["threat_model"], card["card"]["threat_model"]
+                differ = [k for k in COMPARABLE if a.get(k) != b.get(k)]
+                if differ or e["seeds"] != card["seeds"]:
+                    what = ", ".join(differ + (["seeds"] if e["seeds"] != card["seeds"] else []))
+                    raise ValueError(f"{folder / (d + '.json')}: not comparable with {other}.json ({what} differ); "
+                                     f"run the matrix for {d} with the same preset, seeds and evaluation budget")
+        group = list({**existing, **mine}.values())
+        for e in group:
+            validate_entry(e)
+        for e in rank_group(group):
+            path = folder / f"{safe_name(e['defense'], 'defense')}.json"
+            atomic_write_json(path, e)
+            written.append(path)
+        for d in mine:
+            if figures and d in figures:
+                path = folder / f"{safe_name(d, 'defense')}.png"
+                atomic_write_bytes(path, figures[d])
+                written.append(path)
+    return written

@@ -9,7 +9,11 @@ by name; clicking a row opens its card (run ids included). Open it from disk, or
 
 from __future__ import annotations
 
+import base64
 import json
+import os
+import re
+import urllib.parse
 from pathlib import Path
 from typing import Any
 
@@ -24,19 +28,61 @@ COLUMNS = [  # (key in the row object, header, numeric)
 ]
 
 
-def load_cards(folder: str | Path) -> list[dict[str, Any]]:
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_RUN_ID = re.compile(r"^[0-9a-f]{32}$")
+_EXPERIMENT_ID = re.compile(r"^[0-9]+$")
+
+
+def card_paths(folder: str | Path) -> list[Path]:
     """Every ``leaderboard/<dataset>/<preset>/<defense>.json`` under ``folder`` (sorted by path)."""
     folder = Path(folder)
     paths = sorted(folder.glob("**/leaderboard/*/*/*.json")) or sorted(folder.glob("*/*/*.json"))
     if not paths:
         raise FileNotFoundError(f"{folder}: no leaderboard cards (leaderboard/<dataset>/<preset>/<defense>.json) here")
+    return paths
+
+
+def load_cards(folder: str | Path) -> list[dict[str, Any]]:
+    """The cards under ``folder`` (:func:`card_paths`), each with its picture's bytes, base64, under
+    ``_figure`` where a ``<defense>.png`` lies beside it (the site embeds it; not part of the card)."""
     cards = []
-    for p in paths:
+    for p in card_paths(folder):
         try:
-            cards.append(json.loads(p.read_text()))
+            card = json.loads(p.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from None
+        png = p.with_suffix(".png")
+        if png.is_file():
+            blob = png.read_bytes()
+            if not blob.startswith(PNG_SIGNATURE):
+                raise ValueError(f"{png}: not a PNG file (the site embeds only PNG pictures)")
+            card["_figure"] = base64.b64encode(blob).decode("ascii")
+        cards.append(card)
     return cards
+
+
+def mlflow_base(url: str | None) -> str | None:
+    """The tracking server's web address for run links: ``--mlflow-url``, else ``MLFLOW_TRACKING_URI``
+    when that is an http(s) server, else none (a sqlite store has no pages to link to)."""
+    url = url or (os.environ.get("MLFLOW_TRACKING_URI") or "")
+    if not url:
+        return None
+    parsed = urllib.parse.urlparse(url)
+    if parsed.scheme not in ("http", "https") or not parsed.netloc:
+        if url.startswith(("sqlite:", "file:", "/")) or "://" not in url:
+            return None
+        raise ValueError(f"--mlflow-url {url!r}: run links need an http(s) address of an MLflow server")
+    return url.rstrip("/")
+
+
+def run_links(card: dict[str, Any], base: str | None) -> list[dict[str, str]]:
+    """``[{"run": id, "href": url}]`` for the card's runs on the server at ``base`` (ids checked)."""
+    meta = card.get("card") or {}
+    exp = str(meta.get("experiment_id") or "")
+    if base is None or not _EXPERIMENT_ID.match(exp):
+        return []
+    return [{"run": r, "href": f"{base}/#/experiments/{exp}/runs/{r}"}
+            for r in map(str, meta.get("run_ids", [])) if _RUN_ID.match(r)]
 
 
 def _row(card: dict[str, Any]) -> dict[str, Any]:
@@ -112,6 +158,34 @@ function render(group) {
     detail.hidden = true;
     const td = document.createElement("td");
     td.colSpan = COLUMNS.length;
+    if (e.figure) {
+      const fig = document.createElement("figure");
+      const img = document.createElement("img");
+      img.src = "data:image/png;base64," + e.figure;
+      img.alt = "worst attacked scenario of " + e.card.name;
+      img.style.maxWidth = "26em";
+      const cap = document.createElement("figcaption");
+      const w = e.card.worst_scenario || {};
+      cap.textContent = "The exported scenario this defense is hurt most by: " + w.scenario_id + " under the "
+        + w.attack + " attack (+" + Number(w.added_ade_m).toFixed(2) + " m ADE, worst of " + w.among + ").";
+      fig.appendChild(img);
+      fig.appendChild(cap);
+      td.appendChild(fig);
+    }
+    if (e.links.length) {
+      const p = document.createElement("p");
+      p.className = "runs";
+      p.textContent = "MLflow runs: ";
+      for (const l of e.links) {
+        const a = document.createElement("a");
+        a.href = l.href;
+        a.textContent = l.run.slice(0, 8);
+        a.title = l.run;
+        p.appendChild(a);
+        p.appendChild(document.createTextNode(" "));
+      }
+      td.appendChild(p);
+    }
     const pre = document.createElement("pre");
     pre.textContent = JSON.stringify(e.card, null, 1);
     td.appendChild(pre);
@@ -171,15 +245,18 @@ build();
 """
 
 
-def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboard") -> str:
-    """The page's HTML: one group per (dataset, preset), rows in rank order."""
+def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboard", mlflow_url: str | None = None) -> str:
+    """The page's HTML: one group per (dataset, preset), rows in rank order; each row's card opens
+    with its worst-scenario picture (``_figure``) and links to its runs on ``mlflow_url``."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for c in cards:
         groups.setdefault((str(c.get("dataset")), str(c.get("preset"))), []).append(c)
     data = []
     for i, ((ds, preset), group) in enumerate(sorted(groups.items())):
         group = sorted(group, key=lambda c: (c.get("rank") is None, c.get("rank") or 0, str(c.get("defense"))))
-        data.append({"id": i, "dataset": ds, "preset": preset, "entries": [{"row": _row(c), "card": c} for c in group]})
+        data.append({"id": i, "dataset": ds, "preset": preset,
+                     "entries": [{"row": _row(c), "card": {k: v for k, v in c.items() if k != "_figure"},
+                                  "figure": c.get("_figure"), "links": run_links(c, mlflow_url)} for c in group]})
     esc = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
     return "\n".join([
         "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
@@ -195,11 +272,11 @@ def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboar
         f"<script>{_JS}</script>", "</body></html>", ""])
 
 
-def write_site(cards: list[dict[str, Any]], out_dir: str | Path) -> Path:
+def write_site(cards: list[dict[str, Any]], out_dir: str | Path, mlflow_url: str | None = None) -> Path:
     """``out_dir/index.html`` (and nothing else: the page needs no other file)."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--site {out}: is a file, not a folder")
     path = out / "index.html"
-    atomic_write_text(path, render_site(cards))
+    atomic_write_text(path, render_site(cards, mlflow_url=mlflow_base(mlflow_url)))
     return path

@@ -777,7 +777,7 @@ def kind_frame(uri: str, kind: str, datasets: list[str] | None = None, preset: s
 def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None = None) -> pd.DataFrame:
     """One row per FINISHED cell run: run info, params and every schema metric as a column.
 
-    Columns: ``run_id dataset preset seed defense train_attack test_attacks result_key model_key
+    Columns: ``run_id experiment_id dataset preset seed defense train_attack test_attacks result_key model_key
     defense_options start_time end_time``, the provenance tags, then the metric names (sorted).
     Sorted deterministically.
     """
@@ -785,7 +785,7 @@ def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None =
     runs = kind_frame(uri, KIND_CELL, datasets, preset, finished=True)
     if runs.empty:
         return empty
-    df = pd.DataFrame({"run_id": runs["run_id"]})
+    df = pd.DataFrame({"run_id": runs["run_id"], "experiment_id": _column(runs, "experiment_id")})
     for name in ("dataset", "preset", "seed", "defense", "train_attack", "test_attacks", "result_key", "model_key"):
         df[name] = _column(runs, f"params.{name}")
     df["seed"] = df["seed"].fillna(0).astype(int)

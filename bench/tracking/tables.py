@@ -588,7 +588,7 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     """Write the tables, figures, leaderboard, claims, reference tables and meta.json; returns the
     paths. ``source`` (default: the store at ``tracking_uri``) may be a committed run export;
     ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.tracking.source`)."""
-    from trajrobust.tracking import audit_report, claims, figures, leaderboard
+    from trajrobust.tracking import audit_report, claims, figures, leaderboard, worst_scenario
     from trajrobust.tracking.source import write_export
 
     out = Path(out_dir)
@@ -617,13 +617,15 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     written += figures.write_figures(data, out)
     entries = leaderboard.build_entries(data, bootstrap=bootstrap)
     written += leaderboard.write_leaderboard(entries, out, line)
+    written += worst_scenario.write_worst_figures(data, entries, out)
     written += audit_report.write_audit_report(data, entries, out, line)
     rows = claims.build_claims(data, resamples=max(bootstrap, 1))
     for name, text in (("claims.md", claims.render_markdown(rows, line)), ("claims.csv", claims.render_csv(rows))):
         atomic_write_text(out / name, text)
         written.append(out / name)
     if export_runs:
-        written += write_export(data, out / "runs", figures.fig2_runs(data))
+        shown = {ds: leaderboard._order(data.defenses(ds)) for ds in data.datasets}
+        written += write_export(data, out / "runs", figures.fig2_runs(data) + worst_scenario.worst_runs(data, shown))
     prov["files"] = sorted(str(p.relative_to(out)) for p in written if p.parent.name != "runs") + ["meta.json"]
     atomic_write_json(out / "meta.json", prov)
     written.append(out / "meta.json")

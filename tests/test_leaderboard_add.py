@@ -1,0 +1,99 @@
+"""`bench leaderboard --add`: a plugin's entry joins the committed cards, everything is re-ranked by
+the same rule, and an entry measured under another threat model is refused."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from trajrobust.tracking.leaderboard import add_entries
+from trajrobust.tracking.site import card_paths
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _copy_cards(tmp_path: Path, preset: str) -> Path:
+    dest = tmp_path / preset
+    shutil.copytree(ROOT / "results" / preset / "leaderboard", dest / "leaderboard")
+    return dest
+
+
+def _cards(folder: Path) -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text()) for p in card_paths(folder)}
+
+
+def test_an_added_entry_is_ranked_with_the_others_by_the_same_rule(tmp_path):
+    folder = _copy_cards(tmp_path, "quick")
+    before = _cards(folder)
+    best = min(before.values(), key=lambda c: c["rank"])
+    new = copy.deepcopy(best)
+    new["defense"], new["name"] = "my-defense", "My defense"
+    new["robust_error"]["mean"] -= 1.0
+    if new.get("audit"):
+        new["audit"]["worst_case_robust_error"] -= 1.0
+    new["added_error"]["mean"] += 5.0
+    add_entries([new], folder)
+    after = _cards(folder)
+    assert set(after) == set(before) | {"my-defense"}
+    assert after["my-defense"]["rank"] == 1 and after["my-defense"]["rank_table2"] == 1
+    assert after["my-defense"]["rank_added_error"] == len(after)
+    for name, card in before.items():  # everyone else moved down one, in the same order
+        assert after[name]["rank"] == card["rank"] + 1
+        assert after[name]["ranked_by"] == card["ranked_by"]
+    assert sorted(c["rank"] for c in after.values()) == list(range(1, len(after) + 1))
+
+
+def test_an_entry_under_another_threat_model_or_seeds_is_refused(tmp_path):
+    folder = _copy_cards(tmp_path, "quick")
+    card = next(iter(_cards(folder).values()))
+    other = copy.deepcopy(card)
+    other["defense"] = "cheater"
+    other["card"]["threat_model"]["eps_m"] = 0.1
+    with pytest.raises(ValueError, match="not comparable with .*eps_m"):
+        add_entries([other], folder)
+    other = copy.deepcopy(card)
+    other["defense"], other["seeds"] = "cheater", [0]
+    with pytest.raises(ValueError, match="seeds"):
+        add_entries([other], folder)
+    assert "cheater" not in _cards(folder)
+
+
+@pytest.mark.slow
+def test_a_plugin_author_runs_the_matrix_and_adds_the_entry(tmp_path):
+    """The example defense from its own distribution: matrix into its author's store, --add into a
+    copy of the committed smoke leaderboard, and the site lists it with its source."""
+    src = tmp_path / "src"  # a copy: pip's build folder must not land in the repository
+    shutil.copytree(Path(__file__).resolve().parent / "plugins" / "example_defense", src)
+    site = tmp_path / "site-packages"
+    pip = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--quiet",
+                          "--target", str(site), str(src)], capture_output=True, text=True, timeout=300)
+    assert pip.returncode == 0, pip.stderr[-2000:]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]),
+           "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'author.db'}", "TRAJROBUST_CACHE": str(tmp_path / "cache")}
+
+    def bench(*args: str) -> str:
+        out = subprocess.run([sys.executable, "-m", "trajrobust.cli", *args], capture_output=True, text=True,
+                             env=env, cwd=tmp_path, timeout=900)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return out.stdout
+
+    bench("matrix", "--dataset", "synthetic", "--preset", "smoke", "--defenses", "original,gauss-smoothing",
+          "--seeds", "0", "--quiet", "--executor", "sequential")
+    folder = _copy_cards(tmp_path, "smoke")
+    before = _cards(folder)
+    out = bench("leaderboard", "--add", "gauss-smoothing", "--cards", str(folder), "--bootstrap", "50")
+    assert "gauss-smoothing.json" in out
+    after = _cards(folder)
+    card = after["gauss-smoothing"]
+    assert card["card"]["source"] == "trajrobust-example-defense 0.2.0"
+    assert (card_paths(folder)[0].parent / "gauss-smoothing.png").read_bytes().startswith(b"\x89PNG")
+    assert sorted(c["rank"] for c in after.values()) == list(range(1, len(before) + 2))
+    bench("leaderboard", "--site", str(tmp_path / "web"), "--cards", str(folder))
+    assert "gauss-smoothing" in (tmp_path / "web" / "index.html").read_text()
