@@ -20,12 +20,12 @@ from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet, regis
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import LaneGraph, Scenario
 from trajrobust.metrics import Truth
-from trajrobust.registry import ATTACKS, DEFENSES, registration_decorator
+from trajrobust.registry import ATTACKS, DEFENSES, MODELS, registration_decorator
 
 __all__ = [
     "Batch", "collate", "Scenario", "LaneGraph", "PhysicalLimits", "Truth",
-    "DatasetOptions", "ScenarioSet", "Dataset", "Prediction", "Predictor", "Attack", "Defense",
-    "register_dataset", "register_attack", "register_defense",
+    "DatasetOptions", "ScenarioSet", "Dataset", "Prediction", "Predictor", "Model", "Attack", "Defense",
+    "register_dataset", "register_attack", "register_defense", "register_model",
 ]
 
 # The dataset classes (DatasetOptions, ScenarioSet, Dataset, register_dataset) live in the torch-free
@@ -51,6 +51,47 @@ class Predictor(Protocol):
     replacing ``batch.hist`` (anchor-relative world frame). Must be differentiable in ``hist``."""
 
     def __call__(self, batch: Batch, hist: torch.Tensor) -> Prediction: ...
+
+
+class Model(torch.nn.Module):
+    """A trajectory predictor: the network every defense trains and every attack differentiates.
+
+    The contract (checked by :func:`trajrobust.model.contract.check_model`):
+
+    - ``__init__(cfg, t_hist, t_fut)``: ``cfg`` is the preset's :class:`trajrobust.presets.ModelConfig`
+      (``width``, ``num_modes`` = K, ...; a model may read only what it needs), ``t_hist``/``t_fut``
+      the dataset's observed and predicted frames.
+    - ``forward(batch, hist=None)`` -> :class:`Prediction`: ``hist`` (B, Th, 2) replaces
+      ``batch.hist`` and must stay differentiable (attacks take its gradient through the whole
+      forward pass); ``traj`` (B, K, Tf, 2) and ``scores`` (B, K) in the batch's anchor-relative
+      world frame (add ``batch.anchor`` for the dataset's coordinates), K = ``num_modes``. The
+      top-scoring mode is what every metric and attack reads; same inputs, same outputs (no random
+      numbers in eval mode); outputs on the inputs' device.
+    - ``loss(pred, fut, has_fut, weights=None)`` -> ``{"total": scalar, ...}``: the training loss of
+      a prediction made in train mode (default: LaneGCN's, best-mode smooth L1 + max-margin scores).
+    - Declared: ``uses_map`` (reads the lane graph), ``code_version`` (part of the model key: bump it
+      when a change alters results), and ``feature_dim``: the width of :meth:`features`, the per-target
+      feature SSAT's autoencoder head sits on, or None when the model has none (SSAT and its variants
+      then refuse the model).
+    """
+
+    name: ClassVar[str]
+    code_version: ClassVar[str] = "1"
+    uses_map: ClassVar[bool] = False
+    feature_dim: int | None = None
+
+    def features(self, batch: Batch, hist: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """(B, feature_dim) per-target features and the frame (origin (B, 2), unit heading (B, 2)) that
+        ``trajrobust.model.lanegcn.to_world`` maps a local decoder's output back with."""
+        raise NotImplementedError(f"model {getattr(self, 'name', type(self).__name__)!r} declares no feature "
+                                  f"tensor (feature_dim is None)")
+
+    def loss(self, pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor | None = None,
+             weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        from trajrobust.model.lanegcn import trajectory_loss
+
+        return trajectory_loss(pred, fut, has_fut, weights=weights,
+                               score_weight=float(getattr(getattr(self, "cfg", None), "score_weight", 1.0)))
 
 
 class Attack(ABC):
@@ -115,3 +156,4 @@ class Defense(ABC):
 
 register_attack = registration_decorator(ATTACKS, Attack)
 register_defense = registration_decorator(DEFENSES, Defense)
+register_model = registration_decorator(MODELS, Model)

@@ -1,7 +1,7 @@
 """The ``bench`` command line.
 
     bench run --defense ssat --train-attack ade --test-attack all      # train (or load) and evaluate
-    bench list [datasets|attacks|defenses]                             # what is registered, and from where
+    bench list [datasets|attacks|defenses|models]                           # what is registered, and from where
     bench data inspect|export ...                                      # real dataset adapters
     bench perf attack|strength|data ...                                # speed and strength benchmarks
     bench matrix / bench tables / bench leaderboard                    # the generalization matrix and tables
@@ -34,6 +34,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _run_args(p: argparse.ArgumentParser, test_attack: bool = True) -> None:
     p.add_argument("--dataset", default="synthetic", help="a registered dataset (bench list datasets)")
     p.add_argument("--root", type=Path, default=None, help="the dataset's folder (real datasets)")
+    p.add_argument("--model", default="lanegcn", help="a registered predictor (bench list models; default lanegcn)")
     p.add_argument("--defense", default="original", help="a registered defense (bench list defenses)")
     p.add_argument("--train-attack", default="ade",
                    help="attack to train under (defenses that train under one); others are keyed 'none'")
@@ -74,7 +75,7 @@ def parse_options(items: list[str]) -> dict[str, Any]:
 def run_config_from_args(args: argparse.Namespace):
     from trajrobust.runner import RunConfig, parse_test_attacks
 
-    return RunConfig(dataset=args.dataset, root=args.root, defense=args.defense, train_attack=args.train_attack,
+    return RunConfig(dataset=args.dataset, root=args.root, model=args.model, defense=args.defense, train_attack=args.train_attack,
                      test_attacks=parse_test_attacks(args.test_attack), preset=args.preset, seed=args.seed,
                      device=args.device, cache_dir=args.cache_dir, export_dir=getattr(args, "export", None),
                      label_fraction=args.label_fraction, on_error=args.on_error,
@@ -181,8 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     _run_args(p)
     _common(p)
     p.set_defaults(func=cmd_run)
-    p = sub.add_parser("list", help="registered datasets, attacks and defenses with their source")
-    p.add_argument("kind", nargs="?", choices=["datasets", "attacks", "defenses"])
+    p = sub.add_parser("list", help="registered datasets, attacks, defenses and models with their source")
+    p.add_argument("kind", nargs="?", choices=["datasets", "attacks", "defenses", "models"])
     p.set_defaults(func=cmd_list)
     perf = sub.add_parser("perf", help="speed benchmarks").add_subparsers(dest="perf_command", required=True)
     _add_optional(sub, perf)

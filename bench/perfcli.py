@@ -16,6 +16,7 @@ def _model_args(p: argparse.ArgumentParser, common) -> None:
     """What both benchmarks need to find the trained model: preset, dataset, seed; and --json."""
     p.add_argument("--preset", default="quick", choices=["smoke", "quick", "paper"])
     p.add_argument("--dataset", default="synthetic")
+    p.add_argument("--model", default="lanegcn", help="the predictor (bench list models)")
     p.add_argument("--root", default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -38,7 +39,7 @@ def cmd_perf_attack(args: argparse.Namespace) -> int:
     from trajrobust.registry import ATTACKS, DEFENSES
     from trajrobust.runner import RunConfig, Runner
 
-    runner = Runner(RunConfig(dataset=args.dataset, root=args.root, preset=args.preset, seed=args.seed,
+    runner = Runner(RunConfig(dataset=args.dataset, root=args.root, model=args.model, preset=args.preset, seed=args.seed,
                               device=args.device, cache_dir=args.cache_dir, progress=not args.json))
     model = runner.model("original", "none")
     test = runner.split("test")
@@ -78,8 +79,8 @@ def cmd_perf_strength(args: argparse.Namespace) -> int:
     from trajrobust.predictor import DefendedPredictor
     from trajrobust.runner import RunConfig, Runner, parse_test_attacks
 
-    runner = Runner(RunConfig(dataset=args.dataset, root=args.root, preset=args.preset, seed=args.seed,
-                              device=args.device, cache_dir=args.cache_dir, progress=not args.json,
+    runner = Runner(RunConfig(dataset=args.dataset, root=args.root, model=args.model, preset=args.preset,
+                              seed=args.seed, device=args.device, cache_dir=args.cache_dir, progress=not args.json,
                               overrides=list(args.overrides)))
     model = runner.model(args.defense, args.train_attack)
     predictor = DefendedPredictor(model, runner.defense(args.defense))

@@ -1,8 +1,8 @@
-"""Registries of datasets, attacks and defenses: plain dictionaries behind a small class.
+"""Registries of datasets, attacks, defenses and predictors (models): plain dictionaries behind a small class.
 
 Built-ins register themselves with the decorators in :mod:`trajrobust.api` when their module is
 imported; third-party packages add entries through the entry-point groups
-``trajrobust.datasets``, ``trajrobust.attacks`` and ``trajrobust.defenses``. An entry point may
+``trajrobust.datasets``, ``trajrobust.attacks``, ``trajrobust.defenses`` and ``trajrobust.models``. An entry point may
 load a class (registered under its ``name`` attribute, or the entry point's name) or a module
 whose import registers entries with the decorators. A plugin that fails to load gives a warning
 naming it and the rest keep working; two entries with one name are an error.
@@ -117,8 +117,9 @@ class Registry(Generic[T]):
 DATASETS: Registry[Any] = Registry("dataset", "trajrobust.datasets", ("trajrobust.datasets.builtin",))
 ATTACKS: Registry[Any] = Registry("attack", "trajrobust.attacks", ("trajrobust.attacks.builtin",))
 DEFENSES: Registry[Any] = Registry("defense", "trajrobust.defenses", ("trajrobust.defenses.builtin",))
+MODELS: Registry[Any] = Registry("model", "trajrobust.models", ("trajrobust.model.builtin",))
 
-REGISTRIES = {"datasets": DATASETS, "attacks": ATTACKS, "defenses": DEFENSES}
+REGISTRIES = {"datasets": DATASETS, "attacks": ATTACKS, "defenses": DEFENSES, "models": MODELS}
 
 
 C = TypeVar("C", bound=type)

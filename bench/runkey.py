@@ -1,7 +1,7 @@
 """The run key: one hash of everything that determines a result.
 
 ``run_key(spec, scope="model")`` covers what determines the trained weights (dataset and its cache
-key, preset, seed, model configuration and code version, defense and its configuration, train
+key, preset, seed, the predictor (``model``), its configuration and code version, defense and its configuration, train
 attack (``none`` for defenses that do not train under one) and its budget, physical limits, label
 fraction, and where it is computed: the device, and on a CPU the torch thread count);
 ``scope="result"`` adds the evaluation: the test attack and its budget, the success
@@ -38,6 +38,7 @@ class RunSpec:
     # where the weights were computed: "cpu-1t" (CPU, torch threads), "cuda". Float reductions split
     # across threads add in another order, so two thread counts train two different models.
     compute: str | None = None
+    model: str = "lanegcn"  # the registered predictor (its code version is model_code_version)
 
 
 def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None) -> str:
@@ -51,6 +52,8 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
         "train_budget": spec.train_budget if spec.train_attack != "none" else None,
         "limits": spec.limits, "label_fraction": spec.label_fraction,
     }
+    if spec.model != "lanegcn":  # keeps every LaneGCN key as it was
+        model_part["model"] = spec.model
     if spec.precision != "fp32":  # keeps every fp32 key as it was
         model_part["precision"] = spec.precision
     if spec.compute is not None:

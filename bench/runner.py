@@ -23,11 +23,11 @@ from trajrobust.checkpoint import load_or_discard, save_weights
 from trajrobust.datasets.cache import load_split
 from trajrobust.hashing import stable_hash
 from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_attack, summarise_benign
-from trajrobust.model.factory import build_model
-from trajrobust.model.lanegcn import MODEL_CODE_VERSION, init_seed_everything, num_parameters
+from trajrobust.model.factory import DEFAULT_MODEL, build_model
+from trajrobust.model.lanegcn import init_seed_everything, num_parameters
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.presets import Preset, apply_overrides, get_preset
-from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
+from trajrobust.registry import ATTACKS, DATASETS, DEFENSES, MODELS
 from trajrobust.runkey import RunSpec, run_key
 from trajrobust.train import FitContext, read_epoch_logs
 
@@ -59,6 +59,7 @@ def parse_test_attacks(value: str | list[str]) -> list[str]:
 class RunConfig:
     dataset: str = "synthetic"
     root: Path | None = None
+    model: str = "lanegcn"  # the predictor (bench list models)
     defense: str = "original"
     train_attack: str = "ade"
     test_attacks: list[str] = field(default_factory=lambda: list(PAPER_ATTACKS))
@@ -102,6 +103,7 @@ class Runner:
 
     def __init__(self, cfg: RunConfig):
         DATASETS.entry(cfg.dataset)
+        MODELS.entry(cfg.model)  # an unknown predictor lists the valid ones
         self.cfg = cfg
         self.preset: Preset = apply_overrides(get_preset(cfg.preset), cfg.overrides)
         self.threads = int(cfg.threads or self.preset.torch_threads)
@@ -166,7 +168,8 @@ class Runner:
         return RunSpec(
             dataset=self.cfg.dataset,
             dataset_cache_keys={r: self.split(r).cache_key for r in ("train", "val", "test")},
-            preset=self.preset.to_json(), seed=self.cfg.seed, model_code_version=MODEL_CODE_VERSION,
+            preset=self.preset.to_json(), seed=self.cfg.seed, model=self.cfg.model,
+            model_code_version=MODELS.get(self.cfg.model).code_version,
             defense=defense, defense_config=d.config(), train_attack=ta,
             train_budget=self.preset.train_attack.to_json() if ta != "none" else None,
             limits=test.limits.as_dict(), label_fraction=self.label_fraction,
@@ -203,7 +206,7 @@ class Runner:
         work = self.cache_dir / "models" / key
         final = work / "model.safetensors"
         model = build_model(d.model_kind, self.preset.model, self.split("train").t_hist,
-                            self.split("train").t_fut).to(self.device)
+                            self.split("train").t_fut, self.cfg.model).to(self.device)
         if not load_or_discard(model, final, self.device, warn=tqdm.write):
             init_seed_everything(self.cfg.seed)
             ctx = FitContext(
@@ -231,8 +234,11 @@ class Runner:
         """A new model whose initial weights depend only on (seed, kind), never on what was trained
         before it in this process (a dependency trained on demand draws random numbers too)."""
         t = self.split("train")
-        init_seed_everything(int(stable_hash({"init": self.cfg.seed, "kind": kind}), 16) % (2**31))
-        return build_model(kind, self.preset.model, t.t_hist, t.t_fut).to(self.device)
+        key = {"init": self.cfg.seed, "kind": kind}
+        if self.cfg.model != DEFAULT_MODEL:  # the default model's draws stay those of every earlier run
+            key["model"] = self.cfg.model
+        init_seed_everything(int(stable_hash(key), 16) % (2**31))
+        return build_model(kind, self.preset.model, t.t_hist, t.t_fut, self.cfg.model).to(self.device)
 
     def _copy(self, defense: str, options: dict[str, Any]) -> torch.nn.Module:
         """A fresh copy of another defense's trained model (callers fine-tune it)."""

@@ -12,13 +12,13 @@ from typing import Any
 import torch
 
 from trajrobust.api import Defense, register_defense
-from trajrobust.model.lanegcn import trajectory_loss
+from trajrobust.model.factory import model_loss
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.train import FitContext, fit_stage, val_metrics_fn
 
 
 def benign_step(model: torch.nn.Module, batch: Any, epoch: int) -> dict[str, torch.Tensor]:
-    return trajectory_loss(model(batch), batch.fut, batch.has_fut, score_weight=model.cfg.score_weight)
+    return model_loss(model, model(batch), batch.fut, batch.has_fut)
 
 
 def train_benign(defense: Defense, ctx: FitContext, model_kind: str = "lanegcn", stage: str = "benign",

@@ -16,7 +16,7 @@ import torch
 
 from trajrobust.api import Defense, register_defense
 from trajrobust.defenses.adversarial import attack_training_batch
-from trajrobust.model.lanegcn import trajectory_loss
+from trajrobust.model.factory import model_loss
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.train import FitContext, finetune, fit_stage, val_metrics_fn
 
@@ -48,10 +48,10 @@ class StandardAT(Defense):
             out: dict[str, torch.Tensor] = {}
             if idx.numel():
                 sub = batch.select(idx)
-                out = trajectory_loss(m(sub, adv.adv_hist[idx]), sub.fut, sub.has_fut, score_weight=m.cfg.score_weight)
+                out = model_loss(m, m(sub, adv.adv_hist[idx]), sub.fut, sub.has_fut)
                 total = out["total"]
             if self.benign_weight:
-                benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, score_weight=m.cfg.score_weight)
+                benign = model_loss(m, m(batch, batch.hist), batch.fut, batch.has_fut)
                 total = total + self.benign_weight * benign["total"]
                 out["benign"] = benign["total"].detach()
             return {**out, "total": total, **adv.logged()}

@@ -13,7 +13,7 @@ import torch
 from trajrobust.api import Defense, register_defense
 from trajrobust.defenses.original import train_benign
 from trajrobust.defenses.transforms import smooth3
-from trajrobust.model.lanegcn import trajectory_loss
+from trajrobust.model.factory import model_loss
 from trajrobust.train import FitContext
 
 
@@ -28,7 +28,6 @@ class TrainSmoothing(Defense):
 
     def fit(self, ctx: FitContext) -> torch.nn.Module:
         def step(model, batch, epoch):
-            return trajectory_loss(model(batch, smooth3(batch.hist)), batch.fut, batch.has_fut,
-                                   score_weight=model.cfg.score_weight)
+            return model_loss(model, model(batch, smooth3(batch.hist)), batch.fut, batch.has_fut)
 
         return train_benign(self, ctx, step=step)

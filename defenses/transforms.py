@@ -52,10 +52,9 @@ def feasible_perturbation(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Ten
 def augmented_loss(model: torch.nn.Module, batch, applied: torch.Tensor, use: torch.Tensor) -> dict[str, torch.Tensor]:
     """Trajectory loss on ``hist + applied`` for the samples marked by ``use`` (B,) (the others stay
     benign), with the mean effective deviation of the augmented ones (logged per epoch)."""
-    from trajrobust.model.lanegcn import trajectory_loss
+    from trajrobust.model.factory import model_loss
 
     applied = applied * use[:, None, None]
-    loss = trajectory_loss(model(batch, batch.hist + applied), batch.fut, batch.has_fut,
-                           score_weight=model.cfg.score_weight)
+    loss = model_loss(model, model(batch, batch.hist + applied), batch.fut, batch.has_fut)
     eff = applied.norm(dim=-1).mean(-1)
     return {**loss, "effective_deviation_m": eff.sum() / use.sum().clamp_min(1)}

@@ -169,7 +169,9 @@ def test_table1_benign_and_attack_on_the_same_scenarios(out):
     assert float(r["mean"]) == pytest.approx(np.mean([adv_mean("original", "none", s, "lateral") for s in (0, 1)]),
                                              abs=1e-6)
     md = (out / "table1.md").read_text()
-    assert " / " in md and "LaneGCN" not in md and "Trajectron" not in md
+    # a row per predictor in the store, named by it: LaneGCN only here (no paper numbers)
+    assert " / " in md and "| LaneGCN |" in md and "Trajectron" not in md
+    assert set(t1["model"]) == {"lanegcn"}
 
 
 def test_at_tables_use_each_defenses_own_benign_model(out):

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from trajrobust.api import Prediction
+from trajrobust.api import Model, Prediction, register_model
 from trajrobust.batch import Batch
 from trajrobust.model.layers import Att, GraphFuse, Linear, LinearRes, Res1d, pairs_within
 from trajrobust.presets import ModelConfig
@@ -148,10 +148,18 @@ class PredHead(nn.Module):
         return reg, scores
 
 
-class LaneGCN(nn.Module):
+@register_model
+class LaneGCN(Model):
+    """The default predictor (``--model lanegcn``)."""
+
+    name = "lanegcn"
+    code_version = MODEL_CODE_VERSION
+    uses_map = True
+
     def __init__(self, cfg: ModelConfig, t_hist: int, t_fut: int):
         super().__init__()
         self.cfg, self.t_hist, self.t_fut = cfg, t_hist, t_fut
+        self.feature_dim = cfg.width  # SSAT's head sits on the target's feature after A2A
         self.relations = [f"pre{k}" for k in range(cfg.num_scales)] + \
             [f"suc{k}" for k in range(cfg.num_scales)] + ["left", "right"]
         w = cfg.width

@@ -66,13 +66,15 @@ def _mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
 class SSATModel(nn.Module):
     """LaneGCN features -> AAE encoder G -> latent z -> decoder R -> K modes and scores."""
 
-    def __init__(self, cfg: ModelConfig, t_hist: int, t_fut: int):
+    def __init__(self, cfg: ModelConfig, t_hist: int, t_fut: int, extractor: nn.Module | None = None):
         super().__init__()
         self.cfg = cfg
-        self.extractor = LaneGCN(cfg, t_hist, t_fut)  # only .features() is used; its head stays unused
+        # F: any predictor that declares a feature tensor (trajrobust.api.Model.features); only
+        # .features() is used, its own head stays unused
+        self.extractor = LaneGCN(cfg, t_hist, t_fut) if extractor is None else extractor
         w, h, d = cfg.width, cfg.aae_hidden, cfg.z_gauss_dim
         self.z_dim = 1 + NUM_LAT_CLASSES + d
-        self.encoder = nn.Sequential(Linear(w, h), nn.Linear(h, self.z_dim))
+        self.encoder = nn.Sequential(Linear(int(self.extractor.feature_dim), h), nn.Linear(h, self.z_dim))
         self.decoder_in = nn.Sequential(nn.Linear(self.z_dim, w), nn.ReLU(), Linear(w, w))
         self.decoder = PredHead(w, cfg.num_modes, t_fut, cfg.cumulative_output)
         self.disc = nn.ModuleDict({"lon": _mlp(1, h, 1), "lat": _mlp(NUM_LAT_CLASSES, h, 1), "gauss": _mlp(d, h, 1)})
@@ -90,15 +92,19 @@ class SSATModel(nn.Module):
     def discriminator_parameters(self) -> list[nn.Parameter]:
         return list(self.disc.parameters())
 
-    def load_extractor(self, lanegcn: LaneGCN) -> None:
-        """Start F from a trained LaneGCN (the paper fine-tunes the AAE on a trained extractor)."""
-        self.extractor.load_state_dict(lanegcn.state_dict())
+    def load_extractor(self, trained: nn.Module) -> None:
+        """Start F from a trained predictor (the paper fine-tunes the AAE on a trained extractor)."""
+        self.extractor.load_state_dict(trained.state_dict())
 
-    def load_pretrained(self, lanegcn: LaneGCN) -> None:
-        """F from a trained LaneGCN, and R from its prediction head (the same class and shapes: only
-        the latent layers in between start from scratch) (ours)."""
-        self.load_extractor(lanegcn)
-        self.decoder.load_state_dict(lanegcn.head.state_dict())
+    def load_pretrained(self, trained: nn.Module) -> None:
+        """F from a trained predictor, and R from its prediction head where it has LaneGCN's (the same
+        class and shapes: only the latent layers in between start from scratch) (ours); another
+        predictor's decoder R starts from scratch."""
+        self.load_extractor(trained)
+        head = getattr(trained, "head", None)
+        if isinstance(head, PredHead) and all(a.shape == b.shape for a, b in
+                                              zip(head.state_dict().values(), self.decoder.state_dict().values())):
+            self.decoder.load_state_dict(head.state_dict())
 
     def new_parameters(self) -> list[nn.Parameter]:
         """The layers a trained LaneGCN has no counterpart of: the encoder G and the decoder's input."""

@@ -53,10 +53,22 @@ def preset_dir(label: str) -> str:
     return safe_name(re.sub(r"[^A-Za-z0-9._-]", "_", str(label)), "preset")
 
 
+def entry_dir(out: Path, dataset: str, preset: str, model: str = "lanegcn") -> Path:
+    """``out/leaderboard/<dataset>/<preset>/``, ``<preset>-<model>`` for a predictor other than
+    LaneGCN (whose folders keep their names), so entries of two predictors never share a file."""
+    folder = preset_dir(preset) if model == "lanegcn" else preset_dir(f"{preset}-{safe_name(model, 'model')}")
+    return Path(out) / "leaderboard" / safe_name(dataset, "dataset") / folder
+
+
+def entry_model(entry: dict[str, Any]) -> str:
+    return str(((entry.get("card") or {}).get("predictor") or {}).get("name") or "lanegcn")
+
+
 def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
     """The card of one (dataset, defense) entry, from its cells' runs and their logged configs."""
-    from trajrobust.registry import DEFENSES
+    from trajrobust.registry import DEFENSES, MODELS
     from trajrobust.tracking import schema as S
+    from trajrobust.tracking.tables import MODEL_NAMES
 
     cells = data.cells[(data.cells["dataset"] == dataset) & (data.cells["defense"] == defense)]
     cells = cells.sort_values(["seed", "train_attack", "run_id"], kind="mergesort")
@@ -65,13 +77,16 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
     params = S.run_metric("num_parameters")
     n_params = cells[params].dropna() if params in cells else []
     kind = DEFENSES.get(defense).model_kind if defense in DEFENSES else None
+    model = getattr(data, "model", "lanegcn")
     label_fraction = spec.get("label_fraction")
     return {
         "format": CARD_FORMAT,
         "source": DEFENSES.source(defense) if defense in DEFENSES else "not installed where the tables were made",
         "paper": PAPERS.get(defense),
         "numbers": "re-run by trajrobust (the paper's own numbers, where it has this dataset, are under 'reported')",
-        "predictor": {"name": "lanegcn", "head": "ssat (LaneGCN features + AAE head)" if kind == "ssat" else "lanegcn",
+        "predictor": {"name": model,
+                      "head": f"ssat ({MODEL_NAMES.get(model, model)} features + AAE head)" if kind == "ssat" else model,
+                      "source": MODELS.source(model) if model in MODELS else "not installed where the tables were made",
                       "num_parameters": int(n_params.iloc[0]) if len(n_params) else None},
         "training": {"dataset": dataset, "train_scenarios": (preset.get("sizes") or {}).get("train"),
                      "extra_data": False, "semantic_labels": defense in USES_LABELS,

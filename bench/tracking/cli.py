@@ -22,6 +22,8 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                        description="Run every cell of the grid that the store does not hold yet (docs/TRACKING.md).")
     p.add_argument("--dataset", default="synthetic", help="a registered dataset (bench list datasets)")
     p.add_argument("--root", type=Path, default=None, help="the dataset's folder (real datasets)")
+    p.add_argument("--models", default="lanegcn",
+                   help="predictor(s), NAME[,NAME...] (bench list models): one grid each, in order; default lanegcn")
     p.add_argument("--defenses", default="all",
                    help="NAME[,NAME...] | all (the paper's nine and ssat-benign, the SSAT family's 'without AT')")
     p.add_argument("--train-attacks", default="all", help="NAME[,NAME...] | all (ade, lateral, longitudinal)")
@@ -72,6 +74,9 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="do not log the written files to the store as a 'tables' run (never done with --from)")
     p.add_argument("--force", action="store_true",
                    help="write into a non-empty --out that is not an earlier bench tables output")
+    p.add_argument("--model", default="lanegcn",
+                   help="the predictor whose tables, claims and leaderboard to write (Table 1 shows every predictor "
+                        "in the store; default lanegcn)")
     common(p)
     p.set_defaults(func=cmd_tables)
 
@@ -115,7 +120,9 @@ def _where(pairs: list[str]) -> dict[str, str]:
 
 
 def cmd_matrix(args: argparse.Namespace) -> int:
-    from trajrobust.registry import ATTACKS, DEFENSES
+    from dataclasses import replace
+
+    from trajrobust.registry import ATTACKS, DEFENSES, MODELS
     from trajrobust.runner import parse_test_attacks
     from trajrobust.tracking import matrix as M
 
@@ -132,16 +139,23 @@ def cmd_matrix(args: argparse.Namespace) -> int:
         slurm_partition=args.slurm_partition, gpus_per_node=args.gpus_per_node)
     from trajrobust.presets import apply_overrides, get_preset
 
-    apply_overrides(get_preset(mc.preset), mc.overrides)  # unknown names and fields fail here, before any work
+    preset = apply_overrides(get_preset(mc.preset), mc.overrides)  # unknown names and fields fail here, before any work
+    models = M.parse_list(args.models, ("lanegcn",), "model", MODELS.names())
+    _check_models_fit(models, mc.defenses, preset)
+    if len(models) > 1:
+        failed = 0
+        for model in models:
+            print(f"predictor {model}:")
+            report = M.run_matrix(replace(mc, model=model)) if not args.plan else None
+            if report is None:
+                _print_plan(replace(mc, model=model))
+                continue
+            print(report.summary())
+            failed += len(report.failed)
+        return 1 if failed else 0
+    mc = replace(mc, model=models[0])
     if args.plan:
-        from tabulate import tabulate
-
-        from trajrobust.tracking import store
-
-        uri = store.resolve_uri(mc.tracking_uri)
-        planned, _ = M.plan(mc, uri, store.ensure_experiment(uri, mc.dataset))
-        print(tabulate([[p.cell.seed, p.cell.defense, p.cell.train_attack, p.status, p.result_key, p.run_id or ""]
-                        for p in planned], headers=["seed", "defense", "train attack", "state", "result key", "run"]))
+        _print_plan(mc)
         return 0
     report = M.run_matrix(mc)
     print(report.summary())
@@ -174,6 +188,33 @@ def _add(args: argparse.Namespace, data: Any, entries: list[dict[str, Any]]) -> 
     return 0
 
 
+def _print_plan(mc: Any) -> None:
+    from tabulate import tabulate
+
+    from trajrobust.tracking import matrix as M
+    from trajrobust.tracking import store
+
+    uri = store.resolve_uri(mc.tracking_uri)
+    planned, _ = M.plan(mc, uri, store.ensure_experiment(uri, mc.dataset))
+    print(tabulate([[p.cell.seed, p.cell.defense, p.cell.train_attack, p.status, p.result_key, p.run_id or ""]
+                    for p in planned], headers=["seed", "defense", "train attack", "state", "result key", "run"]))
+
+
+def _check_models_fit(models: list[str], defenses: list[str], preset: Any) -> None:
+    """Before any work: a defense that needs the predictor's feature tensor (SSAT and its variants)
+    on a model that declares none is an error naming both."""
+    from trajrobust.model.factory import build_model
+    from trajrobust.registry import DEFENSES
+
+    needs = [d for d in defenses if DEFENSES.get(d).model_kind == "ssat"]
+    for m in models:
+        if needs:
+            try:
+                build_model("ssat", preset.model, 20, 30, m)
+            except ValueError as exc:
+                raise ValueError(f"{exc} (asked for: {', '.join(needs)}; pass --defenses without them)") from None
+
+
 def cmd_tables(args: argparse.Namespace) -> int:
     from trajrobust.tracking.source import ExportSource
     from trajrobust.tracking.tables import write_all
@@ -182,7 +223,7 @@ def cmd_tables(args: argparse.Namespace) -> int:
     paths = write_all(args.out, tracking_uri=args.tracking_uri, datasets=_datasets(args.dataset), preset=args.preset,
                       bootstrap=args.bootstrap, source=source, where=_where(args.where),
                       allow_dirty=args.allow_dirty, allow_mixed=args.allow_mixed, export_runs=args.export_runs,
-                      force=args.force)
+                      force=args.force, model=args.model)
     for p in paths:
         print(f"wrote {p}")
     if source is None and not args.no_track:

@@ -36,7 +36,7 @@ import numpy as np
 
 from trajrobust.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from trajrobust.tracking import schema as S
-from trajrobust.tracking.cards import card_for, preset_dir, safe_name, validate_entry
+from trajrobust.tracking.cards import card_for, entry_dir, entry_model, safe_name, validate_entry
 from trajrobust.tracking.worst_scenario import worst_scenario
 from trajrobust.tracking.tables import (ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, Stat, _uses,
                                         load_paper_tables, per_seed, table2_metric)
@@ -400,8 +400,7 @@ def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance
     for e in entries:
         validate_entry(e)
         # names come from run tags: each must stay one path component under out/leaderboard
-        p = (out / "leaderboard" / safe_name(e["dataset"], "dataset") / preset_dir(e["preset"])
-             / f"{safe_name(e['defense'], 'defense')}.json")
+        p = entry_dir(out, e["dataset"], e["preset"], entry_model(e)) / f"{safe_name(e['defense'], 'defense')}.json"
         atomic_write_json(p, e)
         paths.append(p)
     for name, text in (("leaderboard.md", render_markdown(entries, provenance)),
@@ -426,10 +425,10 @@ def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[
 
     out = Path(cards_dir)
     written: list[Path] = []
-    for (ds, preset) in sorted({(e["dataset"], e["preset"]) for e in new}):
-        folder = out / "leaderboard" / safe_name(ds, "dataset") / preset_dir(preset)
+    for (ds, preset, model) in sorted({(e["dataset"], e["preset"], entry_model(e)) for e in new}):
+        folder = entry_dir(out, ds, preset, model)
         existing = {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
-        mine = {e["defense"]: e for e in new if (e["dataset"], e["preset"]) == (ds, preset)}
+        mine = {e["defense"]: e for e in new if (e["dataset"], e["preset"], entry_model(e)) == (ds, preset, model)}
         for d, e in mine.items():
             for other, card in existing.items():
                 if other in mine:

@@ -153,6 +153,7 @@ def level(defense: str) -> int:
 class MatrixConfig:
     dataset: str = "synthetic"
     root: Path | None = None
+    model: str = "lanegcn"  # the predictor every cell trains (bench matrix --models runs one grid each)
     defenses: list[str] = field(default_factory=lambda: list(ALL_DEFENSES))
     train_attacks: list[str] = field(default_factory=lambda: list(PAPER_TRAIN_ATTACKS))
     test_attacks: list[str] = field(default_factory=lambda: list(PAPER_TRAIN_ATTACKS))
@@ -181,7 +182,7 @@ class MatrixConfig:
 def run_config(mc: MatrixConfig, seed: int, threads: int):
     from trajrobust.runner import RunConfig
 
-    return RunConfig(dataset=mc.dataset, root=mc.root, test_attacks=list(mc.test_attacks), preset=mc.preset,
+    return RunConfig(dataset=mc.dataset, root=mc.root, model=mc.model, test_attacks=list(mc.test_attacks), preset=mc.preset,
                      seed=seed, device=mc.device, cache_dir=Path(mc.cache_dir).resolve(),
                      label_fraction=mc.label_fraction, on_error=mc.on_error, split_names=mc.split_names,
                      success_tau_m=mc.success_tau_m, progress=False, threads=threads,

@@ -205,7 +205,7 @@ function build() {
   for (const group of DATA) {
     state[group.id] = {key: null, dir: 1};
     const h2 = document.createElement("h2");
-    h2.textContent = group.dataset + " (preset " + group.preset + ")";
+    h2.textContent = group.dataset + " (preset " + group.preset + ", predictor " + group.model + ")";
     const note = document.createElement("p");
     note.className = "note";
     note.textContent = "Ranked by " + (group.entries[0] ? group.entries[0].row.ranked_by : "") + ". ";
@@ -249,12 +249,13 @@ def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboar
     """The page's HTML: one group per (dataset, preset), rows in rank order; each row's card opens
     with its worst-scenario picture (``_figure``) and links to its runs on ``mlflow_url``."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for c in cards:
-        groups.setdefault((str(c.get("dataset")), str(c.get("preset"))), []).append(c)
+    for c in cards:  # one table per dataset, preset and predictor
+        model = str(((c.get("card") or {}).get("predictor") or {}).get("name") or "lanegcn")
+        groups.setdefault((str(c.get("dataset")), str(c.get("preset")), model), []).append(c)
     data = []
-    for i, ((ds, preset), group) in enumerate(sorted(groups.items())):
+    for i, ((ds, preset, model), group) in enumerate(sorted(groups.items())):
         group = sorted(group, key=lambda c: (c.get("rank") is None, c.get("rank") or 0, str(c.get("defense"))))
-        data.append({"id": i, "dataset": ds, "preset": preset,
+        data.append({"id": i, "dataset": ds, "preset": preset, "model": model,
                      "entries": [{"row": _row(c), "card": {k: v for k, v in c.items() if k != "_figure"},
                                   "figure": c.get("_figure"), "links": run_links(c, mlflow_url)} for c in group]})
     esc = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")

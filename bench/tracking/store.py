@@ -416,7 +416,7 @@ def run_params(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, mo
     label = preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or []))
     return {"dataset": spec.dataset, "preset": label, "seed": str(spec.seed), "defense": spec.defense,
             "train_attack": spec.train_attack, "test_attacks": ",".join(test_attacks) or "none",
-            "result_key": result_key, "model_key": model_key, "label_fraction": str(spec.label_fraction),
+            "model": getattr(spec, "model", "lanegcn"), "result_key": result_key, "model_key": model_key, "label_fraction": str(spec.label_fraction),
             "success_tau_m": str(spec.success_tau_m), "device": str(cfg.device),
             # non-default --option values of the cell's defense: tables report the default ("{}") only
             "defense_options": json.dumps(dict(getattr(cfg, "defense_options", None) or {}), sort_keys=True)}
@@ -429,7 +429,8 @@ def cell_note(spec: Any, cfg: Any, test_attacks: list[str]) -> str:
     b = spec.eval_budget or {}
     budget = (f"{b.get('iterations')} iterations x {b.get('restarts')} restarts on {b.get('subset')} test scenarios, "
               f"eps {b.get('eps_m')} m, {b.get('optimizer')} optimiser, {b.get('feasibility')} feasibility") if b else "no budget"
-    return (f"**{spec.defense}** on {spec.dataset}, preset `{label}`, seed {spec.seed}, {trained}; "
+    model = getattr(spec, "model", "lanegcn")
+    return (f"**{spec.defense}** ({model}) on {spec.dataset}, preset `{label}`, seed {spec.seed}, {trained}; "
             f"tested with {', '.join(test_attacks) or 'no attack'} ({budget}). "
             f"Label fraction {spec.label_fraction}, success threshold {spec.success_tau_m} m.")
 
@@ -650,7 +651,8 @@ def run_name_of(defense: str, train_attack: str, seed: int, preset: str | None =
 
 
 def spec_run_name(spec: Any, cfg: Any) -> str:
-    return run_name_of(spec.defense, spec.train_attack, spec.seed,
+    model = getattr(spec, "model", "lanegcn")
+    return run_name_of(spec.defense if model == "lanegcn" else f"{model}:{spec.defense}", spec.train_attack, spec.seed,
                        preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or [])), spec.eval_budget)
 
 
@@ -789,6 +791,7 @@ def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None =
     for name in ("dataset", "preset", "seed", "defense", "train_attack", "test_attacks", "result_key", "model_key"):
         df[name] = _column(runs, f"params.{name}")
     df["seed"] = df["seed"].fillna(0).astype(int)
+    df["model"] = _column(runs, "params.model").fillna("lanegcn")  # runs from before predictors were plugins
     df["defense_options"] = _column(runs, "params.defense_options").fillna("{}")
     df["start_time"], df["end_time"] = runs["start_time"], runs["end_time"]
     for k in ("git_commit", "git_dirty", "version", "torch_version", "mlflow_version", "python_version", "device"):

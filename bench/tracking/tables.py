@@ -56,7 +56,9 @@ ATTACK_HEAD = {"ade": "ADE attack", "lateral": "Lateral attack", "longitudinal":
 METRIC_HEAD = {"ade": "ADE", "lateral": "Lateral", "longitudinal": "Longitudinal"}
 MISSING = "—"
 CSV_FIELDS = ("table", "dataset", "method", "defense", "train_attack", "test_attack", "metric", "kind", "n_seeds",
-              "mean", "std")
+              "mean", "std", "model")
+DEFAULT_MODEL = "lanegcn"
+MODEL_NAMES = {"lanegcn": "LaneGCN", "trajectron": "Trajectron++"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -113,6 +115,9 @@ class ReportData:
     # ``bench audit`` runs of the preset (latest per defense, train attack and seed; see
     # trajrobust.tracking.audit_report)
     audits: list[dict[str, Any]] = field(default_factory=list)
+    model: str = "lanegcn"  # the predictor whose cells these are
+    # Table 1's other predictors: model -> its ReportData (the same preset and source)
+    other_models: dict[str, "ReportData"] = field(default_factory=dict)
     _records: dict[str, pd.DataFrame] = field(default_factory=dict)
 
     @property
@@ -300,17 +305,33 @@ def apply_filters(runs: pd.DataFrame, where: dict[str, str] | None) -> pd.DataFr
     return runs.reset_index(drop=True)
 
 
+def models_in(runs: pd.DataFrame) -> list[str]:
+    """The predictors of a cells frame (runs from before predictors were plugins are LaneGCN's)."""
+    return sorted(_model_column(runs).unique()) if len(runs) else []
+
+
+def _model_column(runs: pd.DataFrame) -> pd.Series:
+    return runs["model"].fillna(DEFAULT_MODEL) if "model" in runs else pd.Series([DEFAULT_MODEL] * len(runs), index=runs.index)
+
+
 def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None,
                      preset: str | None = None, *, source: Any = None,
-                     where: dict[str, str] | None = None) -> ReportData:
-    """Read the finished cells of ``preset`` (default: the only preset present) from the store at
-    ``tracking_uri``, or from ``source`` (a :mod:`trajrobust.tracking.source` run source, e.g. a
-    committed export); ``where`` keeps the runs with those logged parameters."""
+                     where: dict[str, str] | None = None, model: str = "lanegcn") -> ReportData:
+    """Read the finished cells of ``preset`` (default: the only preset present) and predictor
+    ``model`` from the store at ``tracking_uri``, or from ``source`` (a
+    :mod:`trajrobust.tracking.source` run source, e.g. a committed export); ``where`` keeps the
+    runs with those logged parameters."""
     from trajrobust.tracking.source import StoreSource
 
     source = StoreSource(tracking_uri) if source is None else source
     where_txt = getattr(source, "folder", None) or source.uri
     runs = source.cells(datasets)
+    if len(runs):
+        have = models_in(runs)
+        if model not in have:
+            raise ValueError(f"{where_txt} has no finished runs of model {model!r} (it has: {', '.join(have)})")
+        runs = runs.assign(model=_model_column(runs))
+        runs = runs[runs["model"] == model].reset_index(drop=True)
     if datasets:
         unknown = sorted(set(datasets) - set(runs["dataset"].unique() if len(runs) else []))
         if unknown:
@@ -332,9 +353,11 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
         runs, option_runs = runs[default].reset_index(drop=True), runs[~default].reset_index(drop=True)
     cells = _select(runs, source)
     audits = source.audits(datasets, preset) if hasattr(source, "audits") else []
+    if model != DEFAULT_MODEL:  # audits and matrix runs do not say their model yet: LaneGCN's only
+        audits = []
     return ReportData(uri=source.uri, preset=preset, cells=cells, runs=runs,
                       matrix_runs=source.matrix_runs(datasets, preset), source=source, option_runs=option_runs,
-                      audits=audits)
+                      audits=audits, model=model)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -379,6 +402,7 @@ class Table:
     csv_rows: list[dict[str, Any]]
     tex_header: str | None = None  # a multi-column header line for TeX
     note: str = ""
+    model: str = DEFAULT_MODEL  # the predictor of rows that do not name one (CSV column ``model``)
 
     def markdown(self, provenance: str) -> str:
         out = [f"# {self.title}", ""]
@@ -392,7 +416,7 @@ class Table:
         return "\n".join(out)
 
     def tex(self, provenance: str) -> str:
-        cols = "l" * 2 if self.header[:2] == ["Dataset", "Method"] else "l"
+        cols = "l" * 2 if self.header[0] == "Dataset" and self.header[1] in ("Method", "Predictor") else "l"
         spec = cols + "c" * (len(self.header) - len(cols))
         lines = [f"% {self.title}", f"% {provenance}", "\\begin{table}[t]", "\\centering",
                  f"\\caption{{{_tex(self.title)}}}", f"\\begin{{tabular}}{{{spec}}}", "\\toprule"]
@@ -410,7 +434,7 @@ class Table:
         w = csv.DictWriter(buf, fieldnames=list(CSV_FIELDS), lineterminator="\n")
         w.writeheader()
         for r in self.csv_rows:
-            w.writerow({k: r.get(k, "") for k in CSV_FIELDS})
+            w.writerow({**{k: r.get(k, "") for k in CSV_FIELDS}, "model": r.get("model", self.model)})
         return buf.getvalue()
 
 
@@ -432,19 +456,25 @@ def _csv_row(table: str, dataset: str, defense: str, train_attack: str, test_att
 # The tables
 
 def table1(data: ReportData) -> Table:
-    header = ["Dataset", "Method"] + [f"{METRIC_HEAD[a]} (benign / attack)" for a in ATTACKS3]
+    """The original model of every predictor in the store (rows per predictor and dataset, as the
+    paper's LaneGCN and Trajectron++ rows)."""
+    header = ["Dataset", "Predictor"] + [f"{METRIC_HEAD[a]} (benign / attack)" for a in ATTACKS3]
     rows, csv_rows = [], []
-    for ds in data.datasets:
-        row = [ds, "Original"]
-        for a in ATTACKS3:
-            m = S.TABLE_METRIC[a]
-            b = cell(data, ds, "original", S.table_benign_metric(a))
-            v = cell(data, ds, "original", S.table_value_metric(a))
-            row.append(f"{b.text()} / {v.text()}")
-            csv_rows.append(_csv_row("table1", ds, "original", "none", a, m, "benign", b))
-            csv_rows.append(_csv_row("table1", ds, "original", "none", a, m, "attack", v))
-        rows.append(row)
-    return Table("table1", "Table 1: the original model, benign / under attack (metres)", header, rows, csv_rows,
+    per_model = {data.model: data, **data.other_models}
+    for model in sorted(per_model, key=lambda m: (m != DEFAULT_MODEL, m)):
+        d = per_model[model]
+        for ds in d.datasets:
+            row = [ds, MODEL_NAMES.get(model, model)]
+            for a in ATTACKS3:
+                m = S.TABLE_METRIC[a]
+                b = cell(d, ds, "original", S.table_benign_metric(a))
+                v = cell(d, ds, "original", S.table_value_metric(a))
+                row.append(f"{b.text()} / {v.text()}")
+                csv_rows.append({**_csv_row("table1", ds, "original", "none", a, m, "benign", b), "model": model})
+                csv_rows.append({**_csv_row("table1", ds, "original", "none", a, m, "attack", v), "model": model})
+            rows.append(row)
+    return Table("table1", "Table 1: the original model of each predictor, benign / under attack (metres)", header,
+                 rows, csv_rows,
                  note=f"Each cell: benign / attacked, on the same attacked scenarios, {MISSING} = not in the store.")
 
 
@@ -502,7 +532,10 @@ def _uses(defense: str) -> bool:
 def all_tables(data: ReportData) -> list[Table]:
     from trajrobust.tracking.planning_table import table_planning
 
-    return [table1(data), table2(data)] + [table_at(data, n) for n in AT_TABLES] + [table_planning(data)]
+    tables = [table1(data), table2(data)] + [table_at(data, n) for n in AT_TABLES] + [table_planning(data)]
+    for t in tables:
+        t.model = data.model
+    return tables
 
 
 # ---------------------------------------------------------------------------------------------
@@ -584,7 +617,7 @@ def check_provenance(prov: dict[str, Any], *, allow_dirty: bool, allow_mixed: bo
 def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets: list[str] | None = None,
               preset: str | None = None, bootstrap: int = 1000, source: Any = None,
               where: dict[str, str] | None = None, allow_dirty: bool = False, allow_mixed: bool = False,
-              export_runs: bool = False, force: bool = False) -> list[Path]:
+              export_runs: bool = False, force: bool = False, model: str = DEFAULT_MODEL) -> list[Path]:
     """Write the tables, figures, leaderboard, claims, reference tables and meta.json; returns the
     paths. ``source`` (default: the store at ``tracking_uri``) may be a committed run export;
     ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.tracking.source`)."""
@@ -597,8 +630,17 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     if out.is_dir() and any(out.iterdir()) and not (out / "meta.json").exists() and not force:
         raise ValueError(f"--out {out}: not empty and not an earlier bench tables output (no meta.json); "
                          f"its files could be replaced: choose another folder or pass --force")
-    data = load_report_data(tracking_uri, datasets, preset, source=source, where=where)
+    data = load_report_data(tracking_uri, datasets, preset, source=source, where=where, model=model)
+    # Table 1 has a row per predictor: the other predictors' original cells of the same preset
+    for other in models_in(data.source.cells(datasets)):
+        if other != model:
+            try:
+                data.other_models[other] = load_report_data(tracking_uri, datasets, data.preset, source=data.source,
+                                                            where=where, model=other)
+            except ValueError:  # no finished cell of that predictor under this preset
+                continue
     prov = data.provenance()
+    prov["model"] = model
     check_provenance(prov, allow_dirty=allow_dirty, allow_mixed=allow_mixed)
     prov["bootstrap"] = {"resamples": int(bootstrap), "levels": "seeds, then scenarios within each seed",
                          "seed": leaderboard.BOOTSTRAP_SEED, "interval": "95 % percentile"}

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.tracking.cards import preset_dir, safe_name
+from trajrobust.tracking.cards import entry_dir, entry_model, safe_name
 from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, ReportData, _uses
 
 TRAIN_ATTACK = "ade"  # the model shown for defenses trained under an attack
@@ -70,8 +70,7 @@ def worst_scenario(data: ReportData, ds: str, defense: str) -> dict[str, Any] | 
 
 
 def figure_path(out: Path, entry: dict[str, Any]) -> Path:
-    return (out / "leaderboard" / safe_name(entry["dataset"], "dataset") / preset_dir(entry["preset"])
-            / f"{safe_name(entry['defense'], 'defense')}.png")
+    return entry_dir(out, entry["dataset"], entry["preset"], entry_model(entry)) / f"{safe_name(entry['defense'], 'defense')}.png"
 
 
 def write_worst_figures(data: ReportData, entries: list[dict[str, Any]], out: str | Path) -> list[Path]:
