@@ -52,6 +52,8 @@ def _run_args(p: argparse.ArgumentParser, test_attack: bool = True) -> None:
     p.add_argument("--tau", type=float, default=0.5, help="attack success threshold in metres (default 0.5)")
     if test_attack:
         p.add_argument("--export", type=Path, default=None, help="write DIR/<attack>.npz arrays")
+        p.add_argument("--replay", type=Path, default=None, metavar="DIR",
+                       help="replay DIR/<attack>.npz perturbations (another model's --export) on this run's model")
     p.add_argument("--no-track", action="store_true", help="do not log this run to MLflow")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--threads", type=int, default=None,
@@ -113,6 +115,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             store.fail_run(args.tracking_uri, run_id, exc)
         raise
     print(format_result(result))
+    if getattr(args, "replay", None) is not None:
+        print(format_replay(replay_all(runner, result, args.replay), result))
     if cfg.export_dir is not None:
         from trajrobust.export import write_exports
 
@@ -123,9 +127,45 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def replay_all(runner: Any, result: Any, folder: Path) -> dict[str, dict[str, float]]:
+    """Every ``<attack>.npz`` of ``folder`` replayed on the run's model: attack -> summary."""
+    from trajrobust.evaluate import summarise_attack
+    from trajrobust.predictor import DefendedPredictor
+    from trajrobust.registry import ATTACKS
+    from trajrobust.replay import load_replay, replay_attack, replay_dir
+
+    defense = result.spec.defense if result.spec else runner.cfg.defense
+    predictor = DefendedPredictor(runner.model(defense, result.train_attack), runner.defense(defense))
+    out = {}
+    for name, path in replay_dir(folder).items():
+        attack = ATTACKS.get(name)()  # the file's name is the attack's: its metric and success rule
+        rep = replay_attack(predictor, runner.split("test"), load_replay(path), attack,
+                            batch_size=runner.preset.eval_batch_size, num_scales=runner.preset.model.num_scales,
+                            device=runner.device, tau_m=runner.cfg.success_tau_m, planning=runner.preset.planning,
+                            source=str(path))
+        out[name] = summarise_attack(rep.records, name, rep.seconds, runner.preset.planning)
+    return out
+
+
+def format_replay(replayed: dict[str, dict[str, float]], result: Any) -> str:
+    """The transfer table: per replayed attack its own metric benign / replayed, beside this model's
+    own white-box attack where the run tested it."""
+    from trajrobust.tracking.schema import TABLE_METRIC
+
+    rows = []
+    for name, a in replayed.items():
+        m = TABLE_METRIC.get(name, "ade")
+        own = result.attacks.get(name)
+        rows.append([name, a["scenarios"], f"{a[m + '_benign']:.3f} / {a[m + '_adv']:.3f}",
+                     f"{own[m + '_adv']:.3f}" if own else "—", f"{a['success_rate']:.2f}"])
+    return ("\nReplayed perturbations (transfer; the attack's own metric, benign / replayed, beside this model's "
+            "white-box attack)\n" + tabulate(rows, headers=["attack", "n", "metric benign / replayed", "white-box",
+                                                          "success"]))
+
+
 def format_result(result) -> str:
     cfg = result.config
-    lines = [f"dataset={cfg.dataset} defense={cfg.defense} train_attack={result.train_attack} preset={cfg.preset} "
+    lines = [f"dataset={cfg.dataset} model={cfg.model} defense={cfg.defense} train_attack={result.train_attack} preset={cfg.preset} "
              f"seed={cfg.seed} model_key={result.model_key} parameters={result.num_parameters:,}"]
     rows = []
     for group, m in result.benign.items():

@@ -86,7 +86,7 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
     and off-road columns, :mod:`trajrobust.planning`). ``audit``: also the budget curves (arrays ``metric_by_iteration``,
     ``metric_by_restarts``) and a re-check that each applied perturbation is feasible as it is
     (record ``feasible``), which the audit's worst case requires."""
-    from trajrobust.attacks.pgd import attack_success, run_attack
+    from trajrobust.attacks.pgd import run_attack
     from trajrobust.registry import ATTACKS
 
     attack = ATTACKS.get(attack_name)() if isinstance(attack_name, str) else attack_name
@@ -103,32 +103,22 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
                              desc=f"attack {attack_name}", leave=False, disable=not progress):
         truth = truth_of(b)
         res = run_attack(predictor, b, attack, budget, test_set.limits, seed=seed, truth=truth)
-        with torch.no_grad():
-            predictor.eval()
-            pb = predictor(b, b.hist)
-            pa = predictor(b, res.adv_hist)
-            mb = per_scenario(pb.top().double(), pb.traj.double(), truth)
-            ma = per_scenario(pa.top().double(), pa.traj.double(), truth)
-            mb_att = attack.metric(pb.top().double(), truth)
-            ma_att = attack.metric(pa.top().double(), truth)
-            success = attack_success(attack, mb_att, ma_att, tau=tau_m)
-        eff = (res.adv_hist - b.hist).norm(dim=-1).mean(-1)
+        pb, pa, measured = measure_perturbation(predictor, b, attack, res.adv_hist, truth, tau_m, planning)
         feasible = _feasible_as_is(b, res.adv_hist, budget, test_set.limits) if audit else None
-        road = lane_impact(b, pb.top(), pa.top(), planning)
         anchor = b.anchor.cpu().numpy()[:, None]
         for k, li in enumerate(local_idx):
             i = int(idx_all[li])
+            m = measured[k]
             row = {"scenario_id": test_set.scenarios[i].scenario_id, "index": i,
                    "group": _groups(test_set, [i])[0], "attack": attack_name}
-            row.update({name: float(mb[name][k]) for name in METRICS})
-            row.update({f"adv_{name}": float(ma[name][k]) for name in METRICS})
-            row.update({"attack_metric_benign": float(mb_att[k]), "attack_metric_adv": float(ma_att[k]),
-                        "success": bool(success[k]), "theta": float(res.theta[k]),
-                        "limited": bool(res.limited[k]), "effective_deviation_m": float(eff[k]),
-                        "max_deviation_m": float((res.adv_hist - b.hist).norm(dim=-1).max(-1).values[k]),
+            # the records' column order of every earlier run
+            row.update({c: m[c] for c in (*METRICS, *(f"adv_{n}" for n in METRICS), "attack_metric_benign",
+                                          "attack_metric_adv", "success")})
+            row.update({"theta": float(res.theta[k]), "limited": bool(res.limited[k]),
+                        "effective_deviation_m": m["effective_deviation_m"], "max_deviation_m": m["max_deviation_m"],
                         "iterations": int(res.iterations[k]), "objective": float(res.objective[k]),
                         "benign_objective": float(res.benign_objective[k])})
-            row.update({name: float(v[k]) for name, v in road.items()})
+            row.update({c: v for c, v in m.items() if c not in row})  # lane invasion and off-road
             if feasible is not None:
                 row["feasible"] = bool(feasible[k])
             rows.append(row)
@@ -151,6 +141,37 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
         out[k] = np.concatenate(arrays[k]) if arrays[k] else np.zeros((0,))
     out["dt"] = np.array(test_set.dt_s)
     return AttackOutcome(records=pd.DataFrame(rows), arrays=out, seconds=seconds)
+
+
+def measure_perturbation(predictor: Any, b: Any, attack: Attack, adv_hist: torch.Tensor, truth: Truth, tau_m: float,
+                         planning: PlanningRule) -> tuple[Any, Any, list[dict[str, Any]]]:
+    """The benign and perturbed predictions of batch ``b`` and, per scenario, every record column a
+    perturbation's effect has (benign and attacked metrics, the attack's own metric, success,
+    deviation, lane invasion and off-road); shared by the attack evaluation and the replay of
+    exported perturbations (:mod:`trajrobust.replay`)."""
+    from trajrobust.attacks.pgd import attack_success
+
+    with torch.no_grad():
+        predictor.eval()
+        pb = predictor(b, b.hist)
+        pa = predictor(b, adv_hist)
+        mb = per_scenario(pb.top().double(), pb.traj.double(), truth)
+        ma = per_scenario(pa.top().double(), pa.traj.double(), truth)
+        mb_att = attack.metric(pb.top().double(), truth)
+        ma_att = attack.metric(pa.top().double(), truth)
+        success = attack_success(attack, mb_att, ma_att, tau=tau_m)
+    dev = (adv_hist - b.hist).detach().norm(dim=-1)
+    road = lane_impact(b, pb.top(), pa.top(), planning)
+    rows = []
+    for k in range(b.size):
+        row = {name: float(mb[name][k]) for name in METRICS}
+        row.update({f"adv_{name}": float(ma[name][k]) for name in METRICS})
+        row.update({"attack_metric_benign": float(mb_att[k]), "attack_metric_adv": float(ma_att[k]),
+                    "success": bool(success[k]), "effective_deviation_m": float(dev[k].mean()),
+                    "max_deviation_m": float(dev[k].max())})
+        row.update({name: float(v[k]) for name, v in road.items()})
+        rows.append(row)
+    return pb, pa, rows
 
 
 def _feasible_as_is(b: Any, adv_hist: torch.Tensor, budget: AttackBudget, limits: Any) -> np.ndarray:
