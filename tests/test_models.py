@@ -119,7 +119,10 @@ def test_the_smoke_matrix_with_both_predictors_and_their_tables(tmp_path):
         assert main(["matrix", "--dataset", "synthetic", "--preset", "smoke", "--models", "lanegcn,trajectron",
                      "--quiet"]) == 0
         assert main(["tables", "--out", str(tmp_path / "lanegcn"), "--preset", "smoke", "--allow-dirty",
-                     "--no-track"]) == 0
+                     "--no-track", "--export-runs"]) == 0
+        # the committed-export path: Table 1's Trajectron++ row comes back from the export alone
+        assert main(["tables", "--from", str(tmp_path / "lanegcn" / "runs"), "--out", str(tmp_path / "rebuilt"),
+                     "--preset", "smoke", "--allow-dirty"]) == 0
         assert main(["tables", "--out", str(tmp_path / "trajectron"), "--preset", "smoke", "--model", "trajectron",
                      "--allow-dirty", "--no-track"]) == 0
     finally:
@@ -128,6 +131,7 @@ def test_the_smoke_matrix_with_both_predictors_and_their_tables(tmp_path):
     t1 = pd.read_csv(tmp_path / "lanegcn" / "table1.csv")
     assert set(t1["model"]) == {"lanegcn", "trajectron"} and t1["mean"].notna().all()
     assert "| Trajectron++ |" in (tmp_path / "lanegcn" / "table1.md").read_text()
+    assert (tmp_path / "rebuilt" / "table1.csv").read_text() == (tmp_path / "lanegcn" / "table1.csv").read_text()
     t2 = pd.read_csv(tmp_path / "trajectron" / "table2.csv")
     assert set(t2["model"]) == {"trajectron"} and t2["mean"].notna().all()
     cards = list((tmp_path / "trajectron" / "leaderboard" / "synthetic" / "smoke-trajectron").glob("*.json"))

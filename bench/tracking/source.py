@@ -165,7 +165,9 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("records-*.parquet"):  # a re-export may have fewer layouts
         stale.unlink()
-    every = pd.concat([data.runs, data.option_runs], ignore_index=True) if len(data.option_runs) else data.runs
+    # the other predictors' runs too: Table 1 has a row for each (trajrobust.tracking.tables.write_all)
+    parts = [data.runs, data.option_runs, *(o.runs for o in getattr(data, "other_models", {}).values())]
+    every = pd.concat([p for p in parts if len(p)], ignore_index=True)
     runs = every.sort_values("run_id", kind="mergesort").reset_index(drop=True)
     blobs: dict[str, bytes] = {"runs.parquet": _parquet_bytes(every)}
     layouts: dict[tuple[str, ...], list[tuple[str, pd.DataFrame]]] = {}
