@@ -120,6 +120,10 @@ def compare_leaderboard(expected: Path, actual: Path, tol: float) -> list[str]:
     return problems
 
 
+#: committed beside the tables but not written by bench tables: the folder's notes, and the
+#: transfer table of scripts/transfer_table.py (it attacks live models, not the store's runs)
+MADE_ELSEWHERE = ("README.md", "table_transfer.md")
+
 _STAMP = re.compile(rb"generated \d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ")
 VOLATILE_META = ("generated_at", "tables_code")
 
@@ -138,7 +142,7 @@ def compare_exact(expected: Path, actual: Path) -> list[str]:
     problems = []
     for exp in sorted(p for p in expected.rglob("*") if p.is_file()):
         rel = exp.relative_to(expected)
-        if rel.parts[0] == "runs" or rel.name == "README.md":
+        if rel.parts[0] == "runs" or rel.name in MADE_ELSEWHERE:
             continue
         act = actual / rel
         if not act.is_file():
