@@ -3,6 +3,8 @@ live left alone), a real SIGKILL mid-way, and the same numbers from every execut
 
 from __future__ import annotations
 
+import math
+
 import os
 import signal
 import subprocess
@@ -113,7 +115,8 @@ def test_rerun_reuses_and_a_failed_cell_runs_again(seq, capsys):
     rerun = next(r for r in same if r.info.status == "FINISHED")
     for k, v in victim.data.metrics.items():  # the same model (cached, so no training logs) gives the same numbers
         if k.rsplit("/", 1)[-1] not in TIMING and not k.startswith("v1/train."):
-            assert rerun.data.metrics[k] == v, k
+            got = rerun.data.metrics[k]
+            assert got == v or (math.isnan(got) and math.isnan(v)), k  # a rate nothing measured is NaN
 
 
 HOLDER = """
@@ -179,6 +182,11 @@ def test_tables_from_a_matrix(seq, tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Executors give the same numbers
 
+def same_numbers(a: dict, b: dict) -> bool:
+    """Equal metric dicts, a NaN (a rate nothing measured) equal to a NaN."""
+    return a.keys() == b.keys() and all(a[k] == b[k] or (math.isnan(a[k]) and math.isnan(b[k])) for k in a)
+
+
 @pytest.mark.slow
 def test_process_executor_gives_the_same_numbers(seq, tmp_path):
     uri = _tracking_fixture.fresh_store(tmp_path)
@@ -189,7 +197,7 @@ def test_process_executor_gives_the_same_numbers(seq, tmp_path):
     got = numbers(uri)
     assert set(got) <= set(seq.numbers) and len(got) == GRID
     for key, metrics in got.items():
-        assert metrics == seq.numbers[key], key
+        assert same_numbers(metrics, seq.numbers[key]), key
     print(f"tiny grid of {GRID} cells: sequential {seq.seconds:.1f}s, process --jobs 2 {seconds:.1f}s")
 
 
@@ -203,7 +211,7 @@ def test_submitit_local_fallback_runs_the_grid(seq, tmp_path):
     assert (report.ran, report.failed) == (2, []), report.failed
     assert any("no Slurm" in n for n in notes)
     for key, metrics in numbers(uri).items():
-        assert metrics == seq.numbers[key], key
+        assert same_numbers(metrics, seq.numbers[key]), key
 
 
 # ---------------------------------------------------------------------------------------------

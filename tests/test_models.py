@@ -112,22 +112,16 @@ def test_the_smoke_matrix_with_both_predictors_and_their_tables(tmp_path):
 
     from trajrobust.cli import main
 
-    env = {"TRAJROBUST_CACHE": str(tmp_path / "cache"), "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}"}
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        assert main(["matrix", "--dataset", "synthetic", "--preset", "smoke", "--models", "lanegcn,trajectron",
-                     "--quiet"]) == 0
-        assert main(["tables", "--out", str(tmp_path / "lanegcn"), "--preset", "smoke", "--allow-dirty",
-                     "--no-track", "--export-runs"]) == 0
-        # the committed-export path: Table 1's Trajectron++ row comes back from the export alone
-        assert main(["tables", "--from", str(tmp_path / "lanegcn" / "runs"), "--out", str(tmp_path / "rebuilt"),
-                     "--preset", "smoke", "--allow-dirty"]) == 0
-        assert main(["tables", "--out", str(tmp_path / "trajectron"), "--preset", "smoke", "--model", "trajectron",
-                     "--allow-dirty", "--no-track"]) == 0
-    finally:
-        for k, v in old.items():
-            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+    where = ["--tracking-uri", f"sqlite:///{tmp_path / 'm.db'}", "--cache-dir", str(tmp_path / "cache")]
+    assert main(["matrix", "--dataset", "synthetic", "--preset", "smoke", "--models", "lanegcn,trajectron",
+                 "--quiet", *where]) == 0
+    assert main(["tables", "--out", str(tmp_path / "lanegcn"), "--preset", "smoke", "--allow-dirty",
+                 "--no-track", "--export-runs", *where]) == 0
+    # the committed-export path: Table 1's Trajectron++ row comes back from the export alone
+    assert main(["tables", "--from", str(tmp_path / "lanegcn" / "runs"), "--out", str(tmp_path / "rebuilt"),
+                 "--preset", "smoke", "--allow-dirty"]) == 0
+    assert main(["tables", "--out", str(tmp_path / "trajectron"), "--preset", "smoke", "--model", "trajectron",
+                 "--allow-dirty", "--no-track", *where]) == 0
     t1 = pd.read_csv(tmp_path / "lanegcn" / "table1.csv")
     assert set(t1["model"]) == {"lanegcn", "trajectron"} and t1["mean"].notna().all()
     assert "| Trajectron++ |" in (tmp_path / "lanegcn" / "table1.md").read_text()
