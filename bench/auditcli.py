@@ -72,7 +72,7 @@ def _audit_one(runner: Any, args: argparse.Namespace, settings: Any, defense_nam
         from trajrobust.tracking import store
 
         params = {"dataset": args.dataset, "preset": store.preset_label(args.preset, list(args.overrides)),
-                  "seed": str(cfg.seed), "defense": defense_name, "train_attack": train_attack,
+                  "seed": str(cfg.seed), "defense": defense_name, "train_attack": train_attack, "model": cfg.model,
                   "model_key": run_key(spec, "model"), "members": ",".join(result.settings["members"]),
                   "objectives": ",".join(settings.objectives), "device": str(cfg.device),
                   "eval_budget": str(p.eval_attack.to_json())}

@@ -133,3 +133,21 @@ def test_the_smoke_matrix_with_both_predictors_and_their_tables(tmp_path):
     import json
 
     assert {json.loads(c.read_text())["card"]["predictor"]["name"] for c in cards} == {"trajectron"}
+
+
+def test_an_audit_counts_only_for_the_model_it_audited():
+    """A Trajectron++ audit of a defense must never stand in for LaneGCN's entry of that defense."""
+    from trajrobust.tracking.source import ExportSource
+    from trajrobust.tracking.tables import load_report_data
+
+    root = Path(__file__).resolve().parents[1] / "results" / "quick" / "runs"
+
+    class OtherModelsAudit(ExportSource):
+        def audits(self, datasets, preset):
+            out = super().audits(datasets, preset)
+            return [{**a, "model_key": "0123456789abcdef"} if a["defense"] == "original" else a for a in out]
+
+    honest = load_report_data(None, preset="quick", source=ExportSource(root))
+    doctored = load_report_data(None, preset="quick", source=OtherModelsAudit(root))
+    assert len(honest.audits) == 17
+    assert len(doctored.audits) == 16 and all(a["defense"] != "original" for a in doctored.audits)

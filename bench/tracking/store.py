@@ -625,9 +625,10 @@ def load_audits(uri: str, datasets: list[str] | None = None, preset: str | None 
         return df
     df = df.rename(columns=lambda c: c[len("params."):] if c.startswith("params.") else
                    c[len("metrics."):] if c.startswith("metrics.") else c)
+    df["model"] = _column(df, "model").fillna("lanegcn")  # audits from before predictors were plugins
     df = df.sort_values(["end_time", "run_id"]).drop_duplicates(
-        ["dataset", "preset", "defense", "train_attack", "seed"], keep="last")
-    return df.sort_values(["dataset", "preset", "defense", "train_attack", "seed"]).reset_index(drop=True)
+        ["dataset", "preset", "model", "defense", "train_attack", "seed"], keep="last")
+    return df.sort_values(["dataset", "preset", "model", "defense", "train_attack", "seed"]).reset_index(drop=True)
 
 
 def fail_run(uri: str, run_id: str, error: BaseException | str) -> None:
@@ -838,7 +839,7 @@ def download_config(uri: str, run_id: str) -> dict[str, Any]:
 
 
 def load_audit_documents(uri: str, datasets: list[str] | None = None, preset: str | None = None) -> list[dict[str, Any]]:
-    """The latest FINISHED audit run per (dataset, preset, defense, train attack, seed): its params
+    """The latest FINISHED audit run per (dataset, preset, model, defense, train attack, seed): its params
     and its logged ``audit.json`` (``doc``: summary, flags, checks, curves, settings)."""
     runs = load_audits(uri, datasets, preset)
     out = []
@@ -849,7 +850,7 @@ def load_audit_documents(uri: str, datasets: list[str] | None = None, preset: st
             doc = json.loads(Path(path).read_text())
         out.append({"run_id": r["run_id"], "dataset": r["dataset"], "preset": r["preset"], "seed": int(r["seed"]),
                     "defense": r["defense"], "train_attack": r["train_attack"], "model_key": r.get("model_key"),
-                    "doc": doc})
+                    **({"model": r["model"]} if r.get("model", "lanegcn") != "lanegcn" else {}), "doc": doc})
     return out
 
 

@@ -353,8 +353,10 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
         runs, option_runs = runs[default].reset_index(drop=True), runs[~default].reset_index(drop=True)
     cells = _select(runs, source)
     audits = source.audits(datasets, preset) if hasattr(source, "audits") else []
-    if model != DEFAULT_MODEL:  # audits and matrix runs do not say their model yet: LaneGCN's only
-        audits = []
+    # an audit counts for an entry only if it audited that entry's model (its model key): never
+    # another predictor's audit of the same defense
+    keys = set(cells["model_key"].astype(str)) if len(cells) else set()
+    audits = [a for a in audits if str(a.get("model_key")) in keys]
     return ReportData(uri=source.uri, preset=preset, cells=cells, runs=runs,
                       matrix_runs=source.matrix_runs(datasets, preset), source=source, option_runs=option_runs,
                       audits=audits, model=model)
