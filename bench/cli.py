@@ -1,7 +1,7 @@
 """The ``bench`` command line.
 
     bench run --defense ssat --train-attack ade --test-attack all      # train (or load) and evaluate
-    bench list [datasets|attacks|defenses|models]                           # what is registered, and from where
+    bench list [datasets|attacks|defenses|models]                      # what is registered, and from where
     bench data inspect|export ...                                      # real dataset adapters
     bench perf attack|strength|data ...                                # speed and strength benchmarks
     bench matrix / bench tables / bench leaderboard                    # the generalization matrix and tables

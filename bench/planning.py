@@ -100,8 +100,7 @@ def _direction(traj: torch.Tensor, t: int, last_obs: torch.Tensor) -> torch.Tens
     return traj[:, t] - prev
 
 
-def lane_impact(batch: Any, pred_benign: torch.Tensor, pred_adv: torch.Tensor, rule: PlanningRule,
-                has_future: torch.Tensor | None = None) -> dict[str, np.ndarray]:
+def lane_impact(batch: Any, pred_benign: torch.Tensor, pred_adv: torch.Tensor, rule: PlanningRule) -> dict[str, np.ndarray]:
     """Per scenario of ``batch`` and horizon, the module docstring's four tests as 1.0 / 0.0, NaN where
     not measured. Trajectories (B, Tf, 2) are in the batch's anchor-relative frame (the top mode).
     Keys ``<column>_<h>`` for each column of :data:`COLUMNS` and horizon label ``h``."""
@@ -114,7 +113,6 @@ def lane_impact(batch: Any, pred_benign: torch.Tensor, pred_adv: torch.Tensor, r
     ben, adv = pred_benign.detach().double(), pred_adv.detach().double()
     truth = batch.fut.double()
     last = batch.hist[:, -1].double().detach()
-    has_fut = batch.has_fut if has_future is None else has_future
     hw, nan = rule.corridor_half_width_m, float("nan")
     dt = float(batch.dt[0])
     out: dict[str, np.ndarray] = {}
@@ -130,7 +128,7 @@ def lane_impact(batch: Any, pred_benign: torch.Tensor, pred_adv: torch.Tensor, r
         out[f"lane_invasion_{label}"] = torch.where(on_ben, invaded.double(), nan).cpu().numpy()
         n_gt, on_gt = _reference(truth[:, t], _direction(truth, t, last), start, vec, valid, hw)
         off_gt = ((ben[:, t] - truth[:, t]) * n_gt).sum(-1).abs() > rule.invasion_m
-        out[f"benign_lane_invasion_{label}"] = torch.where(on_gt & has_fut, off_gt.double(), nan).cpu().numpy()
+        out[f"benign_lane_invasion_{label}"] = torch.where(on_gt & batch.has_fut, off_gt.double(), nan).cpu().numpy()
         out[f"offroad_{label}"] = _offroad(adv[:, t], start, vec, valid, reach, hw).cpu().numpy()
         out[f"benign_offroad_{label}"] = _offroad(ben[:, t], start, vec, valid, reach, hw).cpu().numpy()
     return out

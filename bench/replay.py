@@ -20,7 +20,7 @@ import pandas as pd
 import torch
 
 from trajrobust.api import ScenarioSet
-from trajrobust.evaluate import AttackOutcome, measure_perturbation, truth_of
+from trajrobust.evaluate import AttackOutcome, _groups, measure_perturbation, truth_of
 from trajrobust.planning import PlanningRule
 from trajrobust.train import batches
 
@@ -87,6 +87,6 @@ def replay_attack(predictor: Any, test_set: ScenarioSet, arrays: dict[str, np.nd
         for j, m in zip(local, measured):
             i = int(idx[j])
             rows.append({"scenario_id": test_set.scenarios[i].scenario_id, "index": i,
-                         "group": str(test_set.scenarios[i].diagnostics.get("maneuver_group", "all")),
+                         "group": _groups(test_set, [i])[0],
                          "attack": f"replay:{attack.name}", **m, "theta": float("nan"), "limited": False})
     return AttackOutcome(records=pd.DataFrame(rows), seconds=time.time() - t0)

@@ -63,9 +63,14 @@ class StoreSource:
         if path is not None and not path.exists():
             raise FileNotFoundError(f"no MLflow store at {path} (run bench matrix first, or pass --tracking-uri)")
         self._configs: dict[str, dict[str, Any]] = {}
+        self._cells: dict[tuple[str, ...], pd.DataFrame] = {}
+        self._exports: dict[tuple[str, str], dict[str, np.ndarray] | None] = {}
 
     def cells(self, datasets: list[str] | None) -> pd.DataFrame:
-        return store.load_cells(self.uri, datasets, None)
+        key = tuple(datasets or ())
+        if key not in self._cells:  # one store query per report, whichever part asks (tables, Table 1's predictors)
+            self._cells[key] = store.load_cells(self.uri, datasets, None)
+        return self._cells[key].copy()
 
     def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return store.load_matrix_runs(self.uri, datasets, preset)
@@ -79,7 +84,9 @@ class StoreSource:
         return self._configs[run_id]
 
     def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
-        return store.download_export(self.uri, run_id, attack)
+        if (run_id, attack) not in self._exports:  # figures, pictures and the export read the same arrays
+            self._exports[run_id, attack] = store.download_export(self.uri, run_id, attack)
+        return self._exports[run_id, attack]
 
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return store.load_audit_documents(self.uri, datasets, preset)
