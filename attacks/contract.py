@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from trajrobust.api import Attack, Prediction, Predictor
-from trajrobust.attacks.feasibility import checked_future, raised_limits, violations
+from trajrobust.attacks.feasibility import attack_limits, checked_future, violations
 from trajrobust.attacks.perf import cast_batch
 from trajrobust.attacks.pgd import AttackResult, eval_mode, resolve_attack, run_attack, truth_of
 from trajrobust.batch import Batch, collate
@@ -275,10 +275,12 @@ def _check_bound_and_limits(name: str, res: AttackResult, batch: Batch, limits: 
     _require(torch.allclose(res.delta, res.adv_hist.double() - batch.hist.double(), rtol=0, atol=1e-12),
              f"attack {name!r}: result.delta is not adv_hist - hist")
     fut = checked_future(batch.fut, budget.feasibility)  # the trace the budget's rule checks
-    lim = raised_limits(batch.hist, batch.dt, limits, fut)
+    lim = attack_limits(batch.hist, batch.dt, limits, fut, budget.over_limits)
     over = violations(res.adv_hist, batch.hist, batch.dt, eps, lim, fut)
+    # under fixed limits a benign history kept as it is may break them (it was never perturbed)
+    checked = (res.restart >= 0) | torch.tensor(budget.over_limits == "raise", device=lim.device)
     for i, k in enumerate(LIMIT_NAMES):
-        excess = over[k] - 1e-9 * lim[:, i]
+        excess = torch.where(checked, over[k] - 1e-9 * lim[:, i], torch.full_like(over[k], -1.0))
         j = int(excess.argmax())
         _require(float(excess[j]) <= 0, f"attack {name!r}: physical limit {k} violated by "
                  f"{float(over[k][j]):.6g} over {float(lim[j, i]):.6g} (scenario {batch.scenario_id[j]})")

@@ -19,14 +19,23 @@ Checks on ``x``:
 
 - per-frame deviation ``||theta * delta_t|| <= eps`` on the history frames (also on ``x - hist``
   as the model receives it, so a float32 input never exceeds eps through rounding);
-- speed, |lon_acc|, |lat_acc|, |lon_jerk|, |lat_jerk| within the limits over every frame of ``x``,
-  each limit raised per row to the benign trace's own maximum where that is higher (so theta = 0
-  is always feasible).
+- speed, |lon_acc|, |lat_acc|, |lon_jerk|, |lat_jerk| within the limits over every frame of ``x``.
+
+What happens to a benign trace that already breaks the limits (``AttackBudget.over_limits``):
+
+- ``"strict"`` (Zhang's: his limits are fixed constants): the limits are the dataset's, and a row
+  whose benign future alone breaks them can pass no theta (:func:`future_over_limits`), so its
+  benign history is kept; a benign history over the limits passes only a perturbation that
+  repairs it;
+- ``"exclude"`` (ours): as ``"strict"``, and such scenarios (:func:`benign_over_limits`) are left
+  out of the attacked subset and counted (``trajrobust.evaluate``);
+- ``"raise"`` (ours, the old behaviour): each limit raised per row to the benign trace's own
+  maximum where that is higher (:func:`raised_limits`), so theta = 0 is always feasible.
 
 Joined, the vectorised check looks at the history and the first :data:`FUTURE_FRAMES` future
-frames only: every finite difference further on spans benign future frames alone, which pass by
-construction (the limits are raised to the benign trace's maxima), so this is the whole-trace rule
-exactly (and a last-bit difference between two ways of computing a benign future value cannot
+frames only: every finite difference further on spans benign future frames alone, which do not
+depend on theta (they pass by construction under raised limits; under fixed limits a row where
+they fail is blocked once, :func:`future_over_limits`), so this is the whole-trace rule exactly (and a last-bit difference between two ways of computing a benign future value cannot
 fail a perturbation). ``tests/test_feasibility_joined.py`` checks both searches against an
 independent implementation that checks the literal whole trace.
 
@@ -98,6 +107,52 @@ def raised_limits(hist: torch.Tensor, dt: torch.Tensor, limits: PhysicalLimits,
     base = torch.tensor([getattr(limits, k) for k in LIMIT_NAMES], dtype=torch.float64, device=hist.device)
     own = torch.stack([prof[k].amax(dim=-1) for k in LIMIT_NAMES], dim=-1)
     return torch.maximum(base, own)
+
+
+OVER_LIMITS = ("strict", "exclude", "raise")
+
+
+def fixed_limits(hist: torch.Tensor, limits: PhysicalLimits) -> torch.Tensor:
+    """(N, 5) float64: the dataset's limits for every row, unraised (the ``strict``/``exclude`` rules)."""
+    base = torch.tensor([getattr(limits, k) for k in LIMIT_NAMES], dtype=torch.float64, device=hist.device)
+    return base.expand(hist.shape[0], -1).clone()
+
+
+def attack_limits(hist: torch.Tensor, dt: torch.Tensor, limits: PhysicalLimits, fut: torch.Tensor | None,
+                  over_limits: str) -> torch.Tensor:
+    """The (N, 5) limits an attack checks under rule ``over_limits`` (:data:`OVER_LIMITS`)."""
+    if over_limits == "raise":
+        return raised_limits(hist, dt, limits, fut)
+    if over_limits not in OVER_LIMITS:
+        raise ValueError(f"unknown over_limits rule {over_limits!r}; valid: {', '.join(OVER_LIMITS)}")
+    return fixed_limits(hist, limits)
+
+
+def _over(prof: dict[str, torch.Tensor], lim: torch.Tensor, start: int = 0) -> torch.Tensor:
+    out = torch.zeros(lim.shape[0], dtype=torch.bool, device=lim.device)
+    for i, k in enumerate(LIMIT_NAMES):
+        v = prof[k][..., start:]
+        if v.shape[-1]:
+            out |= (v > lim[:, i:i + 1]).any(-1)
+    return out
+
+
+def benign_over_limits(hist: torch.Tensor, dt: torch.Tensor, limits: PhysicalLimits,
+                       fut: torch.Tensor | None) -> torch.Tensor:
+    """(N,) bool: the benign trace (the history, joined to the whole future ``fut`` when given, as
+    Zhang's check sees it) breaks one of the dataset's limits somewhere."""
+    prof = motion_profile_torch(_joined(hist.double(), fut), dt.double())
+    return _over(prof, fixed_limits(hist, limits))
+
+
+def future_over_limits(hist: torch.Tensor, dt: torch.Tensor, lim: torch.Tensor, fut: torch.Tensor | None) -> torch.Tensor:
+    """(N,) bool: a finite difference that starts in the benign future (so no perturbation of the
+    history changes it) breaks the limits ``lim`` (N, 5): under fixed limits such a row can pass no
+    theta. All False under the history-only rule (``fut`` None)."""
+    if fut is None:
+        return torch.zeros(hist.shape[0], dtype=torch.bool, device=hist.device)
+    prof = motion_profile_torch(_joined(hist.double(), fut), dt.double())
+    return _over(prof, lim, start=hist.shape[-2])
 
 
 def feasible_theta(hist: torch.Tensor, delta: torch.Tensor, dt: torch.Tensor, eps: float,

@@ -56,8 +56,8 @@ from typing import Callable, Iterator, Sequence
 import torch
 
 from trajrobust.api import Attack, Prediction, Predictor
-from trajrobust.attacks.feasibility import (FALLBACK_THETA, FUTURE_FRAMES, checked_future, feasible_theta,
-                                           feasible_theta_loop, raised_limits)
+from trajrobust.attacks.feasibility import (FALLBACK_THETA, FUTURE_FRAMES, attack_limits, checked_future,
+                                           feasible_theta, feasible_theta_loop, future_over_limits)
 from trajrobust.batch import Batch
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.hashing import stable_hash
@@ -362,7 +362,8 @@ def spsa_gradient(predictor: Predictor, batch: Batch, x: torch.Tensor, attack: A
 def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Truth, attack: Attack,
               budget: AttackBudget, lim: torch.Tensor, benign: torch.Tensor, delta0: torch.Tensor,
               fut: torch.Tensor | None = None, theta_fn: ThetaFn = _theta_vectorised,
-              benign_metric: torch.Tensor | None = None, seeds: Sequence[int] | None = None) -> _Rows:
+              benign_metric: torch.Tensor | None = None, seeds: Sequence[int] | None = None,
+              blocked: torch.Tensor | None = None) -> _Rows:
     """Gradient ascent for independent rows; row i attacks scenario ``scen[i]`` of ``batch``.
 
     lim (R, 5) raised limits and benign (R,) objective per row; delta0 (R, Th, 2) starts; fut
@@ -370,7 +371,8 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
     search (vectorised, or Zhang's loop for the reference path). ``budget.optimizer`` picks the
     rule (module docstring): ``zhang`` steps the unscaled delta and evaluates hist + theta * delta;
     ``projected`` stores the applied theta * delta and evaluates it as it is. ``benign_metric`` (R,)
-    starts the metric trace; ``seeds`` (R,) key the SPSA probes (``budget.gradient == "spsa"``).
+    starts the metric trace; ``seeds`` (R,) key the SPSA probes (``budget.gradient == "spsa"``);
+    ``blocked`` (R,) bool: rows no theta can make feasible (their benign future breaks fixed limits).
     """
     dtype = batch.hist.dtype
     hist = batch.hist[scen]
@@ -405,10 +407,13 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
             sub, t_sub = batch.select(scen[active]), truth.select(scen[active])
             h_sub, dt_sub, lim_sub, ben_sub = hist[active], dt[active], lim[active], benign[active]
             f_sub = None if fut is None else fut[active]
+            blk_sub = None if blocked is None else blocked[active]
             full = active.numel() == n_rows
         d = delta if full else delta[active]
         with torch.no_grad():
             theta = theta_fn(h_sub, d, dt_sub, budget.eps_m, lim_sub, f_sub)
+            if blk_sub is not None:
+                theta = theta.masked_fill(blk_sub, 0.0)
         feasible = theta > 0
         if projected:  # project: the applied perturbation is what gets stored and stepped from
             ok = feasible[:, None, None]
@@ -512,7 +517,9 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
     b, r, th = batch.size, int(budget.restarts), batch.hist.shape[1]
     dev = batch.hist.device
     fut = checked_future(batch.fut, budget.feasibility)  # None under the history-only rule
-    lim = raised_limits(batch.hist, batch.dt, limits, fut)  # (B, 5)
+    lim = attack_limits(batch.hist, batch.dt, limits, fut, budget.over_limits)  # (B, 5)
+    # fixed limits: a row whose benign future alone breaks them passes no theta (Zhang's whole-trace check)
+    blocked = None if budget.over_limits == "raise" else future_over_limits(batch.hist, batch.dt, lim, fut)
     with eval_mode(predictor):
         if restarts_batched:
             with torch.no_grad():
@@ -523,7 +530,7 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
             starts = restart_starts(ids, ks, th, budget, seed, dev)
             rows = _optimise(predictor, batch, scen, truth, attack, budget, lim[scen], benign[scen], starts,
                              None if fut is None else fut[scen], benign_metric=ben_metric[scen],
-                             seeds=probe_seeds(seed, ids, ks))
+                             seeds=probe_seeds(seed, ids, ks), blocked=None if blocked is None else blocked[scen])
         else:
             benign, parts = [], []
             for i in range(b):  # as Zhang's code: one scenario alone, its restarts in turn
@@ -538,7 +545,8 @@ def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack]
                     start = restart_starts([batch.scenario_id[i]], [k], th, budget, seed, dev)
                     parts.append(_optimise(predictor, one, zero, t_one, attack, budget, lim[i:i + 1], ben, start,
                                            f_one, theta_fn=_theta_loop, benign_metric=ben_metric,
-                                           seeds=probe_seeds(seed, [batch.scenario_id[i]], [k])))
+                                           seeds=probe_seeds(seed, [batch.scenario_id[i]], [k]),
+                                           blocked=None if blocked is None else blocked[i:i + 1]))
             benign = torch.cat(benign)
             rows = _Rows(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Rows)})
     return _reduce(batch, rows, benign, b, r)

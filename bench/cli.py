@@ -137,8 +137,12 @@ def replay_all(runner: Any, result: Any, folder: Path) -> dict[str, dict[str, fl
     defense = result.spec.defense if result.spec else runner.cfg.defense
     predictor = DefendedPredictor(runner.model(defense, result.train_attack), runner.defense(defense))
     out = {}
+    from trajrobust.settings import split_scoped
+
     for name, path in replay_dir(folder).items():
-        attack = ATTACKS.get(name)()  # the file's name is the attack's: its metric and success rule
+        # the file's name is the attack's (its metric and success rule), after the setting that found
+        # it: paper.lateral.npz holds the paper setting's lateral perturbations
+        attack = ATTACKS.get(split_scoped(name)[1])()
         rep = replay_attack(predictor, runner.split("test"), load_replay(path), attack,
                             batch_size=runner.preset.eval_batch_size, num_scales=runner.preset.model.num_scales,
                             device=runner.device, tau_m=runner.cfg.success_tau_m, planning=runner.preset.planning,
@@ -150,11 +154,12 @@ def replay_all(runner: Any, result: Any, folder: Path) -> dict[str, dict[str, fl
 def format_replay(replayed: dict[str, dict[str, float]], result: Any) -> str:
     """The transfer table: per replayed attack its own metric benign / replayed, beside this model's
     own white-box attack where the run tested it."""
+    from trajrobust.settings import split_scoped
     from trajrobust.tracking.schema import TABLE_METRIC
 
     rows = []
     for name, a in replayed.items():
-        m = TABLE_METRIC.get(name, "ade")
+        m = TABLE_METRIC.get(split_scoped(name)[1], "ade")
         own = result.attacks.get(name)
         rows.append([name, a["scenarios"], f"{a[m + '_benign']:.3f} / {a[m + '_adv']:.3f}",
                      f"{own[m + '_adv']:.3f}" if own else "—", f"{a['success_rate']:.2f}"])
@@ -177,14 +182,18 @@ def format_result(result) -> str:
     if result.attacks:
         rows = []
         for name, a in result.attacks.items():
-            rows.append([name, a["scenarios"], f"{a['ade_benign']:.3f} / {a['ade_adv']:.3f}",
-                         f"{a['fde_benign']:.3f} / {a['fde_adv']:.3f}",
-                         f"{a['lateral_benign']:.3f} / {a['lateral_adv']:.3f}",
-                         f"{a['longitudinal_benign']:.3f} / {a['longitudinal_adv']:.3f}",
-                         f"{a['success_rate']:.2f}", f"{a['limited_share']:.2f}", f"{a['effective_deviation_m']:.3f}",
-                         f"{a['seconds_per_scenario']:.3f}"])
-        lines.append("\nAttacked (seeded subset of the test split; benign / attacked)")
-        lines.append(tabulate(rows, headers=["attack", "n", "ADE", "FDE", "lateral", "longitudinal", "success",
+            over = f"{a.get('scenarios_over_limits', '—')} / {a.get('scenarios_unattacked', '—')}"
+            nan = float("nan")
+            pair = lambda m: f"{a.get(m + '_benign', nan):.3f} / {a.get(m + '_adv', nan):.3f}"  # noqa: E731
+            rows.append([name, a["scenarios"], over, pair("ade"), pair("fde"), pair("lateral"), pair("longitudinal"),
+                         f"{a.get('success_rate', nan):.2f}", f"{a.get('limited_share', nan):.2f}",
+                         f"{a.get('effective_deviation_m', nan):.3f}", f"{a['seconds_per_scenario']:.3f}"])
+        budget = result.spec.eval_budget if result.spec is not None else {}
+        lines.append(f"\nAttacked (seeded subset of the test split; benign / attacked; paper.<attack> = the paper "
+                     f"setting, Zhang's optimiser and fixed limits; n = scenarios attacked; over / unattacked = of "
+                     f"the subset, benign traces already over the limits / left out under over_limits="
+                     f"{budget.get('over_limits', '?')!r}; limits: {result.spec.limits_source if result.spec else '?'})")
+        lines.append(tabulate(rows, headers=["attack", "n", "over / unattacked", "ADE", "FDE", "lateral", "longitudinal", "success",
                                              "theta<1", "mean |theta*delta|", "s/scenario"]))
     adversarial = [r for r in result.training if "train_success_rate" in r]
     if adversarial:

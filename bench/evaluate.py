@@ -75,6 +75,9 @@ class AttackOutcome:
     records: pd.DataFrame  # per scenario: benign and attacked metrics, theta, deviation, success
     arrays: dict[str, np.ndarray] = field(default_factory=dict)  # the --export arrays
     seconds: float = 0.0
+    # of the split's scenarios with a future: how many, how many benign traces break the limits, how
+    # many were left out of the draw (the over-limit ones under AttackBudget.over_limits == "exclude")
+    counts: dict[str, int] = field(default_factory=dict)
 
 
 def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | Attack", budget: AttackBudget, *,
@@ -92,7 +95,11 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
     attack = ATTACKS.get(attack_name)() if isinstance(attack_name, str) else attack_name
     attack_name = attack.name
     planning = planning or PlanningRule()
-    usable = np.array([i for i, s in enumerate(test_set.scenarios) if s.has_future])
+    usable = np.array([i for i, s in enumerate(test_set.scenarios) if s.has_future], dtype=np.int64)
+    over = over_limits_flags(test_set, budget)
+    n_usable, n_over = len(usable), int(sum(over[int(i)] for i in usable))
+    if budget.over_limits == "exclude":  # never drawn, counted in the summary: nothing silently lost
+        usable = np.array([i for i in usable if not over[int(i)]], dtype=np.int64)
     idx_all = usable[attack_subset([test_set.scenarios[i].scenario_id for i in usable], budget, seed)]
     sub = ScenarioSet(**{**test_set.__dict__, "scenarios": [test_set.scenarios[i] for i in idx_all]})
     rows, arrays = [], {k: [] for k in ("scenario_id", "hist", "adv_hist", "fut", "pred_benign", "pred_adv", "theta",
@@ -119,6 +126,7 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
                         "iterations": int(res.iterations[k]), "objective": float(res.objective[k]),
                         "benign_objective": float(res.benign_objective[k])})
             row.update({c: v for c, v in m.items() if c not in row})  # lane invasion and off-road
+            row["benign_over_limits"] = bool(over[i])
             if feasible is not None:
                 row["feasible"] = bool(feasible[k])
             rows.append(row)
@@ -140,7 +148,25 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
     for k in ("hist", "adv_hist", "fut", "pred_benign", "pred_adv", "theta"):
         out[k] = np.concatenate(arrays[k]) if arrays[k] else np.zeros((0,))
     out["dt"] = np.array(test_set.dt_s)
-    return AttackOutcome(records=pd.DataFrame(rows), arrays=out, seconds=seconds)
+    counts = {"usable": n_usable, "over_limits": n_over, "unattacked": n_usable - len(usable)}
+    return AttackOutcome(records=pd.DataFrame(rows), arrays=out, seconds=seconds, counts=counts)
+
+
+def over_limits_flags(test_set: ScenarioSet, budget: AttackBudget) -> np.ndarray:
+    """(N,) bool per scenario of the split: its benign trace breaks the dataset's limits (the
+    history joined to the whole future under the joined rule, as Zhang's check sees it; the
+    history alone under the history rule; False without a future)."""
+    from trajrobust.datasets.limits import trace_over_limits
+
+    out = np.zeros(len(test_set.scenarios), dtype=bool)
+    for i, sc in enumerate(test_set.scenarios):
+        if not sc.has_future:
+            continue
+        xy = sc.hist_xy_m
+        if budget.feasibility == "joined":
+            xy = np.concatenate([xy, sc.fut_xy_m], axis=0)
+        out[i] = trace_over_limits(xy, sc.dt_s, test_set.limits)
+    return out
 
 
 def measure_perturbation(predictor: Any, b: Any, attack: Attack, adv_hist: torch.Tensor, truth: Truth, tau_m: float,
@@ -176,27 +202,35 @@ def measure_perturbation(predictor: Any, b: Any, attack: Attack, adv_hist: torch
 
 def _feasible_as_is(b: Any, adv_hist: torch.Tensor, budget: AttackBudget, limits: Any) -> np.ndarray:
     """(B,) bool: the applied perturbation passes the bound and the limits unscaled (theta 1)."""
-    from trajrobust.attacks.feasibility import checked_future, feasible_theta, raised_limits
+    from trajrobust.attacks.feasibility import attack_limits, checked_future, feasible_theta, future_over_limits
 
     fut = checked_future(b.fut, budget.feasibility)
     delta = (adv_hist - b.hist).detach()
-    lim = raised_limits(b.hist, b.dt, limits, fut)
+    lim = attack_limits(b.hist, b.dt, limits, fut, budget.over_limits)
     theta = feasible_theta(b.hist.detach(), delta, b.dt.double(), budget.eps_m, lim,
                            thetas=torch.ones(1, dtype=torch.float64), fut=fut)
+    if budget.over_limits != "raise":  # fixed limits: a benign future over them fails every perturbation
+        theta = theta.masked_fill(future_over_limits(b.hist, b.dt, lim, fut), 0.0)
     return ((theta >= 1.0) | ~delta.flatten(1).any(dim=1)).cpu().numpy()
 
 
 def summarise_attack(rec: pd.DataFrame, attack_name: str, seconds: float,
-                     planning: PlanningRule | None = None) -> dict[str, float]:
-    """The per-attack line of ``bench run``'s table, with the lane invasion and off-road rates."""
+                     planning: PlanningRule | None = None, counts: dict[str, int] | None = None) -> dict[str, float]:
+    """The per-attack line of ``bench run``'s table, with the lane invasion and off-road rates and
+    (``counts`` of :class:`AttackOutcome`) the scenarios over the limits and left unattacked."""
     out: dict[str, float] = {"attack": attack_name, "scenarios": len(rec)}
+    if counts:
+        out["scenarios_over_limits"] = int(counts["over_limits"])
+        out["scenarios_unattacked"] = int(counts["unattacked"])
+    out["seconds_per_scenario"] = seconds / max(len(rec), 1)
+    if rec.empty:  # nothing attackable (every benign trace over the limits): no means, never zeros
+        return out
     for name in ("ade", "fde", "lateral", "longitudinal", "min_ade", "miss"):
         out[f"{name}_benign"] = float(rec[name].mean())
         out[f"{name}_adv"] = float(rec[f"adv_{name}"].mean())
     out["success_rate"] = float(rec["success"].mean())
     out["limited_share"] = float(rec["limited"].mean())
     out["effective_deviation_m"] = float(rec["effective_deviation_m"].mean())
-    out["seconds_per_scenario"] = seconds / max(len(rec), 1)
     out.update(summarise_planning(rec, planning or PlanningRule()))
     return out
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from trajrobust.datasets.limits import parse_limits_rule
 from trajrobust.planning import PlanningRule
 
 
@@ -40,6 +41,7 @@ class ModelConfig:
 
 OPTIMIZERS = ("projected", "zhang")
 FEASIBILITY = ("joined", "history")
+OVER_LIMITS = ("strict", "exclude", "raise")  # trajrobust.attacks.feasibility.OVER_LIMITS
 GRADIENTS = ("autograd", "spsa")
 
 
@@ -65,9 +67,15 @@ class AttackBudget:
     subset: int | None = None  # attack a fixed seeded subset of the evaluation split (None = all)
     optimizer: str = "projected"  # (ours) see the class docstring; "zhang" = the literal reference
     feasibility: str = "joined"  # Zhang's rule; "history" = ours, history-only check
-    step_m: float = 0.5  # projected: first step, metres moved by the most-moved frame
+    # a benign trace that already breaks the limits (trajrobust.attacks.feasibility): "strict"
+    # (Zhang's fixed limits), "exclude" (ours: fixed limits, such scenarios not attacked, counted) or
+    # "raise" (ours: each limit raised per scenario to the benign trace's own maximum)
+    over_limits: str = "exclude"
+    # projected: first step, metres moved by the most-moved frame (chosen on the synthetic validation
+    # split under the p98.7 limits, README "The attack's optimiser"; per dataset: DATASET_ATTACK)
+    step_m: float = 1.0
     halve_after: int = 2  # projected: halve the step after this many iterations without improvement
-    smooth_frames: float = 1.25  # projected: length scale (frames) of the step's smoothing; 0 = none
+    smooth_frames: float = 1.875  # projected: length scale (frames) of the step's smoothing; 0 = none
     # (ours, for the audit) where the ascent direction comes from: "autograd" or "spsa" (gradient-free:
     # Spall's simultaneous-perturbation estimate from 2 x spsa_samples forward passes of +-spsa_probe_m)
     gradient: str = "autograd"
@@ -80,6 +88,8 @@ class AttackBudget:
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"unknown attack optimizer {self.optimizer!r}; valid: {', '.join(OPTIMIZERS)}")
+        if self.over_limits not in OVER_LIMITS:
+            raise ValueError(f"unknown over_limits rule {self.over_limits!r}; valid: {', '.join(OVER_LIMITS)}")
         if self.feasibility not in FEASIBILITY:
             raise ValueError(f"unknown feasibility rule {self.feasibility!r}; valid: {', '.join(FEASIBILITY)}")
         if not (self.eps_m > 0):
@@ -166,6 +176,25 @@ class Preset:
     extra: dict[str, Any] = field(default_factory=dict)
     # lane invasion / off-road rule of the evaluation (trajrobust.planning; ours)
     planning: PlanningRule = field(default_factory=PlanningRule)
+    # physical limits (trajrobust.datasets.limits): "reference" = a dataset's published limits where
+    # it declares them (ApolloScape: Zhang et al.'s constants), else the p98.7 rule over the whole
+    # training split; "p<N>" = the N-th percentile, computed; "max" = the maximum (the old rule)
+    limits: str = "reference"
+    # every test attack is evaluated under each of these settings (trajrobust.settings): "default"
+    # (the projected optimiser) and "paper" (Zhang et al.'s optimiser, fixed limits)
+    eval_settings: tuple[str, ...] = ("default", "paper")
+    # the projected optimiser's settings chosen on each dataset's validation split (README, "The
+    # attack's optimiser"): dataset -> AttackBudget fields, applied to eval_attack and train_attack
+    # before any --set override (trajrobust.presets.for_dataset)
+    dataset_attack: dict[str, dict[str, Any]] = field(default_factory=lambda: dict(DATASET_ATTACK))
+
+    def __post_init__(self) -> None:
+        parse_limits_rule(self.limits)  # a bad rule fails when the preset is made, naming the forms
+        valid = ("default", "paper")  # trajrobust.settings.EVAL_SETTINGS (which imports this module)
+        if not self.eval_settings or self.eval_settings[0] != "default" or any(
+                s not in valid for s in self.eval_settings) or len(set(self.eval_settings)) != len(self.eval_settings):
+            raise ValueError(f"eval_settings must start with 'default' and name each of {', '.join(valid)} at "
+                             f"most once, got {list(self.eval_settings)!r}")
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -180,6 +209,17 @@ class Preset:
     def with_overrides(self, **kw: Any) -> "Preset":
         return replace(self, **kw)
 
+
+#: the projected optimiser's settings per dataset where they differ from AttackBudget's defaults
+#: (which were chosen on the synthetic world's validation split); chosen on the dataset's own
+#: validation split with scripts/tune_attack.py (README, "The attack's optimiser")
+DATASET_ATTACK: dict[str, dict[str, Any]] = {"apolloscape": {"smooth_frames": 0.625, "step_m": 0.5}}
+
+#: the train-time attack perturbs every training sample: a sample whose benign trace breaks the
+#: limits is attacked under limits raised to its own maxima, where the evaluation leaves it out
+#: (README, "Physical limits"); under fixed limits adversarial training would see 70 % of the
+#: synthetic samples unperturbed
+TRAIN_OVER_LIMITS = "raise"
 
 #: chosen on the quick validation split (README, "Fine-tuning schedules")
 FINETUNE_SCALE_QUICK = 0.25
@@ -200,7 +240,7 @@ SMOKE = Preset(
     train=TrainConfig(epochs=2, batch_size=16, lr=2e-3, adv_epochs=1, aae_benign_epochs=1, finetune_lr_scale=0.25,
                       aae_warmup_epochs=0),
     eval_attack=AttackBudget(iterations=5, restarts=2, subset=16),
-    train_attack=AttackBudget(iterations=2, restarts=1),
+    train_attack=AttackBudget(iterations=2, restarts=1, over_limits=TRAIN_OVER_LIMITS),
     eval_batch_size=32, torch_threads=1,
     dataset_options={"lane_radius_m": 40.0, "segment_m": 4.0, "max_neighbours": 8},
 )
@@ -213,7 +253,7 @@ QUICK = Preset(
     train=TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=ADV_EPOCHS_QUICK,
                       aae_benign_epochs=AAE_EPOCHS_QUICK, finetune_lr_scale=FINETUNE_SCALE_QUICK),
     eval_attack=AttackBudget(iterations=20, restarts=2, subset=80),
-    train_attack=AttackBudget(iterations=3, restarts=1),
+    train_attack=AttackBudget(iterations=3, restarts=1, over_limits=TRAIN_OVER_LIMITS),
     # one thread: bit-identical weights in any process under any load (two threads trained three
     # different models when the cores were busy) and, with one matrix worker per core, 1.6x the
     # throughput (README, "Determinism")
@@ -228,7 +268,7 @@ PAPER = Preset(
     train=TrainConfig(epochs=36, batch_size=32, lr=1e-3, lr_steps=(32,), adv_epochs=6, aae_benign_epochs=6,
                       finetune_lr_scale=1.0),  # starts at 1e-4, the rate its benign schedule ends at
     eval_attack=AttackBudget(iterations=100, restarts=10, subset=2000),  # Zhang et al.'s settings
-    train_attack=AttackBudget(iterations=10, restarts=1),
+    train_attack=AttackBudget(iterations=10, restarts=1, over_limits=TRAIN_OVER_LIMITS),
     eval_batch_size=64, torch_threads=8,
     extra={"synthetic_sizes": {"train": 40000, "val": 4000, "test": 4000}},
 )
@@ -310,6 +350,16 @@ def _typed(obj: Any, name: str, value: Any, item: str) -> Any:
     if isinstance(current, dict) and not isinstance(value, dict):
         raise fail("an object, e.g. {\"k\": 1}")
     return value
+
+
+def for_dataset(preset: Preset, dataset: str, overrides: list[str] | None = None) -> Preset:
+    """``preset`` with ``dataset``'s tuned attack settings (``Preset.dataset_attack``), then the
+    ``--set`` overrides (which win, so a user's own choice is never replaced)."""
+    tuned = preset.dataset_attack.get(dataset) or {}
+    if tuned:
+        preset = replace(preset, eval_attack=replace(preset.eval_attack, **tuned),
+                         train_attack=replace(preset.train_attack, **tuned))
+    return apply_overrides(preset, list(overrides or []))
 
 
 def get_preset(name: str) -> Preset:

@@ -39,6 +39,8 @@ class RunSpec:
     # across threads add in another order, so two thread counts train two different models.
     compute: str | None = None
     model: str = "lanegcn"  # the registered predictor (its code version is model_code_version)
+    # where the limits come from (PhysicalLimits.source); reported, not keyed (the values are)
+    limits_source: str = ""
 
 
 def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None) -> str:
@@ -66,4 +68,6 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
               "success_tau_m": spec.success_tau_m, "eval_batch_size": None}
     if "planning" in preset:  # a non-default lane rule (Preset.to_json leaves the default out)
         result["planning"] = preset["planning"]
+    if "eval_settings" in preset:  # the settings every test attack is evaluated under
+        result["eval_settings"] = preset["eval_settings"]
     return stable_hash(result)

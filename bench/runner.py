@@ -21,12 +21,14 @@ from tqdm.auto import tqdm
 from trajrobust.api import DatasetOptions, ScenarioSet
 from trajrobust.checkpoint import load_or_discard, save_weights
 from trajrobust.datasets.cache import load_split
+from trajrobust.datasets.limits import parse_limits_rule
+from trajrobust.settings import scoped, setting_budget
 from trajrobust.hashing import stable_hash
 from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_attack, summarise_benign
 from trajrobust.model.factory import DEFAULT_MODEL, build_model
 from trajrobust.model.lanegcn import init_seed_everything, num_parameters
 from trajrobust.predictor import DefendedPredictor
-from trajrobust.presets import Preset, apply_overrides, get_preset
+from trajrobust.presets import Preset, for_dataset, get_preset
 from trajrobust.registry import ATTACKS, DATASETS, DEFENSES, MODELS
 from trajrobust.runkey import RunSpec, run_key
 from trajrobust.train import FitContext, read_epoch_logs
@@ -105,7 +107,7 @@ class Runner:
         DATASETS.entry(cfg.dataset)
         MODELS.entry(cfg.model)  # an unknown predictor lists the valid ones
         self.cfg = cfg
-        self.preset: Preset = apply_overrides(get_preset(cfg.preset), cfg.overrides)
+        self.preset: Preset = for_dataset(get_preset(cfg.preset), cfg.dataset, cfg.overrides)
         self.threads = int(cfg.threads or self.preset.torch_threads)
         torch.set_num_threads(self.threads)
         self.device = torch.device(cfg.device)
@@ -123,9 +125,11 @@ class Runner:
         if cfg.dataset == "synthetic" and "synthetic_sizes" in self.preset.extra:
             sizes = self.preset.extra["synthetic_sizes"]
         self.split_names = splits
+        use_reference, percentile = parse_limits_rule(self.preset.limits)
         self.opts = DatasetOptions(root=Path(cfg.root) if cfg.root else None, seed=0,
                                    sizes={splits[0]: sizes["train"], splits[1]: sizes["val"], splits[2]: sizes["test"]},
                                    on_error=cfg.on_error, cache_dir=self.cache_dir,
+                                   limits_percentile=percentile, reference_limits=use_reference,
                                    extra={"num_scales": 6, **self.preset.dataset_options})
         self._sets: dict[str, ScenarioSet] = {}
         self.trained_now: dict[str, Path] = {}  # models trained (not loaded) since run() began
@@ -172,7 +176,7 @@ class Runner:
             model_code_version=MODELS.get(self.cfg.model).code_version,
             defense=defense, defense_config=d.config(), train_attack=ta,
             train_budget=self.preset.train_attack.to_json() if ta != "none" else None,
-            limits=test.limits.as_dict(), label_fraction=self.label_fraction,
+            limits=test.limits.as_dict(), limits_source=test.limits.source, label_fraction=self.label_fraction,
             eval_budget=self.preset.eval_attack.to_json(), success_tau_m=self.cfg.success_tau_m,
             precision="bf16-autocast" if self.cfg.amp and self.device.type == "cuda" else "fp32",
             compute=f"cpu-{self.threads}t" if self.device.type == "cpu" else self.device.type)
@@ -279,11 +283,20 @@ class Runner:
         exports: dict[str, dict[str, np.ndarray]] = {}
         for name in tqdm(test_attacks, desc="test attacks", disable=not self.cfg.progress or len(test_attacks) < 2,
                          leave=False):
-            out = evaluate_attack(predictor, test, name, self.preset.eval_attack, seed=self.cfg.seed,
-                                  tau_m=self.cfg.success_tau_m, planning=self.preset.planning, **ev)
-            attacks[name] = summarise_attack(out.records, name, out.seconds, self.preset.planning)
-            recs.append(out.records)
-            exports[name] = out.arrays
+            for setting in self.preset.eval_settings:  # the default setting, then the paper's
+                key = scoped(name, setting)
+                out = evaluate_attack(predictor, test, name, setting_budget(self.preset.eval_attack, setting),
+                                      seed=self.cfg.seed, tau_m=self.cfg.success_tau_m, planning=self.preset.planning,
+                                      **ev)
+                rec = out.records.assign(attack=key, setting=setting) if len(out.records) else out.records
+                if rec.empty and out.counts.get("usable"):
+                    tqdm.write(f"warning: {key}: no test scenario attacked: {out.counts['over_limits']} of "
+                               f"{out.counts['usable']} benign traces break the limits ({test.limits.source}) and "
+                               f"over_limits={setting_budget(self.preset.eval_attack, setting).over_limits!r} "
+                               f"leaves them out")
+                attacks[key] = summarise_attack(rec, key, out.seconds, self.preset.planning, out.counts)
+                recs.append(rec)
+                exports[key] = out.arrays
         return RunResult(config=self.cfg, model_key=run_key(spec, "model"),
                          result_key=run_key(spec, "result", ",".join(test_attacks)),
                          train_attack=spec.train_attack, benign=summarise_benign(benign_rec), attacks=attacks,

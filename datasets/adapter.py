@@ -4,8 +4,9 @@ A subclass says where a split's files are (:meth:`FileDataset.split_files`), how
 scenarios (a module-level ``parse(path, ctx) -> FileResult`` function, so worker processes can run
 it) and which vehicle tracks feed the physical limits. This class does the rest the same way for
 every dataset: the cache fingerprint over the raw files, the 2-process parse with a progress bar,
-skip/raise on malformed files, unusable counts, and limits from the training split (from the split
-at hand, with a warning, when the root has no training split).
+skip/raise on malformed files, unusable counts, and limits: the adapter's declared reference limits,
+else computed from the whole training split, never from a capped subset (from the split at hand,
+with a warning, when the root has no training split).
 """
 
 from __future__ import annotations
@@ -77,10 +78,11 @@ class FileDataset(Dataset):
         fp.update(self.extra_fingerprint(root))
         return fp
 
-    def _parse(self, root: Path, split: str, opts: DatasetOptions, *, lanes: bool) -> ParseOutcome:
+    def _parse(self, root: Path, split: str, opts: DatasetOptions, *, lanes: bool, capped: bool = True) -> ParseOutcome:
         return parse_files(self.parse_function(), self.files_of(root, split),
                            self.make_context(root, split, opts, lanes=lanes), on_error=opts.on_error,
-                           cap=opts.sizes.get(split), desc=f"{self.name} {split}", init=self.init_function())
+                           cap=opts.sizes.get(split) if capped else None, desc=f"{self.name} {split}",
+                           init=self.init_function())
 
     def _limits_from(self, outcome: ParseOutcome, opts: DatasetOptions, split: str) -> PhysicalLimits:
         if not outcome.tracks:
@@ -92,21 +94,32 @@ class FileDataset(Dataset):
                                          f"{split} ({outcome.files_read} files)")
 
     def limits(self, root: Path, split: str, opts: DatasetOptions, outcome: ParseOutcome) -> PhysicalLimits:
-        """Limits from the training split's vehicle tracks (METHOD.md section 3), cached by its files."""
+        """The declared reference limits, else limits from the *whole* training split's vehicle
+        tracks (METHOD.md section 3), cached by its files. A preset's size cap never enters: the
+        limits describe the dataset, not the subset a preset trains on."""
+        declared = self.declared_limits(opts)
+        if declared is not None:
+            return declared
         train_files = self.split_files(root, self.train_split)
         if not train_files:
             warnings.warn(f"{self.name}: root {root} has no {self.train_split!r} split; physical limits come "
                           f"from split {split!r} instead", UserWarning, stacklevel=3)
-            return self._limits_from(outcome, opts, split)
+            return self._limits_from(self._uncapped(root, split, opts, outcome), opts, split)
         key = {"dataset": self.name, "version": self.version, "percentile": opts.limits_percentile,
-               "cap": opts.sizes.get(self.train_split), "on_error": opts.on_error,
-               "files": fingerprint_files(train_files, root), "extra": self.extra_fingerprint(root)}
+               "on_error": opts.on_error, "files": fingerprint_files(train_files, root),
+               "extra": self.extra_fingerprint(root)}
         if split == self.train_split:
-            compute = lambda: self._limits_from(outcome, opts, split)  # noqa: E731
+            compute = lambda: self._limits_from(self._uncapped(root, split, opts, outcome), opts, split)  # noqa: E731
         else:
             compute = lambda: self._limits_from(  # noqa: E731
-                self._parse(root, self.train_split, opts, lanes=False), opts, self.train_split)
+                self._parse(root, self.train_split, opts, lanes=False, capped=False), opts, self.train_split)
         return limits_cached(Path(opts.cache_dir), self.name, key, compute)
+
+    def _uncapped(self, root: Path, split: str, opts: DatasetOptions, outcome: ParseOutcome) -> ParseOutcome:
+        """``outcome`` when it read every file of ``split``, else the whole split parsed again."""
+        if outcome.files_read == outcome.files_total:
+            return outcome
+        return self._parse(root, split, opts, lanes=False, capped=False)
 
     def build(self, split: str, opts: DatasetOptions) -> ScenarioSet:
         root = self.root_of(opts)

@@ -16,7 +16,10 @@ present at the last observed frame, with validity masks over the 6 history frame
 the file. No map (``lanes=None``). Unusable tracks are counted: non-vehicles, and vehicles never
 present in 12 consecutive frames.
 
-Physical limits: vehicle tracks (types 1 and 2), each run of consecutive frames a track, 0.5 s.
+Physical limits: Zhang et al.'s published ApolloScape constants (:data:`ZHANG_LIMITS`), declared
+as the dataset's reference limits and converted exactly to SI units. With ``Preset.limits`` set
+to a percentile or ``max`` they are computed instead from the training split's vehicle tracks
+(types 1 and 2), each run of consecutive frames a track, 0.5 s.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import numpy as np
 from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.base import DatasetOptions, register_dataset
 from trajrobust.datasets.labels import headway_label, lateral_label
+from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.raw import (DatasetFormatError, FileResult, first_duplicate, list_files, parse_number,
                                      plausible_or_error, row_to_line, text_or_error)
 from trajrobust.datasets.scenario import Scenario
@@ -49,6 +53,12 @@ VEHICLE_TYPES = (1, 2)  # small and big vehicles
 NOT_NEIGHBOUR_TYPE = 5  # "others"
 OBJECT_TYPES = (1, 2, 3, 4, 5)
 SPLIT_TRAIN_BELOW, SPLIT_VAL_BELOW = 70, 85
+#: Zhang et al. (CVPR 2022), AdvTrajectoryPrediction ``prediction/dataset/apolloscape.py``
+#: ``self.bounds``: metres per 0.5 s step, step^2, step^3; fixed, with no per-scenario raise
+ZHANG_PER_STEP = {"scalar_v": 10.539, "linear_a": 4.957, "rotate_a": 0.956, "linear_aa": 8.418, "rotate_aa": 1.577}
+ZHANG_LIMITS = PhysicalLimits.from_per_step(
+    ZHANG_PER_STEP, DT_S, source="reference: Zhang et al. 2022 ApolloScape constants (AdvTrajectoryPrediction "
+                                 "prediction/dataset/apolloscape.py), per 0.5 s step converted to SI")
 
 
 def split_of(file_name: str) -> str:
@@ -198,6 +208,7 @@ class ApolloScape(FileDataset):
     t_fut = T_FUT
     splits = ("train", "val", "test")
     layout = "<root>/prediction_train/result_<n>_<m>_frame.txt (split into train/val/test by file name hash)"
+    reference_limits = ZHANG_LIMITS
 
     def split_files(self, root: Path, split: str) -> list[Path]:
         return [p for p in list_files(root / "prediction_train", "*.txt") if split_of(p.name) == split]

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from trajrobust.datasets.limits import PhysicalLimits
+from trajrobust.datasets.limits import DEFAULT_PERCENTILE, PhysicalLimits
 from trajrobust.datasets.scenario import Scenario
 from trajrobust.registry import DATASETS, registration_decorator
 
@@ -34,7 +34,10 @@ class DatasetOptions:
     seed: int = 0
     sizes: dict[str, int | None] = field(default_factory=dict)
     on_error: str = "raise"  # "raise" | "skip"
-    limits_percentile: float | None = None  # None = maxima (Zhang); e.g. 99.9
+    # the computed limits' per-frame percentile (None = the maximum, Zhang's get_physical_constraints)
+    limits_percentile: float | None = DEFAULT_PERCENTILE
+    # use the adapter's published reference limits where it declares them (Dataset.reference_limits)
+    reference_limits: bool = True
     cache_dir: Path = Path(".trajrobust_cache")
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -68,6 +71,13 @@ class Dataset(ABC):
     t_hist: ClassVar[int]
     t_fut: ClassVar[int]
     splits: ClassVar[tuple[str, ...]] = ("train", "val", "test")
+    #: published limits with their source (e.g. Zhang et al.'s constants for ApolloScape); None =
+    #: computed from the training split by the percentile rule (trajrobust.datasets.limits)
+    reference_limits: ClassVar[PhysicalLimits | None] = None
+
+    def declared_limits(self, opts: DatasetOptions) -> PhysicalLimits | None:
+        """The reference limits when the dataset declares them and ``opts`` asks for them."""
+        return self.reference_limits if opts.reference_limits else None
 
     @abstractmethod
     def fingerprint(self, split: str, opts: DatasetOptions) -> dict[str, Any]:

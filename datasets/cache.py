@@ -29,7 +29,8 @@ def split_cache_key(name: str, split: str, opts: DatasetOptions) -> str:
     return stable_hash({
         "dataset": name, "version": ds.version, "split": split, "seed": opts.seed,
         "size": opts.sizes.get(split), "sizes": opts.sizes, "on_error": opts.on_error,
-        "limits_percentile": opts.limits_percentile, "extra": opts.extra,
+        "limits_percentile": opts.limits_percentile, "reference_limits": opts.reference_limits,
+        "extra": opts.extra,
         "fingerprint": ds.fingerprint(split, opts),
     })
 

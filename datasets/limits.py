@@ -1,9 +1,14 @@
-"""Physical limits of vehicle motion, per dataset (METHOD.md section 3).
+"""Physical limits of vehicle motion, per dataset (METHOD.md section 3; README, "Physical limits").
 
-Computed by each dataset from its training split's vehicle tracks (history + future) as maxima of
-finite differences, in SI units with each track's own time step. The same finite-difference rule
-is used by the attack's feasibility check (``trajrobust.attacks.feasibility``), so both live on
-:func:`motion_profile`.
+Where a dataset adapter declares published reference limits (``Dataset.reference_limits``:
+ApolloScape declares Zhang et al.'s five constants, exactly), those are the limits. Every other
+dataset computes them from its whole training split's vehicle tracks (history + future) with one
+rule: the :data:`DEFAULT_PERCENTILE` th percentile of each per-frame finite-difference quantity,
+in SI units with each track's own time step. The percentile is the one that, applied to
+ApolloScape's training files, lands closest to Zhang's constants (``scripts/limits_calibration.py``).
+The maximum (Zhang's ``get_physical_constraints``) stays as an option. The same finite-difference
+rule is used by the attack's feasibility check (``trajrobust.attacks.feasibility``), so both live
+on :func:`motion_profile`.
 """
 
 from __future__ import annotations
@@ -13,6 +18,16 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 LIMIT_NAMES = ("speed", "lon_acc", "lat_acc", "lon_jerk", "lat_jerk")
+#: Zhang et al.'s names of the same quantities (``get_metrics``), per time step, step^2, step^3
+ZHANG_NAMES = ("scalar_v", "linear_a", "rotate_a", "linear_aa", "rotate_aa")
+#: The per-frame percentile of the computed rule: over ApolloScape's training split (32 files,
+#: 14-16 k frames per quantity) p98.7 puts every quantity within 0.81x-1.23x of Zhang's constant,
+#: the smallest largest deviation of the 0.1-steps from p97 to p99.5 (README, "Physical limits")
+DEFAULT_PERCENTILE = 98.7
+#: ``Preset.limits`` values: "reference" (a dataset's published limits where it declares them,
+#: else the percentile rule), "p<N>" (the N-th percentile, computed, even where a reference
+#: exists), "max" (the maximum, computed)
+LIMIT_RULE_HELP = "reference | p<percentile> (e.g. p99) | max"
 
 
 @dataclass(frozen=True)
@@ -45,6 +60,35 @@ class PhysicalLimits:
     def as_array(self) -> np.ndarray:
         return np.array([getattr(self, k) for k in LIMIT_NAMES], np.float64)
 
+    @classmethod
+    def from_per_step(cls, per_step: dict[str, float], dt: float, source: str) -> "PhysicalLimits":
+        """Limits given as Zhang's code gives them (metres per step, step^2, step^3 under his names,
+        :data:`ZHANG_NAMES`), converted exactly to SI units for a time step of ``dt`` seconds."""
+        missing = [k for k in ZHANG_NAMES if k not in per_step]
+        if missing:
+            raise ValueError(f"per-step limits ({source}) lack {', '.join(missing)}")
+        power = (1, 2, 2, 3, 3)
+        return cls(**{k: float(per_step[z]) / float(dt) ** p for k, z, p in zip(LIMIT_NAMES, ZHANG_NAMES, power)},
+                   source=source)
+
+
+def parse_limits_rule(rule: str) -> tuple[bool, float | None]:
+    """``Preset.limits`` -> (use a dataset's reference limits where declared, percentile or None
+    for the maximum). Raises ValueError naming the valid forms."""
+    text = str(rule).strip()
+    if text == "reference":
+        return True, DEFAULT_PERCENTILE
+    if text == "max":
+        return False, None
+    if text.startswith("p"):
+        try:
+            pct = float(text[1:])
+        except ValueError:
+            pct = float("nan")
+        if 0 < pct <= 100:
+            return False, pct
+    raise ValueError(f"limits rule {rule!r} is not one of: {LIMIT_RULE_HELP} (a percentile in (0, 100])")
+
 
 def motion_profile(xy: np.ndarray, dt: float | np.ndarray) -> dict[str, np.ndarray]:
     """Finite-difference magnitudes of a track (..., T, 2), as Zhang's ``get_metrics``.
@@ -72,6 +116,13 @@ def motion_profile(xy: np.ndarray, dt: float | np.ndarray) -> dict[str, np.ndarr
         "lon_jerk": np.abs((uj * j).sum(-1)),
         "lat_jerk": np.abs((rj * j).sum(-1)),
     }
+
+
+def trace_over_limits(xy: np.ndarray, dt: float, limits: PhysicalLimits) -> bool:
+    """Whether a trace (T, 2) breaks one of ``limits`` anywhere (float64, the rule of
+    :func:`motion_profile`); a trace of fewer than 2 frames breaks nothing."""
+    prof = motion_profile(np.asarray(xy, np.float64), float(dt))
+    return any(bool((prof[k] > getattr(limits, k)).any()) for k in LIMIT_NAMES)
 
 
 def limits_from_tracks(tracks: list[np.ndarray], dts: list[float] | np.ndarray, *, percentile: float | None = None,

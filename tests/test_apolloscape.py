@@ -76,8 +76,10 @@ def test_real_sample_counts_unusable_tracks(tmp_path):
     for t in (3, 4):
         assert un[f"track not a vehicle (object_type {t})"] == sum(1 for v in types.values() if v == t)
     assert un["file with no usable window"] == 1
-    # limits: vehicle runs of >= 4 consecutive frames, 0.5 s apart
-    assert np.isfinite(s.limits.as_array()).all() and "9 vehicle tracks" in s.limits.source
+    # limits: Zhang's constants by default; computed: vehicle runs of >= 4 consecutive frames, 0.5 s apart
+    assert s.limits == ap.ZHANG_LIMITS
+    computed = load_split("apolloscape", "train", opts(root, tmp_path, reference_limits=False))
+    assert np.isfinite(computed.limits.as_array()).all() and "9 vehicle tracks" in computed.limits.source
 
 
 def test_real_sample_windows_with_shorter_protocol(tmp_path, monkeypatch):
@@ -141,8 +143,10 @@ def test_limits_warning_without_train_split(tmp_path):
     root = tmp_path / "apollo"
     fx.write_apollo_txt(root / "prediction_train" / name_in("val"), fx.apollo_rows(np.random.default_rng(2)))
     with pytest.warns(UserWarning, match="no 'train' split; physical limits come from split 'val'"):
-        s = load_split("apolloscape", "val", opts(root, tmp_path))
+        s = load_split("apolloscape", "val", opts(root, tmp_path, reference_limits=False))
     assert len(s) > 0
+    # the declared reference limits need no training split
+    assert load_split("apolloscape", "val", opts(root, tmp_path)).limits == ap.ZHANG_LIMITS
     with pytest.raises(FileNotFoundError, match="no files for split 'train'"):
         load_split("apolloscape", "train", opts(root, tmp_path))
 

@@ -237,12 +237,15 @@ def test_limits_from_train_split_for_val(tmp_path):
         warnings.simplefilter("error")  # no "no training split" warning
         val = load_split("argoverse2", "val", o)
     assert val.limits == train.limits and "train" in val.limits.source
-    # limits = maxima over the scored/focal vehicle tracks of train, at 0.1 s
-    from trajrobust.datasets.limits import limits_from_tracks
+    # limits = the percentile rule over the scored/focal vehicle tracks of train, at 0.1 s
+    from trajrobust.datasets.limits import DEFAULT_PERCENTILE, limits_from_tracks
     tracks = []
     for p in a2.Argoverse2().split_files(root, "train"):
         tracks += a2._limit_tracks(a2.read_tracks(p))[0]
-    assert train.limits.as_dict() == limits_from_tracks(tracks, [0.1] * len(tracks)).as_dict()
+    assert train.limits.as_dict() == limits_from_tracks(tracks, [0.1] * len(tracks),
+                                                        percentile=DEFAULT_PERCENTILE).as_dict()
+    mx = load_split("argoverse2", "val", opts(root, tmp_path, limits_percentile=None)).limits
+    assert mx.as_dict() == limits_from_tracks(tracks, [0.1] * len(tracks)).as_dict()
     o99 = opts(root, tmp_path, limits_percentile=50.0)
     assert load_split("argoverse2", "val", o99).limits.speed < train.limits.speed
 

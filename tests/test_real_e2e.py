@@ -38,10 +38,12 @@ def test_bench_run_on_fixture_roots(tmp_path, capsys, dataset, make):
     root = make(tmp_path / "root")
     rc = main(["run", "--dataset", dataset, "--root", str(root), "--defense", "original", "--test-attack", "all",
                "--preset", "smoke", "--cache-dir", str(tmp_path / "cache"), "--no-track", "--quiet",
-               "--export", str(tmp_path / "exp")])
+               # a fixture's few training tracks give limits most of its test traces break (the
+               # default rule leaves those out): raise them per scenario so the pipeline is attacked
+               "--set", "eval_attack.over_limits=raise", "--export", str(tmp_path / "exp")])
     out = capsys.readouterr()
     assert rc == 0, out.err
-    assert f"dataset={dataset}" in out.out and "Attacked" in out.out
+    assert f"dataset={dataset}" in out.out and "Attacked" in out.out and "over_limits='raise'" in out.out
     z = np.load(tmp_path / "exp" / "lateral.npz", allow_pickle=False)
     assert len(z["scenario_id"]) > 0
     assert np.linalg.norm(z["adv_hist"] - z["hist"], axis=-1).max() <= 1.0 + 1e-6

@@ -161,8 +161,9 @@ def test_neighbour_tracks_are_partial(built):
 
 def test_physics_is_plausible(built):
     tracks = np.stack([np.concatenate([s.hist_xy_m, s.fut_xy_m]) for s in built.scenarios])
-    # the motion itself (a 7-frame moving average removes the 5 cm tracker jitter) is gentle
-    kernel = np.ones(7) / 7
+    # the motion itself (an 11-frame moving average removes the 10 cm along-track tracker jitter,
+    # docs/NOISE.md) is gentle
+    kernel = np.ones(11) / 11
     smooth = np.stack([np.stack([np.convolve(t[:, k], kernel, mode="valid") for k in range(2)], -1) for t in tracks])
     prof = motion_profile(smooth, 0.1)
     assert prof["speed"].max() < 35.0
@@ -223,8 +224,10 @@ def test_every_split_carries_the_train_limits():
     train = ds.build("train", opts)
     ds_module._LIMITS.clear()  # val/test regenerate the train scenes' tracks instead of reusing them
     assert ds.build("val", opts).limits == train.limits == ds.build("test", opts).limits
-    pct = DatasetOptions(seed=5, sizes={"train": 20, "val": 6}, limits_percentile=99.0)
+    pct = DatasetOptions(seed=5, sizes={"train": 20, "val": 6}, limits_percentile=90.0)
     assert ds.build("val", pct).limits.speed < train.limits.speed
+    assert ds.build("val", DatasetOptions(seed=5, sizes={"train": 20, "val": 6}, limits_percentile=None)
+                    ).limits.speed > train.limits.speed  # the maximum
 
 
 def test_cache_round_trip(tmp_path):
@@ -262,3 +265,19 @@ def test_lane_changes_take_free_gaps():
                     closest = min(closest, float(d[same].min()))
     assert starts > 30  # the check means something only if lanes are changed
     assert closest > 4.0
+
+
+def test_tracker_noise_matches_its_calibration_targets():
+    """The noisy tracks' median |jerk| against the real-track targets in scenes.py (docs/NOISE.md):
+    ApolloScape's at 2 Hz (every 5th frame; the calibration target) and the Argoverse 1 sample's
+    tracked vehicles at 10 Hz (one scenario: a looser check). The old isotropic 5 cm jitter fails
+    the 2 Hz longitudinal check (0.52x); millimetre jitter fails every one."""
+    from trajrobust.datasets.synthetic import scenes
+
+    tracks = np.stack(generator.track_sample(0, "train", 64))
+    assert len(tracks) > 1000
+    for sub, dt, target, factor in ((5, 0.5, scenes.NOISE_TARGET_2HZ, 1.2), (1, 0.1, scenes.NOISE_TARGET_10HZ, 1.5)):
+        prof = motion_profile(tracks[:, ::sub], dt)
+        for k, want in target.items():
+            got = float(np.median(prof[k]))
+            assert want / factor < got < want * factor, (k, dt, got, want)

@@ -25,17 +25,27 @@ from trajrobust.presets import ModelConfig
 
 MODEL_CODE_VERSION = "lanegcn-1"  # bump when a change alters results: it is part of the run key
 FRAME_MIN_DISP_M = 0.5
+#: frames whose first-to-last displacement gives the frame's heading (5: ours, the default; 2:
+#: LaneGCN's own rule, the last single displacement ``ctrs[19] - ctrs[18]``). Read by
+#: :class:`LaneGCN` when no ``frame_frames`` is given; a study that changes it must train and cache
+#: its models apart (it is not part of the run key), as ``scripts/frame_study.py`` does.
+FRAME_FRAMES = 5
 
 
-def frame_from_history(hist: torch.Tensor, heading: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def frame_from_history(hist: torch.Tensor, heading: torch.Tensor,
+                       frames: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
     """Differentiable frame (origin (B,2), unit heading (B,2)) from the target history.
 
-    The displacement over the last 5 frames where it is longer than 0.5 m, otherwise the
+    The displacement over the last ``frames`` frames (default 5) where it is longer than 0.5 m
+    (scaled by ``(frames - 1) / 4`` for another ``frames``: the same speed), otherwise the
     dataset heading, otherwise the whole-history displacement, otherwise +x (the same rule as
     ``trajrobust.datasets.scenario.frame_heading``).
     """
+    if frames < 2:
+        raise ValueError(f"the frame's heading needs at least 2 frames, got {frames}")
+    min_disp = FRAME_MIN_DISP_M if frames == 5 else FRAME_MIN_DISP_M * (frames - 1) / 4
     origin = hist[:, -1]
-    span = hist[:, -1] - hist[:, max(0, hist.shape[1] - 5)]
+    span = hist[:, -1] - hist[:, max(0, hist.shape[1] - frames)]
     whole = hist[:, -1] - hist[:, 0]
     n_span = span.norm(dim=-1, keepdim=True)
     n_whole = whole.norm(dim=-1, keepdim=True)
@@ -44,7 +54,7 @@ def frame_from_history(hist: torch.Tensor, heading: torch.Tensor) -> tuple[torch
     fallback = torch.where(head_ok, torch.nan_to_num(head_vec),
                            torch.where(n_whole > 1e-3, whole / n_whole.clamp_min(1e-9),
                                        torch.tensor([1.0, 0.0], dtype=hist.dtype, device=hist.device)))
-    u = torch.where(n_span > FRAME_MIN_DISP_M, span / n_span.clamp_min(1e-9), fallback)
+    u = torch.where(n_span > min_disp, span / n_span.clamp_min(1e-9), fallback)
     return origin, u
 
 
@@ -156,9 +166,11 @@ class LaneGCN(Model):
     code_version = MODEL_CODE_VERSION
     uses_map = True
 
-    def __init__(self, cfg: ModelConfig, t_hist: int, t_fut: int):
+    def __init__(self, cfg: ModelConfig, t_hist: int, t_fut: int, frame_frames: int | None = None):
         super().__init__()
         self.cfg, self.t_hist, self.t_fut = cfg, t_hist, t_fut
+        # the frame's heading rule (frame_from_history); None: the module's FRAME_FRAMES (5)
+        self.frame_frames = int(FRAME_FRAMES if frame_frames is None else frame_frames)
         self.feature_dim = cfg.width  # SSAT's head sits on the target's feature after A2A
         self.relations = [f"pre{k}" for k in range(cfg.num_scales)] + \
             [f"suc{k}" for k in range(cfg.num_scales)] + ["left", "right"]
@@ -172,11 +184,15 @@ class LaneGCN(Model):
         self.head = PredHead(w, cfg.num_modes, t_fut, cfg.cumulative_output)
 
     # -- feature extractor F (SSAT's terminology) ----------------------------------------------
-    def features(self, batch: Batch, hist: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple]:
-        """Per-target feature after actor-actor fusion (B, width) and the frame (origin, u)."""
+    def features(self, batch: Batch, hist: torch.Tensor | None = None,
+                 frame: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, tuple]:
+        """Per-target feature after actor-actor fusion (B, width) and the frame (origin, u).
+
+        ``frame``: use this (origin, u) instead of the frame of ``hist`` (a study of the frame's
+        part in an attack, ``scripts/frame_study.py``); None, the default: the frame of ``hist``."""
         hist = batch.hist if hist is None else hist
         b, th = hist.shape[:2]
-        origin, u = frame_from_history(hist, batch.heading)
+        origin, u = frame_from_history(hist, batch.heading, self.frame_frames) if frame is None else frame
         # actors: target first, then neighbours, all in the target's frame
         pos = torch.cat([hist[:, None], batch.nbr_hist.to(hist.dtype)], dim=1)  # (B, A, Th, 2)
         valid = torch.cat([torch.ones(b, 1, th, dtype=torch.bool, device=hist.device), batch.nbr_valid], dim=1)  # (B, A, Th)

@@ -94,7 +94,12 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
         "threat_model": {"eps_m": budget.get("eps_m"), "feasibility": budget.get("feasibility"),
                          "limits": spec.get("limits"), "optimizer": budget.get("optimizer"),
                          "iterations": budget.get("iterations"), "restarts": budget.get("restarts"),
-                         "subset": budget.get("subset"), "success_tau_m": spec.get("success_tau_m")},
+                         "subset": budget.get("subset"), "success_tau_m": spec.get("success_tau_m"),
+                         # what runs from before the evaluation settings did not log is left out
+                         **({"setting": "default", "over_limits": budget["over_limits"],
+                             "limits_source": spec.get("limits_source") or None,
+                             "also_evaluated": [x for x in preset.get("eval_settings") or [] if x != "default"]}
+                            if "over_limits" in budget else {})},
         "run_ids": [str(r) for r in cells["run_id"]],
         # for links to the runs on a tracking server (bench leaderboard --site --mlflow-url)
         "experiment_id": _one(cells.get("experiment_id")),

@@ -53,26 +53,30 @@ def compare_dirs(expected: Path, actual: Path, tol: float) -> list[str]:
                 json.loads(p.read_text())
             except json.JSONDecodeError as exc:
                 problems.append(f"{name}: malformed JSON ({exc})")
-    for exp in sorted(expected.glob("*.csv")):
-        act = actual / exp.name
+    # the default setting's CSVs and those of every other evaluation setting (DIR/<setting>/)
+    for exp in sorted([*expected.glob("*.csv"), *expected.glob("*/*.csv")]):
+        if exp.parent.name in ("runs", "leaderboard"):
+            continue
+        name = str(exp.relative_to(expected))
+        act = actual / name
         if not act.exists():
-            problems.append(f"{exp.name}: committed but not regenerated")
+            problems.append(f"{name}: committed but not regenerated")
             continue
         a_rows, e_rows = _cells(act), _cells(exp)
         if len(a_rows) != len(e_rows):
-            problems.append(f"{exp.name}: {len(a_rows)} rows regenerated, {len(e_rows)} committed")
+            problems.append(f"{name}: {len(a_rows)} rows regenerated, {len(e_rows)} committed")
             continue
         for r, (ea, aa) in enumerate(zip(e_rows, a_rows), start=1):
             if len(ea) != len(aa):
-                problems.append(f"{exp.name} row {r}: {len(aa)} columns regenerated, {len(ea)} committed")
+                problems.append(f"{name} row {r}: {len(aa)} columns regenerated, {len(ea)} committed")
                 continue
             for c, (ev, av) in enumerate(zip(ea, aa), start=1):
                 en, an = _num(ev), _num(av)
                 if en is None or an is None:
                     if ev != av:
-                        problems.append(f"{exp.name} row {r} col {c}: {av!r} regenerated, {ev!r} committed")
+                        problems.append(f"{name} row {r} col {c}: {av!r} regenerated, {ev!r} committed")
                 elif not (math.isnan(en) and math.isnan(an)) and abs(en - an) > tol:
-                    problems.append(f"{exp.name} row {r} col {c}: {an} regenerated, {en} committed "
+                    problems.append(f"{name} row {r} col {c}: {an} regenerated, {en} committed "
                                     f"(|diff| {abs(en - an):.3g} > {tol})")
     return problems
 

@@ -118,7 +118,7 @@ def fig2(data: ReportData, out: Path) -> list[Path]:
     if handles:
         fig.legend(handles, labels, loc="lower center", ncol=5, fontsize=8, frameon=False)
     fig.suptitle("Figure 2: benign vs adversarial history (top, zoomed) and the predictions they cause "
-                 "(bottom); original model", fontsize=11)
+                 "(bottom); original model" + _setting_suffix(data), fontsize=11)
     fig.tight_layout(rect=(0, 0.04, 1, 0.96))
     png = out / "fig2.png"
     _save(fig, png)
@@ -207,7 +207,7 @@ def fig3(data: ReportData, out: Path) -> list[Path]:
             ax.axhline(0, color="black", lw=0.5)
             ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    fig.suptitle("Figure 3: Original / Standard AT / SSAT under each test attack", fontsize=11)
+    fig.suptitle("Figure 3: Original / Standard AT / SSAT under each test attack" + _setting_suffix(data), fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     png = out / "fig3.png"
     _save(fig, png)
@@ -300,3 +300,11 @@ def write_figures(data: ReportData, out: str | Path) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     return fig2(data, out) + fig3(data, out) + fig_mixup(data, out)
+
+
+def _setting_suffix(data: ReportData) -> str:
+    """``; default setting`` where the runs name their evaluation setting (earlier runs: nothing,
+    so their figures rebuild byte for byte)."""
+    from trajrobust.tracking.tables import threat_model_note
+
+    return f"; {data.setting} setting" if threat_model_note(data) else ""

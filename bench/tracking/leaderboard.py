@@ -215,8 +215,32 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
                 "card": card_for(data, ds, d),
             })
         _attach_audits(data, ds, group)
+        if "paper" in data.settings():
+            _attach_setting(data.for_setting("paper"), ds, group)
         entries += rank_group(group)
     return entries
+
+
+PAPER_SETTING_NOTE = ("the same cells under the paper setting (Zhang et al.'s optimiser, fixed limits, "
+                      "trajrobust.settings): shown beside, not ranked by")
+
+
+def _attach_setting(view: ReportData, ds: str, group: list[dict[str, Any]]) -> None:
+    """Each entry's robust error and mitigation under another evaluation setting (``view``)."""
+    seeds = view.seeds(ds)
+    re_seed = {}
+    for e in group:
+        cols = [per_seed(view, ds, e["defense"], table2_metric(col)) for _, col in COLUMNS[:3]]
+        re_seed[e["defense"]] = {s: (None if any(c[s] is None for c in cols) else float(np.mean([c[s] for c in cols])))
+                                 for s in seeds}
+    orig = re_seed.get("original", {})
+    for e in group:
+        mine = re_seed[e["defense"]]
+        mit = {s: (None if mine[s] is None or orig.get(s) in (None, 0.0) else 100.0 * (1.0 - mine[s] / orig[s]))
+               for s in seeds}
+        e[f"{view.setting}_setting"] = {"robust_error": _stat_json(Stat.of(mine.values())),
+                                        "mitigation_pct": _stat_json(Stat.of(mit.values())),
+                                        "what": PAPER_SETTING_NOTE}
 
 
 def _planning(data: ReportData, ds: str, defense: str) -> dict[str, dict[str, Any]]:
@@ -323,8 +347,15 @@ HEADER = ["Rank", "Defense", "Worst-case robust error (audit, m)", "Masking flag
           "Benign ADE (attacked subset)", "Paper: robust error", "Paper: mitigation (%)"]
 
 
+def _header(entries: list[dict[str, Any]]) -> list[str]:
+    if any(e.get("paper_setting") for e in entries):
+        return HEADER[:6] + ["Robust error, paper setting (m)", "Mitigation, paper setting (%)"] + HEADER[6:]
+    return HEADER
+
+
 def _rows(entries: list[dict[str, Any]]) -> list[list[str]]:
     rows = []
+    paper = any(e.get("paper_setting") for e in entries)
     for e in entries:
         m, rep = e["metrics"], e["reported"] or {}
         ra = e.get("rank_added_error")
@@ -338,6 +369,11 @@ def _rows(entries: list[dict[str, Any]]) -> list[list[str]]:
                      _num(m["longitudinal_attack"]["mean"]), _num(m["benign_ade"]["mean"]),
                      _num(e["benign_ade_attacked_subset"]["mean"]),
                      _num(rep.get("robust_error")), _num(rep.get("mitigation_pct"), 1)])
+        if paper:
+            ps = e.get("paper_setting") or {}
+            rows[-1][6:6] = [_num((ps.get("robust_error") or {}).get("mean")),
+                             _num((ps.get("mitigation_pct") or {}).get("mean"), 1)
+                             if e["defense"] != "original" else "(reference)"]
     return rows
 
 
@@ -356,8 +392,9 @@ def render_markdown(entries: list[dict[str, Any]], provenance: str = "") -> str:
     out = ["# Leaderboard", "", NOTE, ""]
     for ds in dict.fromkeys(e["dataset"] for e in entries):
         group = [e for e in entries if e["dataset"] == ds]
-        out += [f"## {ds} (preset {group[0]['preset']})", "", "| " + " | ".join(HEADER) + " |",
-                "|" + "---|" * len(HEADER)]
+        header = _header(group)
+        out += [f"## {ds} (preset {group[0]['preset']})", "", "| " + " | ".join(header) + " |",
+                "|" + "---|" * len(header)]
         out += ["| " + " | ".join(r) + " |" for r in _rows(group)]
         out.append("")
     if not entries:
@@ -379,7 +416,7 @@ def render_html(entries: list[dict[str, Any]], provenance: str = "") -> str:
     for ds in dict.fromkeys(e["dataset"] for e in entries):
         group = [e for e in entries if e["dataset"] == ds]
         parts.append(f"<h2>{html.escape(ds)} (preset {html.escape(group[0]['preset'])})</h2>")
-        head = "".join(f"<th>{html.escape(h)}</th>" for h in HEADER)
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in _header(group))
         parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>")
         for e, r in zip(group, _rows(group)):
             cls = ' class="orig"' if e["defense"] == "original" else ""
@@ -411,7 +448,8 @@ def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance
 
 
 #: threat-model fields two cards must share to be ranked together (bench leaderboard --add)
-COMPARABLE = ("eps_m", "feasibility", "limits", "optimizer", "iterations", "restarts", "subset", "success_tau_m")
+COMPARABLE = ("eps_m", "feasibility", "limits", "optimizer", "iterations", "restarts", "subset", "success_tau_m",
+              "setting", "over_limits", "limits_source", "also_evaluated")
 
 
 def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[str, bytes] | None = None) -> list[Path]:

@@ -19,6 +19,12 @@ Metrics (``<attack>`` is a registered attack name, e.g. ``ade``, ``lateral``, ``
 ``v1/<attack>/effective_deviation_m``  mean over scenarios of mean_t ||theta * delta_t||
 ``v1/<attack>/seconds``                wall time of the attack; ``.../seconds_per_scenario``
 ``v1/<attack>/scenarios``              number of attacked scenarios
+``v1/<attack>/scenarios_over_limits``  of the test split's scenarios, how many benign traces (history
+                                       joined to the whole future under the joined rule) already break
+                                       the limits
+``v1/<attack>/scenarios_unattacked``   of the test split's scenarios, how many were left out of the
+                                       attack's draw (the over-limit ones under ``over_limits =
+                                       "exclude"``; 0 under the other rules)
 ``v1/<attack>/lane_invasion_<h>``      share of the attacked scenarios whose attacked top-1 prediction
                                        at horizon ``<h>`` (``1s 2s 3s``) leaves the benign prediction's
                                        lane by more than 0.3 m laterally (:mod:`trajrobust.planning`);
@@ -75,7 +81,7 @@ EXPORT_SEED = 0
 
 ATTACK_METRICS = ("ade", "fde", "lateral", "longitudinal", "min_ade", "miss")
 ATTACK_EXTRAS = ("attack_metric", "benign_attack_metric", "success_rate", "limited_share", "effective_deviation_m",
-                 "seconds", "seconds_per_scenario", "scenarios")
+                 "seconds", "seconds_per_scenario", "scenarios", "scenarios_over_limits", "scenarios_unattacked")
 BENIGN_METRICS = ("ade", "fde", "lateral", "longitudinal", "min_ade", "min_fde", "miss", "cv_ade", "cv_fde",
                   "ade_over_cv", "min_ade_over_cv", "scenarios")
 #: the planning rates' names (trajrobust.planning.COLUMNS with a horizon, and their measured shares)
@@ -163,7 +169,9 @@ def result_metrics(benign: dict[str, dict[str, Any]], attacks: dict[str, dict[st
                             ("effective_deviation_m", "effective_deviation_m"),
                             ("seconds_per_scenario", "seconds_per_scenario"), ("scenarios", "scenarios"),
                             ("seconds", "seconds"), ("attack_metric", "attack_metric"),
-                            ("benign_attack_metric", "benign_attack_metric")):
+                            ("benign_attack_metric", "benign_attack_metric"),
+                            ("scenarios_over_limits", "scenarios_over_limits"),
+                            ("scenarios_unattacked", "scenarios_unattacked")):
             if key in a:
                 out[attack_metric(name, metric)] = float(a[key])
         for key, value in a.items():

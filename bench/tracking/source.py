@@ -179,7 +179,7 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     blobs: dict[str, bytes] = {"runs.parquet": _parquet_bytes(every)}
     layouts: dict[tuple[str, ...], list[tuple[str, pd.DataFrame]]] = {}
     for run_id in map(str, runs["run_id"]):
-        rec = data.records(run_id)
+        rec = data.source.records(run_id)  # every setting's rows, not the view's
         layout = tuple(f"{c}:{rec[c].dtype}" for c in rec.columns)
         layouts.setdefault(layout, []).append((run_id, rec.assign(run_id=run_id)))
     record_files: dict[str, str] = {}

@@ -418,6 +418,9 @@ def run_params(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, mo
             "train_attack": spec.train_attack, "test_attacks": ",".join(test_attacks) or "none",
             "model": getattr(spec, "model", "lanegcn"), "result_key": result_key, "model_key": model_key, "label_fraction": str(spec.label_fraction),
             "success_tau_m": str(spec.success_tau_m), "device": str(cfg.device),
+            "limits_source": str(getattr(spec, "limits_source", "") or "unknown"),
+            "over_limits": str((spec.eval_budget or {}).get("over_limits", "raise")),
+            "eval_settings": ",".join((spec.preset or {}).get("eval_settings") or ["default"]),
             # non-default --option values of the cell's defense: tables report the default ("{}") only
             "defense_options": json.dumps(dict(getattr(cfg, "defense_options", None) or {}), sort_keys=True)}
 
@@ -687,7 +690,10 @@ def log_run(result: Any, tracking_uri: str | None = None, epoch_log: list[dict[s
     uri = resolve_uri(tracking_uri)
     spec = result.spec
     exp = ensure_experiment(uri, spec.dataset)
-    run_id = start_cell_run(uri, exp, spec, result.config, list(result.attacks), result.result_key, result.model_key)
+    from trajrobust.settings import split_scoped
+
+    tested = list(dict.fromkeys(split_scoped(a)[1] for a in result.attacks))  # registered names, not scopes
+    run_id = start_cell_run(uri, exp, spec, result.config, tested, result.result_key, result.model_key)
     try:
         finish_run(uri, run_id, result, epoch_log)
     except BaseException as exc:

@@ -118,7 +118,37 @@ class ReportData:
     model: str = "lanegcn"  # the predictor whose cells these are
     # Table 1's other predictors: model -> its ReportData (the same preset and source)
     other_models: dict[str, "ReportData"] = field(default_factory=dict)
+    # the evaluation setting whose attacked numbers this view reads (trajrobust.settings): the
+    # default setting's metrics are v1/<attack>/..., another's v1/<setting>.<attack>/...
+    setting: str = "default"
     _records: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+    def settings(self) -> list[str]:
+        """The evaluation settings the cells hold numbers for (``default`` always)."""
+        from trajrobust.settings import EVAL_SETTINGS, split_scoped
+
+        found = {"default"}
+        for col in self.cells.columns:
+            parts = str(col).split("/")
+            if len(parts) == 3 and parts[0] == S.SCHEMA:
+                found.add(split_scoped(parts[1])[0])
+        return [s for s in EVAL_SETTINGS if s in found]
+
+    def for_setting(self, setting: str) -> "ReportData":
+        """The same cells read under ``setting`` (its attacked metrics and records)."""
+        from dataclasses import replace as _replace
+
+        others = {m: d.for_setting(setting) for m, d in self.other_models.items()}
+        return _replace(self, setting=setting, other_models=others, _records={})
+
+    def _scoped(self, metric: str) -> str:
+        """``metric`` as this view's setting names it (benign, run and train scopes are shared)."""
+        if self.setting == "default":
+            return metric
+        parts = metric.split("/")
+        if len(parts) != 3 or parts[1] in S.RESERVED_SCOPES or parts[1].startswith(("benign.", "train.")):
+            return metric
+        return f"{parts[0]}/{self.setting}.{parts[1]}/{parts[2]}"
 
     @property
     def datasets(self) -> list[str]:
@@ -145,6 +175,7 @@ class ReportData:
                        for i, r in enumerate(self.cells[["dataset", "defense", "train_attack", "seed"]].itertuples())}
 
     def value(self, dataset: str, defense: str, train_attack: str, seed: int, metric: str) -> float | None:
+        metric = self._scoped(metric)
         row = self._row(dataset, defense, train_attack, seed)
         if row is None or metric not in row.index:
             return None
@@ -166,8 +197,19 @@ class ReportData:
         return None
 
     def records(self, run_id: str) -> pd.DataFrame:
+        """The run's records under this view's setting: benign rows and this setting's attack rows,
+        the attack named without its setting prefix."""
         if run_id not in self._records:
-            self._records[run_id] = self.source.records(run_id)
+            rec = self.source.records(run_id)
+            if "setting" in rec.columns and len(rec):
+                from trajrobust.settings import split_scoped
+
+                parsed = [split_scoped(str(a)) for a in rec["attack"]]
+                keep = np.array([a == "none" or s_ == self.setting for (s_, _), a in zip(parsed, rec["attack"])])
+                rec = rec[keep].copy()
+                rec["attack"] = [a if a == "none" else split_scoped(str(a))[1] for a in rec["attack"]]
+                rec = rec.reset_index(drop=True)
+            self._records[run_id] = rec
         return self._records[run_id]
 
     # -- provenance ---------------------------------------------------------------------------
@@ -531,12 +573,47 @@ def _uses(defense: str) -> bool:
     return defense in DEFENSES and bool(DEFENSES.get(defense).uses_train_attack)
 
 
+def _span(values: list[float]) -> str:
+    vals = sorted({int(v) for v in values if v is not None and v == v})
+    if not vals:
+        return "?"
+    return str(vals[0]) if vals[0] == vals[-1] else f"{vals[0]}-{vals[-1]}"
+
+
+def threat_model_note(data: ReportData) -> str:
+    """What every table states about its numbers: the evaluation setting, where the limits come
+    from, and per attack how many scenarios were attacked and how many left out because their benign
+    trace already breaks the limits. Empty for runs made before these were logged (their tables
+    rebuild byte for byte)."""
+    from trajrobust.settings import SETTING_TITLES
+
+    cols = data.cells.columns
+    if not any(str(c).endswith("/scenarios_unattacked") for c in cols):
+        return ""
+    parts = []
+    for a in ATTACKS3:
+        n = data._scoped(S.attack_metric(a, "scenarios"))
+        left = data._scoped(S.attack_metric(a, "scenarios_unattacked"))
+        over = data._scoped(S.attack_metric(a, "scenarios_over_limits"))
+        if n in cols:
+            parts.append(f"{a} {_span(list(data.cells[n]))} attacked ({_span(list(data.cells.get(over, [])))} of the "
+                         f"test split over the limits, {_span(list(data.cells.get(left, [])))} of them left out)")
+    sources = sorted({str(v) for v in data.cells.get("limits_source", pd.Series(dtype=str)).dropna()})
+    rules = sorted({str(v) for v in data.cells.get("over_limits", pd.Series(dtype=str)).dropna()})
+    rule = "strict" if data.setting == "paper" else "/".join(rules) or "?"
+    return (f"Setting: {SETTING_TITLES.get(data.setting, data.setting)}; benign traces over the limits: "
+            f"{rule}. Limits: {'; '.join(sources) or 'not logged'}. Scenarios per cell: {'; '.join(parts)}.")
+
+
 def all_tables(data: ReportData) -> list[Table]:
     from trajrobust.tracking.planning_table import table_planning
 
     tables = [table1(data), table2(data)] + [table_at(data, n) for n in AT_TABLES] + [table_planning(data)]
+    note = threat_model_note(data)
     for t in tables:
         t.model = data.model
+        if note:
+            t.note = f"{t.note} {note}".strip()
     return tables
 
 
@@ -616,6 +693,23 @@ def check_provenance(prov: dict[str, Any], *, allow_dirty: bool, allow_mixed: bo
                               "rerun them at one commit, or pass --allow-mixed (the tables then list every commit)")
 
 
+def write_setting(data: ReportData, out: Path, line: str, bootstrap: int) -> list[Path]:
+    """Tables 1-5, the planning table and the claims of one evaluation setting into ``out``."""
+    from trajrobust.tracking import claims
+
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for t in all_tables(data):
+        for ext, text in (("md", t.markdown(line)), ("tex", t.tex(line)), ("csv", t.csv())):
+            atomic_write_text(out / f"{t.name}.{ext}", text)
+            written.append(out / f"{t.name}.{ext}")
+    rows = claims.build_claims(data, resamples=max(bootstrap, 1))
+    for name, text in (("claims.md", claims.render_markdown(rows, line)), ("claims.csv", claims.render_csv(rows))):
+        atomic_write_text(out / name, text)
+        written.append(out / name)
+    return written
+
+
 def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets: list[str] | None = None,
               preset: str | None = None, bootstrap: int = 1000, source: Any = None,
               where: dict[str, str] | None = None, allow_dirty: bool = False, allow_mixed: bool = False,
@@ -667,6 +761,8 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     for name, text in (("claims.md", claims.render_markdown(rows, line)), ("claims.csv", claims.render_csv(rows))):
         atomic_write_text(out / name, text)
         written.append(out / name)
+    for setting in data.settings()[1:]:  # the other evaluation settings: their tables and claims
+        written += write_setting(data.for_setting(setting), out / setting, line, bootstrap)
     if export_runs:
         shown = {ds: leaderboard._order(data.defenses(ds)) for ds in data.datasets}
         written += write_export(data, out / "runs", figures.fig2_runs(data) + worst_scenario.worst_runs(data, shown))

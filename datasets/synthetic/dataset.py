@@ -7,8 +7,9 @@ length, default 2.5), ``max_neighbours`` (default 16), ``limits_scenes`` (how ma
 train scenes the physical limits come from, default 400).
 
 Physical limits come from the train split for every split: the noisy 50-frame tracks of all
-vehicles on the map throughout the first ``min(limits_scenes, train size)`` train scenes, which are
-the same scenes whichever split is built (see :mod:`~trajrobust.datasets.synthetic.generator`).
+vehicles on the map throughout the first ``limits_scenes`` train scenes (whatever the train split's
+size), with the percentile rule of :mod:`trajrobust.datasets.limits`; they are the same scenes
+whichever split is built (see :mod:`~trajrobust.datasets.synthetic.generator`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from trajrobust.datasets.synthetic.scenes import MIX, ExtractOptions
 
 DEFAULT_SIZES = {"train": 2400, "val": 200, "test": 300}
 PROGRESS_FROM = 500  # show a progress bar for splits at least this large
+LIMITS_SCENES = 400  # the first train scenes whose vehicle tracks give the physical limits
 
 
 _LIMITS: dict[tuple[int, int, float | None], PhysicalLimits] = {}  # within a process: (seed, scenes, pct)
@@ -65,7 +67,12 @@ class SyntheticDataset(Dataset):
                               num_scales=int(ex.get("num_scales", 6)), max_neighbours=int(ex.get("max_neighbours", 16)))
 
     def limits_scenes(self, opts: DatasetOptions) -> int:
-        return min(int(opts.extra.get("limits_scenes", 400)), self.size("train", opts))
+        """Train scenes the limits come from: a fixed number, whatever the train split's size, so a
+        preset's size cap never changes the limits (scene i is the same in every split size)."""
+        n = int(opts.extra.get("limits_scenes", LIMITS_SCENES))
+        if n < 1:
+            raise ValueError(f"synthetic dataset: limits_scenes must be >= 1, got {n}")
+        return n
 
     def fingerprint(self, split: str, opts: DatasetOptions) -> dict[str, Any]:
         return {"generator": "trajrobust-synthetic", "version": GEN_VERSION, "seed": int(opts.seed),
@@ -80,12 +87,10 @@ class SyntheticDataset(Dataset):
         n_lim = self.limits_scenes(opts)
         with tqdm(total=n, desc=f"synthetic {split}", disable=n < PROGRESS_FROM or progress_off(),
                   leave=False) as bar:
-            scenarios, tracks, found = generate(opts.seed, split, n, self.extract_options(opts), bar,
-                                                keep_tracks=n_lim if split == "train" else 0)
-        key = (int(opts.seed), n_lim, opts.limits_percentile)
-        if split == "train" and key not in _LIMITS:
-            _LIMITS[key] = limits_of([t for per_scene in tracks for t in per_scene], n_lim, opts.limits_percentile)
-        limits = train_limits(*key)  # val/test: the same first train scenes, regenerated
+            scenarios, _, found = generate(opts.seed, split, n, self.extract_options(opts), bar)
+        # always the first n_lim train scenes simulated on their own: a train split of another size
+        # batches its scenes otherwise, which moves the limits in their last bits
+        limits = train_limits(int(opts.seed), n_lim, opts.limits_percentile)
         return ScenarioSet(dataset=self.name, split=split, scenarios=scenarios, limits=limits, dt_s=self.dt_s,
                            t_hist=self.t_hist, t_fut=self.t_fut, has_map=True, report=_report(scenarios, found))
 

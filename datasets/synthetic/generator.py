@@ -21,7 +21,7 @@ from trajrobust.datasets.synthetic.roads import RoadMap, merge_map, road_map
 from trajrobust.datasets.synthetic.scenes import T_FUT, T_HIST, ExtractOptions, make_scenario, scene_truth
 from trajrobust.datasets.synthetic.traffic import DT_S, SimRecord, simulate
 
-GEN_VERSION = 2  # bump whenever generated content changes: it is part of the seed and the cache key
+GEN_VERSION = 3  # bump whenever generated content changes: it is part of the seed and the cache key
 WARMUP = 30  # steps simulated before the recorded 50
 STEPS = WARMUP + T_HIST + T_FUT
 SPLIT_CODE = {"train": 0, "val": 1, "test": 2}

@@ -10,15 +10,23 @@ their lane's target zone (where the map extends around and ahead of them); when 
 the choice falls back to the same group, then to any eligible vehicle, and the fallback is counted.
 Lane changes more than 10% done at the last observed frame are drawn with a third of the weight.
 
-Observations carry measurement noise: a slowly varying AR(1) offset (2.5 cm, correlation 0.95 per
-step) plus white tracker jitter (``NOISE_WHITE_M``, 5 cm). The jitter is matched to real tracks:
-in the Argoverse 1 sample (scenario 34586) even the ego vehicle's track, the best localised, has a
-median |longitudinal jerk| of about 170 m/s^3 (maxima 500 to 12,000 m/s^3 over its full tracks);
-5 cm white noise gives the same median, where millimetre noise gave maxima of about 110 m/s^3,
-limits under which no perturbation of a 1 m box survives the feasibility scaling (theta ~ 0.02). Neighbours are the vehicles within 50 m at the last observed frame
-(nearest first, capped) plus up to 3 that left the view earlier; a neighbour is valid at a frame
-when it is within the 60 m sensor range, after its track started (some tracks start late) and
-outside a random occlusion gap.
+Observations carry measurement noise (docs/NOISE.md; ``scripts/noise_calibration.py`` measures
+it): white tracker jitter along the direction of travel (``NOISE_LON_M``, 10 cm) and across it
+(``NOISE_LAT_M``, 3.8 cm), plus a slowly varying AR(1) offset (2.5 cm, correlation 0.95 per step).
+The jitter is calibrated on the medians of |longitudinal| and |lateral jerk| (``motion_profile``)
+of real vehicle tracks at 2 Hz, where there are many: the ApolloScape train split's vehicle tracks
+(1,114 runs, 17,648 frames, dt 0.5 s) have 2.43 and 1.01 m/s^3 (``NOISE_TARGET_2HZ``), and the
+synthetic tracks taken every 5th frame match them within 2%. At 10 Hz there is one Argoverse 1
+scenario (34586, each track resampled to its mean step as the adapter does): its tracked objects
+(AGENT and OTHERS) have medians of 345 and 150 m/s^3 (``NOISE_TARGET_10HZ``, a check), the
+synthetic tracks 298 and 118; its ego (AV) track, localised rather than tracked, has 72 and
+0.8 m/s^3 and is no target for tracked vehicles. Real tracks have far heavier tails than Gaussian
+jitter (p99 / median of |lateral jerk| 17 in ApolloScape, 41 in Argoverse, 4 here), so upper
+percentiles, and physical limits computed from them, stay below real data's.
+
+Neighbours are the vehicles within 50 m at the last observed frame (nearest first, capped) plus
+up to 3 that left the view earlier; a neighbour is valid at a frame when it is within the 60 m
+sensor range, after its track started (some tracks start late) and outside a random occlusion gap.
 """
 
 from __future__ import annotations
@@ -36,7 +44,13 @@ from trajrobust.datasets.synthetic.roads import TURN_LEFT, TURN_NONE, TURN_RIGHT
 from trajrobust.datasets.synthetic.traffic import DT_S, SimRecord
 
 T_HIST, T_FUT = 20, 30
-NOISE_AR_M, NOISE_RHO, NOISE_WHITE_M = 0.025, 0.95, 0.05
+NOISE_AR_M, NOISE_RHO = 0.025, 0.95  # AR(1) offset (not identifiable from the calibration statistics; kept)
+NOISE_LON_M, NOISE_LAT_M = 0.10, 0.038  # white jitter along / across the direction of travel (docs/NOISE.md)
+# calibration targets (scripts/noise_calibration.py, docs/NOISE.md): medians of |lon jerk| and |lat jerk|
+# in m/s^3 of ApolloScape train-split vehicle tracks at 2 Hz (the target) and of the tracked vehicles
+# (AGENT and OTHERS) of the one Argoverse 1 sample scenario at 10 Hz (a check)
+NOISE_TARGET_2HZ = {"lon_jerk": 2.43, "lat_jerk": 1.01}
+NOISE_TARGET_10HZ = {"lon_jerk": 345.0, "lat_jerk": 150.0}
 NEIGHBOUR_RADIUS_M, SENSOR_RANGE_M = 50.0, 60.0
 
 MANEUVERS = ("straight", "lane_change_left", "lane_change_right", "turn_left", "turn_right")
@@ -73,16 +87,19 @@ class SceneTruth:
     lc_progress: np.ndarray  # (V,) its lateral progress 0..1 at the last observed frame
 
 
-def measurement_noise(rng: np.random.Generator, n: int, steps: int) -> np.ndarray:
-    """(n, steps, 2): AR(1) offset of a few cm plus white tracker jitter of ``NOISE_WHITE_M``."""
+def measurement_noise(rng: np.random.Generator, heading: np.ndarray) -> np.ndarray:
+    """(n, steps, 2) for vehicles heading ``heading`` (n, steps): an AR(1) offset of a few cm plus
+    white tracker jitter of ``NOISE_LON_M`` along the heading and ``NOISE_LAT_M`` across it."""
+    n, steps = heading.shape
     eps = rng.standard_normal((n, steps, 2))
-    white = rng.standard_normal((n, steps, 2)) * NOISE_WHITE_M
+    white = rng.standard_normal((n, steps, 2)) * np.array([NOISE_LON_M, NOISE_LAT_M])
+    c, s = np.cos(heading), np.sin(heading)
     out = np.empty((n, steps, 2))
     out[:, 0] = eps[:, 0] * NOISE_AR_M
     k = np.sqrt(1 - NOISE_RHO ** 2) * NOISE_AR_M
     for t in range(1, steps):
         out[:, t] = NOISE_RHO * out[:, t - 1] + k * eps[:, t]
-    return out + white
+    return out + np.stack([c * white[..., 0] - s * white[..., 1], s * white[..., 0] + c * white[..., 1]], axis=-1)
 
 
 def scene_truth(road: RoadMap, rec: SimRecord, i: int, n_veh: int, warmup: int, rng: np.random.Generator) -> SceneTruth:
@@ -119,7 +136,7 @@ def scene_truth(road: RoadMap, rec: SimRecord, i: int, n_veh: int, warmup: int, 
     man = np.zeros(n_veh, np.int64)
     man = np.where(lc_ok & (d > 0), 1, np.where(lc_ok & (d < 0), 2, man))
     man = np.where(turn_ok & (kind == TURN_LEFT), 3, np.where(turn_ok & (kind == TURN_RIGHT), 4, man))
-    noisy = pos + measurement_noise(rng, n_veh, pos.shape[1])
+    noisy = pos + measurement_noise(rng, heading)
     return SceneTruth(pos=pos, noisy=noisy, heading=heading, active=active, full=active.all(axis=1), maneuver=man,
                       lc_in_history=lc_ok & (lcd[:, 0] == d), lc_progress=np.where(lc_ok, w_h, 0.0))
 

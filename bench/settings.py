@@ -1,0 +1,48 @@
+"""The two named evaluation settings of every test attack (README, "Evaluation settings").
+
+- ``default``: the benchmark's attack, ``Preset.eval_attack`` as it is: the projected optimiser
+  (ours), its settings chosen on validation per dataset, under the dataset's limits and the
+  budget's ``over_limits`` rule;
+- ``paper``: Zhang et al.'s attack as the SSAT paper ran it, on the same limits, bound, iterations,
+  restarts and subset: his optimiser (``optimizer = "zhang"``: random start in the box, raw-gradient
+  step, theta search) and his fixed limits (``over_limits = "strict"``: no per-scenario raise, a
+  benign trace over the limits keeps its benign history).
+
+A run evaluates each test attack under every setting of ``Preset.eval_settings``. The default
+setting's metrics keep their names (``v1/<attack>/...``); another setting's go to the scope
+``<setting>.<attack>`` (``v1/paper.ade/ade``), and its records carry ``attack = "paper.ade"`` and
+``setting = "paper"``, so every report can tell them apart and the tables render each on its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from trajrobust.presets import AttackBudget
+
+DEFAULT_SETTING = "default"
+EVAL_SETTINGS = (DEFAULT_SETTING, "paper")
+SETTING_TITLES = {"default": "default setting (projected optimiser)",
+                  "paper": "paper setting (Zhang et al.'s optimiser and fixed limits)"}
+
+
+def setting_budget(eval_attack: AttackBudget, setting: str) -> AttackBudget:
+    """The evaluation budget of ``setting`` derived from the preset's ``eval_attack``."""
+    if setting == DEFAULT_SETTING:
+        return eval_attack
+    if setting == "paper":
+        return replace(eval_attack, optimizer="zhang", over_limits="strict")
+    raise ValueError(f"unknown evaluation setting {setting!r}; valid: {', '.join(EVAL_SETTINGS)}")
+
+
+def scoped(attack: str, setting: str) -> str:
+    """The name an attack's results go under in ``setting`` (``ade`` or ``paper.ade``)."""
+    return attack if setting == DEFAULT_SETTING else f"{setting}.{attack}"
+
+
+def split_scoped(name: str) -> tuple[str, str]:
+    """``paper.ade`` -> (``paper``, ``ade``); ``ade`` -> (``default``, ``ade``)."""
+    head, _, tail = name.partition(".")
+    if tail and head in EVAL_SETTINGS and head != DEFAULT_SETTING:
+        return head, tail
+    return DEFAULT_SETTING, name
