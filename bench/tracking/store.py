@@ -800,6 +800,9 @@ def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None =
     df["seed"] = df["seed"].fillna(0).astype(int)
     df["model"] = _column(runs, "params.model").fillna("lanegcn")  # runs from before predictors were plugins
     df["defense_options"] = _column(runs, "params.defense_options").fillna("{}")
+    for name in ("limits_source", "over_limits", "eval_settings"):  # the threat model (runs since they existed)
+        if f"params.{name}" in runs:
+            df[name] = _column(runs, f"params.{name}")
     df["start_time"], df["end_time"] = runs["start_time"], runs["end_time"]
     for k in ("git_commit", "git_dirty", "version", "torch_version", "mlflow_version", "python_version", "device"):
         df[S.tag(k)] = _column(runs, f"tags.{S.tag(k)}").fillna("")
