@@ -177,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         n = sum(1 for p in args.expected.rglob("*") if p.is_file() and "runs" not in p.relative_to(args.expected).parts)
         print(f"results match: {n} files byte for byte but the time stamp")
     elif not problems:
-        n = len(list(args.expected.glob("*.csv")))
+        n = sum(1 for p in [*args.expected.glob("*.csv"), *args.expected.glob("*/*.csv")]
+                if p.parent.name not in ("runs", "leaderboard"))
         print(f"results match: {n} CSV files and the leaderboard entries within {args.tol:g}; "
               "all tables and figures present")
     return 1 if problems else 0
