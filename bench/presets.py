@@ -31,6 +31,10 @@ class ModelConfig:
     # (ours) weight of LaneGCN's max-margin mode-score loss (LaneGCN: 1.0); the top-1 mode, which
     # every metric uses, is only as good as the scores
     score_weight: float = 3.0
+    # (ours) frames whose first-to-last displacement gives the target frame's heading: 5 (ours; a
+    # 0.4 s span at 10 Hz) or 2 (LaneGCN's own rule, the last displacement; docs/FRAME.md: as
+    # accurate, 1.1-2x as fragile). Left out of the JSON (and every run key) at 5
+    frame_frames: int = 5
     # SSAT head
     z_gauss_dim: int = 16  # (ours) METHOD.md section 5
     aae_hidden: int = 128
@@ -198,6 +202,8 @@ class Preset:
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
+        if d["model"].get("frame_frames") == 5:  # the default frame rule: every earlier key unchanged
+            del d["model"]["frame_frames"]
         # the default rule stays out of the resolved preset (and so out of every run key and logged
         # spec): runs made before the rule existed keep their keys; a changed rule gets new ones
         if self.planning == PlanningRule():

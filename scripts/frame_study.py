@@ -16,7 +16,7 @@ the runner's evaluation subset (``attack_subset``) with the preset's evaluation 
   single displacement, ``ctrs[19] - ctrs[18]`` in uber-research/LaneGCN ``data.py``), no
   retraining: a model evaluated under a normalisation it was not trained with;
 - ``1f``: a model trained with the 1-frame rule (same preset, seed, data and initial weights;
-  trained into its own cache folder ``<cache>/frame_study/frames2``, since the rule is not part of
+  trained under ``--set model.frame_frames=2`` (part of the model key; formerly its own cache folder, since the rule was not part of
   the run key) and evaluated with it; ``1f-held``: that model with its frame held.
 
 Per variant and objective: the attack's own metric benign and attacked (mean over the subset),
@@ -88,36 +88,22 @@ class FramePredictor:
         return self.model.training
 
 
-def make_runner(args, cache: Path):
+def make_runner(args, cache: Path, overrides: list[str] | None = None):
     from trajrobust.runner import RunConfig, Runner
 
     cfg = RunConfig(dataset="synthetic", defense="original", test_attacks=[], preset=args.preset,
-                    seed=args.seed, cache_dir=cache, progress=False, threads=1)
+                    seed=args.seed, cache_dir=cache, progress=False, threads=1, overrides=list(overrides or []))
     return Runner(cfg)
 
 
 def one_frame_runner(args, cache: Path):
-    """A runner whose cache holds models trained with the 1-frame rule (datasets shared)."""
-    own = cache / "frame_study" / f"frames{ONE_FRAME}"
-    own.mkdir(parents=True, exist_ok=True)
-    (own / "datasets").parent.mkdir(parents=True, exist_ok=True)
-    if not (own / "datasets").exists() and (cache / "datasets").exists():
-        (own / "datasets").symlink_to((cache / "datasets").resolve(), target_is_directory=True)
-    (own / "README").write_text(f"models here use LaneGCN with frame_frames={ONE_FRAME} (scripts/frame_study.py); "
-                                f"their run keys do not say so: never use this folder as a bench cache\n")
-    return make_runner(args, own)
+    """A runner whose models use the 1-frame rule (``model.frame_frames`` is part of the model key)."""
+    return make_runner(args, cache, [f"model.frame_frames={ONE_FRAME}"])
 
 
 def trained_model(runner, frames: int):
-    """The runner's trained ``original`` model, built (and, if missing, trained) with ``frames``."""
-    import trajrobust.model.lanegcn as lg
-
-    saved = lg.FRAME_FRAMES
-    lg.FRAME_FRAMES = frames
-    try:
-        model = runner.model("original", "none")
-    finally:
-        lg.FRAME_FRAMES = saved
+    """The runner's trained ``original`` model (trained if missing); its frame rule is ``frames``."""
+    model = runner.model("original", "none")
     assert model.frame_frames == frames, (model.frame_frames, frames)
     return model
 

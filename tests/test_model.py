@@ -74,3 +74,21 @@ def test_batch_repeat_matches_single():
     assert torch.allclose(m(rep).traj[::2], m(batch).traj, atol=1e-5)
     sel = batch.select([2, 0])
     assert torch.allclose(m(sel).traj[0], m(batch).traj[2], atol=1e-5)
+
+
+def test_frame_rule_is_a_model_option_in_the_key():
+    """``model.frame_frames=2`` is LaneGCN's own rule (the last displacement); it changes the model
+    key, while the default (5) stays out of the preset's JSON, so earlier keys are unchanged."""
+    import torch
+
+    from trajrobust.model.lanegcn import frame_from_history
+    from trajrobust.presets import QUICK, apply_overrides
+
+    hist = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [4.6, 0.6]]])
+    head = torch.tensor([float("nan")])
+    _, u5 = frame_from_history(hist, head, 5)
+    _, u2 = frame_from_history(hist, head, 2)
+    assert torch.allclose(u2, torch.tensor([[0.6, 0.6]]) / 0.6 / 2 ** 0.5)
+    assert float(u5[0, 1]) < float(u2[0, 1])
+    one = apply_overrides(QUICK, ["model.frame_frames=2"])
+    assert "frame_frames" not in QUICK.to_json()["model"] and one.to_json()["model"]["frame_frames"] == 2

@@ -25,11 +25,6 @@ from trajrobust.presets import ModelConfig
 
 MODEL_CODE_VERSION = "lanegcn-1"  # bump when a change alters results: it is part of the run key
 FRAME_MIN_DISP_M = 0.5
-#: frames whose first-to-last displacement gives the frame's heading (5: ours, the default; 2:
-#: LaneGCN's own rule, the last single displacement ``ctrs[19] - ctrs[18]``). Read by
-#: :class:`LaneGCN` when no ``frame_frames`` is given; a study that changes it must train and cache
-#: its models apart (it is not part of the run key), as ``scripts/frame_study.py`` does.
-FRAME_FRAMES = 5
 
 
 def frame_from_history(hist: torch.Tensor, heading: torch.Tensor,
@@ -166,11 +161,11 @@ class LaneGCN(Model):
     code_version = MODEL_CODE_VERSION
     uses_map = True
 
-    def __init__(self, cfg: ModelConfig, t_hist: int, t_fut: int, frame_frames: int | None = None):
+    def __init__(self, cfg: ModelConfig, t_hist: int, t_fut: int):
         super().__init__()
         self.cfg, self.t_hist, self.t_fut = cfg, t_hist, t_fut
-        # the frame's heading rule (frame_from_history); None: the module's FRAME_FRAMES (5)
-        self.frame_frames = int(FRAME_FRAMES if frame_frames is None else frame_frames)
+        # the frame's heading rule (frame_from_history): ModelConfig.frame_frames, part of the model key
+        self.frame_frames = int(cfg.frame_frames)
         self.feature_dim = cfg.width  # SSAT's head sits on the target's feature after A2A
         self.relations = [f"pre{k}" for k in range(cfg.num_scales)] + \
             [f"suc{k}" for k in range(cfg.num_scales)] + ["left", "right"]
