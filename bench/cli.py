@@ -191,7 +191,7 @@ def format_result(result) -> str:
         budget = result.spec.eval_budget if result.spec is not None else {}
         lines.append(f"\nAttacked (seeded subset of the test split; benign / attacked; paper.<attack> = the paper "
                      f"setting, Zhang's optimiser and fixed limits; n = scenarios attacked; over / unattacked = of "
-                     f"the subset, benign traces already over the limits / left out under over_limits="
+                     f"the test split, benign traces already over the limits / left out of the draw under over_limits="
                      f"{budget.get('over_limits', '?')!r}; limits: {result.spec.limits_source if result.spec else '?'})")
         lines.append(tabulate(rows, headers=["attack", "n", "over / unattacked", "ADE", "FDE", "lateral", "longitudinal", "success",
                                              "theta<1", "mean |theta*delta|", "s/scenario"]))
