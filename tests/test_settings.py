@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from trajrobust.attacks.reference_check import violations, zhang_metrics
 from trajrobust.attacks.feasibility import benign_over_limits, feasible_theta, fixed_limits, future_over_limits
 from trajrobust.evaluate import over_limits_flags
 from trajrobust.presets import SMOKE, AttackBudget
@@ -28,18 +29,6 @@ def test_setting_budgets_and_names():
         assert split_scoped(scoped(a, "paper")) == ("paper", a) and split_scoped(scoped(a, "default")) == ("default", a)
     with pytest.raises(ValueError, match="over_limits"):
         AttackBudget(iterations=1, restarts=1, over_limits="ignore")
-
-
-def get_metrics(trace: np.ndarray):
-    """Zhang's ``prediction/attack/constraint.py get_metrics``, per step (written out again here)."""
-    v = trace[1:] - trace[:-1]
-    a = v[1:] - v[:-1]
-    aa = a[1:] - a[:-1]
-    scale = np.sum(v ** 2, axis=1) ** 0.5 + 0.001
-    d = v / scale[:, None]
-    r = np.stack([d[:, 1], -d[:, 0]], axis=1)
-    return (np.sum(v ** 2, axis=1) ** 0.5, np.abs(np.sum(d[:-1] * a, 1)), np.abs(np.sum(r[:-1] * a, 1)),
-            np.abs(np.sum(d[:-2] * aa, 1)), np.abs(np.sum(r[:-2] * aa, 1)))
 
 
 @pytest.fixture(scope="module")
@@ -75,18 +64,12 @@ def test_exported_perturbations_pass_zhangs_check_against_the_runs_limits(smoke_
     z = result.exports[key]
     lim = runner.split("test").limits
     dt = float(z["dt"])
-    bounds = (lim.speed * dt, lim.lon_acc * dt ** 2, lim.lat_acc * dt ** 2, lim.lon_jerk * dt ** 3,
-              lim.lat_jerk * dt ** 3)
     moved = 0
     for k in range(len(z["scenario_id"])):
-        delta = z["adv_hist"][k] - z["hist"][k]
-        if not np.any(delta):
+        if not np.any(z["adv_hist"][k] - z["hist"][k]):
             continue  # the benign history kept: nothing was perturbed
         moved += 1
-        assert np.linalg.norm(delta, axis=-1).max() <= 1.0 + 1e-6
-        trace = np.concatenate([z["adv_hist"][k], z["fut"][k]])
-        for value, bound in zip(get_metrics(trace), bounds):
-            assert value.max() <= bound * (1 + 1e-9) + 1e-12, (key, z["scenario_id"][k])
+        assert violations(z["hist"][k], z["adv_hist"][k], z["fut"][k], dt, lim, 1.0) == [], (key, z["scenario_id"][k])
     assert moved > 0
 
 
@@ -106,3 +89,16 @@ def test_fixed_limits_block_a_row_whose_benign_future_breaks_them():
     small = torch.zeros_like(hist)
     small[0, 2, 1] = 0.01
     assert float(feasible_theta(hist, small, dt, 1.0, fixed_limits(hist, lim), fut=clean)) == 1.0
+
+
+def test_the_reference_check_is_zhangs_get_metrics():
+    trace = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.1], [3.2, 0.1], [4.0, 0.5]])
+    v, la, ra, laa, raa = zhang_metrics(trace)
+    assert np.allclose(v, [1.0, np.hypot(1, 0.1), 1.2, np.hypot(0.8, 0.4)])
+    assert len(la) == 3 and len(laa) == 2
+    assert np.isclose(ra[0], abs(0.1 * -1.0 / 1.001))  # his + 0.001 in the unit vector
+    from trajrobust.datasets.limits import PhysicalLimits
+
+    loose = PhysicalLimits(speed=100.0, lon_acc=100.0, lat_acc=100.0, lon_jerk=1e4, lat_jerk=1e4)
+    assert violations(trace, trace + 0.5, None, 0.5, loose, 1.0) == []
+    assert violations(trace, trace + 2.0, None, 0.5, loose, 1.0)[0].startswith("deviation")

@@ -765,7 +765,12 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
         written += write_setting(data.for_setting(setting), out / setting, line, bootstrap)
     if export_runs:
         shown = {ds: leaderboard._order(data.defenses(ds)) for ds in data.datasets}
-        written += write_export(data, out / "runs", figures.fig2_runs(data) + worst_scenario.worst_runs(data, shown))
+        pairs = figures.fig2_runs(data) + worst_scenario.worst_runs(data, shown)
+        # the other settings' arrays of the same runs and attacks, so an export shows both settings
+        from trajrobust.settings import scoped
+
+        pairs += [(run, scoped(a, s)) for s in data.settings()[1:] for run, a in pairs]
+        written += write_export(data, out / "runs", pairs)
     prov["files"] = sorted(str(p.relative_to(out)) for p in written if p.parent.name != "runs") + ["meta.json"]
     atomic_write_json(out / "meta.json", prov)
     written.append(out / "meta.json")
