@@ -161,8 +161,10 @@ def format_replay(replayed: dict[str, dict[str, float]], result: Any) -> str:
     for name, a in replayed.items():
         m = TABLE_METRIC.get(split_scoped(name)[1], "ade")
         own = result.attacks.get(name)
-        rows.append([name, a["scenarios"], f"{a[m + '_benign']:.3f} / {a[m + '_adv']:.3f}",
-                     f"{own[m + '_adv']:.3f}" if own else "—", f"{a['success_rate']:.2f}"])
+        nan = float("nan")
+        rows.append([name, a["scenarios"], f"{a.get(m + '_benign', nan):.3f} / {a.get(m + '_adv', nan):.3f}",
+                     f"{own[m + '_adv']:.3f}" if own and m + "_adv" in own else "—",
+                     f"{a.get('success_rate', nan):.2f}"])
     return ("\nReplayed perturbations (transfer; the attack's own metric, benign / replayed, beside this model's "
             "white-box attack)\n" + tabulate(rows, headers=["attack", "n", "metric benign / replayed", "white-box",
                                                           "success"]))

@@ -39,6 +39,11 @@ class ModelConfig:
     z_gauss_dim: int = 16  # (ours) METHOD.md section 5
     aae_hidden: int = 128
 
+    def __post_init__(self) -> None:
+        if isinstance(self.frame_frames, bool) or not isinstance(self.frame_frames, int) or self.frame_frames < 2:
+            raise ValueError(f"model.frame_frames must be a whole number >= 2 (frames of the heading's displacement), "
+                             f"got {self.frame_frames!r}")
+
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -98,6 +103,9 @@ class AttackBudget:
             raise ValueError(f"unknown feasibility rule {self.feasibility!r}; valid: {', '.join(FEASIBILITY)}")
         if not (self.eps_m > 0):
             raise ValueError(f"attack bound eps_m must be > 0 metres, got {self.eps_m!r}")
+        if self.subset is not None and (isinstance(self.subset, bool) or not isinstance(self.subset, int)
+                                        or self.subset < 1):
+            raise ValueError(f"attack budget subset must be a whole number >= 1 or null (all), got {self.subset!r}")
         if self.restarts < 1 or self.iterations < 0:
             raise ValueError(f"attack budget needs restarts >= 1 and iterations >= 0, got "
                              f"restarts={self.restarts!r}, iterations={self.iterations!r}")
@@ -194,6 +202,9 @@ class Preset:
 
     def __post_init__(self) -> None:
         parse_limits_rule(self.limits)  # a bad rule fails when the preset is made, naming the forms
+        if self.train_attack.over_limits == "exclude":  # exclusion is a rule of the evaluation's draw
+            raise ValueError("train_attack.over_limits must be 'raise' or 'strict' ('exclude' leaves scenarios out of "
+                             "the evaluation's draw; a training batch has no draw)")
         valid = ("default", "paper")  # trajrobust.settings.EVAL_SETTINGS (which imports this module)
         if not self.eval_settings or self.eval_settings[0] != "default" or any(
                 s not in valid for s in self.eval_settings) or len(set(self.eval_settings)) != len(self.eval_settings):
@@ -361,11 +372,29 @@ def _typed(obj: Any, name: str, value: Any, item: str) -> Any:
 def for_dataset(preset: Preset, dataset: str, overrides: list[str] | None = None) -> Preset:
     """``preset`` with ``dataset``'s tuned attack settings (``Preset.dataset_attack``), then the
     ``--set`` overrides (which win, so a user's own choice is never replaced)."""
-    tuned = preset.dataset_attack.get(dataset) or {}
+    overrides = list(overrides or [])
+    # a --set of dataset_attack itself is read first, then the budgets' own --set values win
+    table = apply_overrides(preset, [o for o in overrides if o.split("=", 1)[0] == "dataset_attack"]).dataset_attack
+    if not isinstance(table, dict):
+        raise ValueError(f"preset override dataset_attack: an object of dataset -> AttackBudget fields, got {table!r}")
+    tuned = table.get(dataset) or {}
     if tuned:
-        preset = replace(preset, eval_attack=replace(preset.eval_attack, **tuned),
-                         train_attack=replace(preset.train_attack, **tuned))
-    return apply_overrides(preset, list(overrides or []))
+        if not isinstance(tuned, dict):
+            raise ValueError(f"dataset_attack[{dataset!r}]: an object of AttackBudget fields, got {tuned!r}")
+        names = {f.name for f in fields(AttackBudget)}
+        unknown = sorted(set(tuned) - names)
+        if unknown:
+            raise ValueError(f"dataset_attack[{dataset!r}]: AttackBudget has no field {', '.join(unknown)}")
+        try:
+            preset = replace(preset, eval_attack=replace(preset.eval_attack, **_typed_fields(preset.eval_attack, tuned)),
+                             train_attack=replace(preset.train_attack, **_typed_fields(preset.train_attack, tuned)))
+        except TypeError as exc:
+            raise ValueError(f"dataset_attack[{dataset!r}]: {exc}") from None
+    return apply_overrides(preset, overrides)
+
+
+def _typed_fields(budget: "AttackBudget", values: dict[str, Any]) -> dict[str, Any]:
+    return {k: _typed(budget, k, v, f"dataset_attack.{k}={v!r}") for k, v in values.items()}
 
 
 def get_preset(name: str) -> Preset:

@@ -21,6 +21,9 @@ from dataclasses import replace
 from trajrobust.presets import AttackBudget
 
 DEFAULT_SETTING = "default"
+#: the fields of the paper setting's budget that are Zhang's attack whatever the preset says
+PAPER_PINS = {"optimizer": "zhang", "over_limits": "strict", "feasibility": "joined", "sign_gradient": False,
+              "gradient": "autograd", "eot_samples": 1}
 EVAL_SETTINGS = (DEFAULT_SETTING, "paper")
 SETTING_TITLES = {"default": "default setting (projected optimiser)",
                   "paper": "paper setting (Zhang et al.'s optimiser and fixed limits)"}
@@ -30,8 +33,8 @@ def setting_budget(eval_attack: AttackBudget, setting: str) -> AttackBudget:
     """The evaluation budget of ``setting`` derived from the preset's ``eval_attack``."""
     if setting == DEFAULT_SETTING:
         return eval_attack
-    if setting == "paper":
-        return replace(eval_attack, optimizer="zhang", over_limits="strict")
+    if setting == "paper":  # everything Zhang's attack fixes is pinned; a --set cannot change it
+        return replace(eval_attack, **PAPER_PINS)
     raise ValueError(f"unknown evaluation setting {setting!r}; valid: {', '.join(EVAL_SETTINGS)}")
 
 

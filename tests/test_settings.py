@@ -102,3 +102,23 @@ def test_the_reference_check_is_zhangs_get_metrics():
     loose = PhysicalLimits(speed=100.0, lon_acc=100.0, lat_acc=100.0, lon_jerk=1e4, lat_jerk=1e4)
     assert violations(trace, trace + 0.5, None, 0.5, loose, 1.0) == []
     assert violations(trace, trace + 2.0, None, 0.5, loose, 1.0)[0].startswith("deviation")
+
+
+def test_the_paper_setting_is_pinned_and_overrides_are_checked():
+    from dataclasses import replace
+
+    from trajrobust.presets import QUICK, for_dataset
+
+    odd = replace(SMOKE.eval_attack, feasibility="history", sign_gradient=True, eot_samples=4)
+    paper = setting_budget(odd, "paper")
+    assert (paper.feasibility, paper.sign_gradient, paper.eot_samples, paper.optimizer) == ("joined", False, 1, "zhang")
+    # ApolloScape's tuned optimiser settings, overridable by a --set of either kind
+    assert for_dataset(QUICK, "apolloscape").eval_attack.smooth_frames == 0.625
+    assert for_dataset(QUICK, "apolloscape", ["eval_attack.smooth_frames=2"]).eval_attack.smooth_frames == 2.0
+    assert for_dataset(QUICK, "synthetic", ['dataset_attack={"synthetic": {"step_m": 0.25}}']).eval_attack.step_m == 0.25
+    for bad, match in ((['dataset_attack={"synthetic": {"bogus": 1}}'], "no field bogus"),
+                       (['dataset_attack={"synthetic": {"step_m": "x"}}'], "takes a number"),
+                       (["eval_attack.subset=0"], "subset must be"), (["model.frame_frames=1"], "frame_frames"),
+                       (['train_attack.over_limits="exclude"'], "train_attack.over_limits")):
+        with pytest.raises(ValueError, match=match):
+            for_dataset(QUICK, "synthetic", bad)

@@ -130,7 +130,8 @@ class ReportData:
         found = {"default"}
         for col in self.cells.columns:
             parts = str(col).split("/")
-            if len(parts) == 3 and parts[0] == S.SCHEMA:
+            # a setting counts where some cell has a number for it (a store's other runs add columns)
+            if len(parts) == 3 and parts[0] == S.SCHEMA and self.cells[col].notna().any():
                 found.add(split_scoped(parts[1])[0])
         return [s for s in EVAL_SETTINGS if s in found]
 
