@@ -78,7 +78,8 @@ class AttackBudget:
     feasibility: str = "joined"  # Zhang's rule; "history" = ours, history-only check
     # a benign trace that already breaks the limits (trajrobust.attacks.feasibility): "strict"
     # (Zhang's fixed limits), "exclude" (ours: fixed limits, such scenarios not attacked, counted) or
-    # "raise" (ours: each limit raised per scenario to the benign trace's own maximum)
+    # "raise" (ours: each limit raised per scenario to the benign trace's own maximum). Exclusion is
+    # a rule of the evaluation's draw: for a train-time attack (a batch has no draw) it acts as "strict"
     over_limits: str = "exclude"
     # projected: first step, metres moved by the most-moved frame (chosen on the synthetic validation
     # split under the p98.7 limits, README "The attack's optimiser"; per dataset: DATASET_ATTACK)
@@ -202,9 +203,6 @@ class Preset:
 
     def __post_init__(self) -> None:
         parse_limits_rule(self.limits)  # a bad rule fails when the preset is made, naming the forms
-        if self.train_attack.over_limits == "exclude":  # exclusion is a rule of the evaluation's draw
-            raise ValueError("train_attack.over_limits must be 'raise' or 'strict' ('exclude' leaves scenarios out of "
-                             "the evaluation's draw; a training batch has no draw)")
         valid = ("default", "paper")  # trajrobust.settings.EVAL_SETTINGS (which imports this module)
         if not self.eval_settings or self.eval_settings[0] != "default" or any(
                 s not in valid for s in self.eval_settings) or len(set(self.eval_settings)) != len(self.eval_settings):

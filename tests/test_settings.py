@@ -118,7 +118,6 @@ def test_the_paper_setting_is_pinned_and_overrides_are_checked():
     assert for_dataset(QUICK, "synthetic", ['dataset_attack={"synthetic": {"step_m": 0.25}}']).eval_attack.step_m == 0.25
     for bad, match in ((['dataset_attack={"synthetic": {"bogus": 1}}'], "no field bogus"),
                        (['dataset_attack={"synthetic": {"step_m": "x"}}'], "takes a number"),
-                       (["eval_attack.subset=0"], "subset must be"), (["model.frame_frames=1"], "frame_frames"),
-                       (['train_attack.over_limits="exclude"'], "train_attack.over_limits")):
+                       (["eval_attack.subset=0"], "subset must be"), (["model.frame_frames=1"], "frame_frames")):
         with pytest.raises(ValueError, match=match):
             for_dataset(QUICK, "synthetic", bad)
