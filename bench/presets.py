@@ -198,7 +198,7 @@ class Preset:
     eval_settings: tuple[str, ...] = ("default", "paper")
     # the projected optimiser's settings chosen on each dataset's validation split (README, "The
     # attack's optimiser"): dataset -> AttackBudget fields, applied to eval_attack and train_attack
-    # before any --set override (trajrobust.presets.for_dataset)
+    # before any --set override (trajrobust.settings.for_dataset)
     dataset_attack: dict[str, dict[str, Any]] = field(default_factory=lambda: dict(DATASET_ATTACK))
 
     def __post_init__(self) -> None:
@@ -365,34 +365,6 @@ def _typed(obj: Any, name: str, value: Any, item: str) -> Any:
     if isinstance(current, dict) and not isinstance(value, dict):
         raise fail("an object, e.g. {\"k\": 1}")
     return value
-
-
-def for_dataset(preset: Preset, dataset: str, overrides: list[str] | None = None) -> Preset:
-    """``preset`` with ``dataset``'s tuned attack settings (``Preset.dataset_attack``), then the
-    ``--set`` overrides (which win, so a user's own choice is never replaced)."""
-    overrides = list(overrides or [])
-    # a --set of dataset_attack itself is read first, then the budgets' own --set values win
-    table = apply_overrides(preset, [o for o in overrides if o.split("=", 1)[0] == "dataset_attack"]).dataset_attack
-    if not isinstance(table, dict):
-        raise ValueError(f"preset override dataset_attack: an object of dataset -> AttackBudget fields, got {table!r}")
-    tuned = table.get(dataset) or {}
-    if tuned:
-        if not isinstance(tuned, dict):
-            raise ValueError(f"dataset_attack[{dataset!r}]: an object of AttackBudget fields, got {tuned!r}")
-        names = {f.name for f in fields(AttackBudget)}
-        unknown = sorted(set(tuned) - names)
-        if unknown:
-            raise ValueError(f"dataset_attack[{dataset!r}]: AttackBudget has no field {', '.join(unknown)}")
-        try:
-            preset = replace(preset, eval_attack=replace(preset.eval_attack, **_typed_fields(preset.eval_attack, tuned)),
-                             train_attack=replace(preset.train_attack, **_typed_fields(preset.train_attack, tuned)))
-        except TypeError as exc:
-            raise ValueError(f"dataset_attack[{dataset!r}]: {exc}") from None
-    return apply_overrides(preset, overrides)
-
-
-def _typed_fields(budget: "AttackBudget", values: dict[str, Any]) -> dict[str, Any]:
-    return {k: _typed(budget, k, v, f"dataset_attack.{k}={v!r}") for k, v in values.items()}
 
 
 def get_preset(name: str) -> Preset:

@@ -22,13 +22,13 @@ from trajrobust.api import DatasetOptions, ScenarioSet
 from trajrobust.checkpoint import load_or_discard, save_weights
 from trajrobust.datasets.cache import load_split
 from trajrobust.datasets.limits import parse_limits_rule
-from trajrobust.settings import scoped, setting_budget
+from trajrobust.settings import for_dataset, scoped, setting_budget
 from trajrobust.hashing import stable_hash
 from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_attack, summarise_benign
 from trajrobust.model.factory import DEFAULT_MODEL, build_model
 from trajrobust.model.lanegcn import init_seed_everything, num_parameters
 from trajrobust.predictor import DefendedPredictor
-from trajrobust.presets import Preset, for_dataset, get_preset
+from trajrobust.presets import Preset, get_preset
 from trajrobust.registry import ATTACKS, DATASETS, DEFENSES, MODELS
 from trajrobust.runkey import RunSpec, run_key
 from trajrobust.train import FitContext, read_epoch_logs

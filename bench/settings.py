@@ -16,9 +16,10 @@ setting's metrics keep their names (``v1/<attack>/...``); another setting's go t
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
+from typing import Any
 
-from trajrobust.presets import AttackBudget
+from trajrobust.presets import AttackBudget, Preset, _typed, apply_overrides
 
 DEFAULT_SETTING = "default"
 #: the fields of the paper setting's budget that are Zhang's attack whatever the preset says
@@ -49,3 +50,31 @@ def split_scoped(name: str) -> tuple[str, str]:
     if tail and head in EVAL_SETTINGS and head != DEFAULT_SETTING:
         return head, tail
     return DEFAULT_SETTING, name
+
+
+def for_dataset(preset: Preset, dataset: str, overrides: list[str] | None = None) -> Preset:
+    """``preset`` with ``dataset``'s tuned attack settings (``Preset.dataset_attack``), then the
+    ``--set`` overrides (which win, so a user's own choice is never replaced)."""
+    overrides = list(overrides or [])
+    # a --set of dataset_attack itself is read first, then the budgets' own --set values win
+    table = apply_overrides(preset, [o for o in overrides if o.split("=", 1)[0] == "dataset_attack"]).dataset_attack
+    if not isinstance(table, dict):
+        raise ValueError(f"preset override dataset_attack: an object of dataset -> AttackBudget fields, got {table!r}")
+    tuned = table.get(dataset) or {}
+    if tuned:
+        if not isinstance(tuned, dict):
+            raise ValueError(f"dataset_attack[{dataset!r}]: an object of AttackBudget fields, got {tuned!r}")
+        names = {f.name for f in fields(AttackBudget)}
+        unknown = sorted(set(tuned) - names)
+        if unknown:
+            raise ValueError(f"dataset_attack[{dataset!r}]: AttackBudget has no field {', '.join(unknown)}")
+        try:
+            preset = replace(preset, eval_attack=replace(preset.eval_attack, **_typed_fields(preset.eval_attack, tuned)),
+                             train_attack=replace(preset.train_attack, **_typed_fields(preset.train_attack, tuned)))
+        except TypeError as exc:
+            raise ValueError(f"dataset_attack[{dataset!r}]: {exc}") from None
+    return apply_overrides(preset, overrides)
+
+
+def _typed_fields(budget: AttackBudget, values: dict[str, Any]) -> dict[str, Any]:
+    return {k: _typed(budget, k, v, f"dataset_attack.{k}={v!r}") for k, v in values.items()}

@@ -107,7 +107,8 @@ def test_the_reference_check_is_zhangs_get_metrics():
 def test_the_paper_setting_is_pinned_and_overrides_are_checked():
     from dataclasses import replace
 
-    from trajrobust.presets import QUICK, for_dataset
+    from trajrobust.presets import QUICK
+    from trajrobust.settings import for_dataset
 
     odd = replace(SMOKE.eval_attack, feasibility="history", sign_gradient=True, eot_samples=4)
     paper = setting_budget(odd, "paper")
