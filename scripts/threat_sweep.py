@@ -59,20 +59,29 @@ def robust_error(runner: Runner, predictor, limits: PhysicalLimits, eps: float, 
     return float(np.mean(vals)), min(n)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_run_args(ap: argparse.ArgumentParser) -> None:
+    """The options that pick the trained models (shared with scripts/tune_attack.py)."""
     ap.add_argument("--dataset", default="synthetic")
     ap.add_argument("--root", default=None)
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache-dir", default=".trajrobust_cache")
+
+
+def runner_of(args: argparse.Namespace) -> Runner:
+    return Runner(RunConfig(dataset=args.dataset, root=args.root, preset=args.preset, seed=args.seed,
+                            cache_dir=args.cache_dir, progress=False))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_run_args(ap)
     ap.add_argument("--train-attack", default="ade")
     ap.add_argument("--percentiles", default="90,95,98,98.7,99,99.9,max")
     ap.add_argument("--eps", default="0.25,0.5,1,2")
-    ap.add_argument("--cache-dir", default=".trajrobust_cache")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    runner = Runner(RunConfig(dataset=args.dataset, root=args.root, preset=args.preset, seed=args.seed,
-                              cache_dir=args.cache_dir, progress=False))
+    runner = runner_of(args)
     models = {d: DefendedPredictor(runner.model(d, args.train_attack), runner.defense(d)) for d in ("original", "ssat")}
     default = runner.split("test").limits
     points = []

@@ -16,24 +16,20 @@ from dataclasses import replace
 
 from trajrobust.attacks.strength import strength_row
 from trajrobust.predictor import DefendedPredictor
-from trajrobust.runner import RunConfig, Runner
 from trajrobust.settings import setting_budget
+
+from threat_sweep import add_run_args, runner_of  # noqa: E402 (a sibling script: scripts/ is on sys.path)
 
 ATTACKS = ("ade", "lateral", "longitudinal")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--dataset", default="synthetic")
-    ap.add_argument("--root", default=None)
-    ap.add_argument("--preset", default="quick")
-    ap.add_argument("--seed", type=int, default=0)
+    add_run_args(ap)
     ap.add_argument("--smooth", default="0,0.025,0.0625,0.125,0.25,0.5", help="smoothing lengths, seconds")
     ap.add_argument("--step", default="0.25,0.5,1.0", help="first step sizes, metres")
-    ap.add_argument("--cache-dir", default=".trajrobust_cache")
     args = ap.parse_args(argv)
-    runner = Runner(RunConfig(dataset=args.dataset, root=args.root, preset=args.preset, seed=args.seed,
-                              cache_dir=args.cache_dir, progress=False))
+    runner = runner_of(args)
     model = runner.model("original", "none")
     predictor = DefendedPredictor(model, runner.defense("original"))
     val = runner.split("val")

@@ -142,12 +142,21 @@ def test_an_audit_counts_only_for_the_model_it_audited():
 
     root = Path(__file__).resolve().parents[1] / "results" / "quick" / "runs"
 
-    class OtherModelsAudit(ExportSource):
+    class Audited(ExportSource):
+        """The committed export with one audit per seed-0 cell, made for the cell's own model."""
+
+        def audits(self, datasets, preset):
+            cells = self.cells(datasets)
+            cells = cells[(cells["seed"] == 0) & (cells["preset"] == preset)]
+            return [{"dataset": r.dataset, "preset": preset, "defense": r.defense, "train_attack": r.train_attack,
+                     "seed": 0, "model_key": str(r.model_key)} for r in cells.itertuples()]
+
+    class OtherModelsAudit(Audited):
         def audits(self, datasets, preset):
             out = super().audits(datasets, preset)
             return [{**a, "model_key": "0123456789abcdef"} if a["defense"] == "original" else a for a in out]
 
-    honest = load_report_data(None, preset="quick", source=ExportSource(root))
+    honest = load_report_data(None, preset="quick", source=Audited(root))
     doctored = load_report_data(None, preset="quick", source=OtherModelsAudit(root))
-    assert len(honest.audits) == 17
-    assert len(doctored.audits) == 16 and all(a["defense"] != "original" for a in doctored.audits)
+    assert len(honest.audits) == 18  # every seed-0 model of the matrix
+    assert len(doctored.audits) == 17 and all(a["defense"] != "original" for a in doctored.audits)
