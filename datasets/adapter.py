@@ -21,6 +21,9 @@ from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet
 from trajrobust.datasets.limits import PhysicalLimits, limits_from_tracks
 from trajrobust.datasets.raw import (FileResult, ParseOutcome, fingerprint_files, limits_cached, parse_files,
                                      print_summary, report_of, require_root)
+from trajrobust.datasets.sampling import (SAMPLING_RULE, files_covered, keyed_order, sampling_key,
+                                          stratified_indices)
+from trajrobust.datasets.scenario import cv_ade_of
 
 
 class FileDataset(Dataset):
@@ -29,6 +32,9 @@ class FileDataset(Dataset):
     layout: ClassVar[str] = ""  # the expected folder layout, quoted in errors
     train_split: ClassVar[str] = "train"  # the split the physical limits come from
     no_future_splits: ClassVar[tuple[str, ...]] = ()  # splits whose files hold no future
+    # each file is one scenario (Argoverse): a capped split reads files in a keyed order until the
+    # cap instead of parsing the whole split (trajrobust.datasets.sampling)
+    one_scenario_per_file: ClassVar[bool] = False
 
     # -- what a subclass provides --------------------------------------------------------------
     def split_files(self, root: Path, split: str) -> list[Path]:
@@ -79,10 +85,30 @@ class FileDataset(Dataset):
         return fp
 
     def _parse(self, root: Path, split: str, opts: DatasetOptions, *, lanes: bool, capped: bool = True) -> ParseOutcome:
-        return parse_files(self.parse_function(), self.files_of(root, split),
-                           self.make_context(root, split, opts, lanes=lanes), on_error=opts.on_error,
-                           cap=opts.sizes.get(split) if capped else None, desc=f"{self.name} {split}",
-                           init=self.init_function())
+        """The split's scenarios; under a size cap a keyed draw stratified by file
+        (:mod:`trajrobust.datasets.sampling`), kept in file order."""
+        files = self.files_of(root, split)
+        cap = opts.sizes.get(split) if capped else None
+        parse = lambda paths, stop: parse_files(  # noqa: E731
+            self.parse_function(), paths, self.make_context(root, split, opts, lanes=lanes), on_error=opts.on_error,
+            cap=stop, desc=f"{self.name} {split}", init=self.init_function())
+        if cap is None:
+            return parse(files, None)
+        key = sampling_key(self.name, split, cap)
+        if self.one_scenario_per_file:  # read files in a keyed order until the cap: a uniform draw of files
+            order = keyed_order(len(files), key)
+            out = parse([files[i] for i in order], cap)
+            source = np.repeat(order[:len(out.per_file)], out.per_file)[:len(out.scenarios)]
+            keep = np.argsort(source, kind="stable")
+            out.scenarios = [out.scenarios[i] for i in keep]
+            covered = int(sum(1 for n in out.per_file if n))
+        else:
+            out = parse(files, None)
+            keep = stratified_indices(out.per_file, cap, key)
+            out.scenarios = [out.scenarios[i] for i in keep]
+            covered = files_covered(out.per_file, keep)
+        out.sampling = {"rule": SAMPLING_RULE, "cap": int(cap), "files_with_scenarios": covered}
+        return out
 
     def _limits_from(self, outcome: ParseOutcome, opts: DatasetOptions, split: str) -> PhysicalLimits:
         if not outcome.tracks:
@@ -127,7 +153,8 @@ class FileDataset(Dataset):
         limits = self.limits(root, split, opts, outcome)
         scen = outcome.scenarios
         report = report_of(outcome, has_future=split not in self.no_future_splits,
-                           limits_source=limits.source, **self.extra_report(root, split, outcome))
+                           limits_source=limits.source, cv_ade_m=cv_ade_of(scen),
+                           **self.extra_report(root, split, outcome))
         print_summary(self.name, split, report)
         dt = float(np.mean([s.dt_s for s in scen])) if scen else float(self.dt_s)
         return ScenarioSet(dataset=self.name, split=split, scenarios=scen, limits=limits, dt_s=dt,

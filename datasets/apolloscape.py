@@ -202,7 +202,7 @@ class ApolloScape(FileDataset):
     """ApolloScape Trajectory files, split by file (ours), 6 + 6 frames at 2 Hz, no map."""
 
     name = "apolloscape"
-    version = "1"
+    version = "2"  # 2: a size cap draws its scenarios stratified by file (datasets/sampling.py)
     dt_s = DT_S
     t_hist = T_HIST
     t_fut = T_FUT

@@ -369,7 +369,8 @@ class Argoverse1(FileDataset):
     """Argoverse 1 Motion Forecasting sequences (CSV), with the vector map when given."""
 
     name = "argoverse1"
-    version = "2"  # 2: side-edge ties broken within rounding (shared lane-graph code)
+    version = "3"  # 2: side-edge ties broken within rounding (shared lane-graph code); 3: keyed cap draw
+    one_scenario_per_file = True
     dt_s = NOMINAL_DT_S
     t_hist = T_HIST
     t_fut = T_FUT

@@ -421,7 +421,8 @@ class Argoverse2(FileDataset):
     """Argoverse 2 Motion Forecasting scenarios (parquet tracks + per-scenario map JSON)."""
 
     name = "argoverse2"
-    version = "2"  # 2: side-edge ties broken within rounding, vectorised midlines
+    version = "3"  # 2: side-edge ties broken within rounding, vectorised midlines; 3: keyed cap draw
+    one_scenario_per_file = True
     dt_s = DT_S
     t_hist = len(HIST_STEPS)
     t_fut = len(FUT_STEPS)

@@ -18,7 +18,7 @@ import numpy as np
 from trajrobust.datasets.base import DatasetOptions, ScenarioSet
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.raw import gc_paused
-from trajrobust.datasets.scenario import pack_scenarios, unpack_scenarios
+from trajrobust.datasets.scenario import cv_ade_of, pack_scenarios, unpack_scenarios
 from trajrobust.hashing import stable_hash
 from trajrobust.io import atomic_write_bytes, atomic_write_json
 from trajrobust.registry import DATASETS
@@ -67,6 +67,8 @@ def load_split(name: str, split: str, opts: DatasetOptions, *, rebuild: bool = F
     with gc_paused():  # building allocates many long-lived objects: no full collections meanwhile
         built = ds_cls().build(split, opts)
         built.cache_key = key
+        if "cv_ade_m" not in built.report:  # every split reports its difficulty beside its counts
+            built.report = {**built.report, "cv_ade_m": cv_ade_of(built.scenarios)}
         save_split(built, npz_path, meta_path)
     return built
 

@@ -126,6 +126,8 @@ class ParseOutcome:
     files_read: int
     files_total: int
     workers: int = 1  # parsing processes used
+    per_file: list[int] = field(default_factory=list)  # scenarios each file read gave, in read order
+    sampling: dict[str, Any] | None = None  # how a size cap drew the scenarios (None: uncapped)
 
 
 _WORKER: dict[str, Any] = {}
@@ -215,7 +217,8 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
     Large splits (more than ``min_parallel`` files, default :data:`PARALLEL_MIN_FILES`) go through a
     pool of ``workers`` processes (default 2, env ``TRAJROBUST_DATA_WORKERS``); results come back in
     file order, so the outcome is identical to the serial loop. ``cap`` stops after that many
-    scenarios (the first ones in file order). ``init(ctx)`` runs once per process before parsing
+    scenarios (the first ones in the order of ``files``; the adapters pass a keyed order,
+    :mod:`trajrobust.datasets.sampling`). ``init(ctx)`` runs once per process before parsing
     (e.g. loading a city map). A :class:`DatasetFormatError` propagates unless ``on_error="skip"``.
     """
     if on_error not in ("raise", "skip"):
@@ -231,6 +234,7 @@ def parse_files(fn: Callable[[Path, Any], FileResult], files: Sequence[Path], ct
 
     def take(res: FileResult) -> bool:
         out.files_read += 1
+        out.per_file.append(len(res.scenarios))
         bar.update(1)
         if res.error is not None:
             out.skipped.append(res.error)
@@ -282,7 +286,16 @@ def report_of(outcome: ParseOutcome, **extra: Any) -> dict[str, Any]:
     return {"files_total": outcome.files_total, "files_read": outcome.files_read, "workers": outcome.workers,
             "scenarios": len(outcome.scenarios), "skipped_files": outcome.skipped,
             "skipped_by_kind": dict(sorted(by_kind.items())), "unusable": dict(sorted(outcome.unusable.items())),
-            **extra}
+            **({"sampling": outcome.sampling} if outcome.sampling else {}), **extra}
+
+
+def split_headline(report: dict[str, Any]) -> str:
+    """``1000 scenarios from 13 of 13 files (cap 1000, drawn by file), CV ADE 2.61 m``."""
+    sampling = report.get("sampling")
+    files = (f"{sampling['files_with_scenarios']} of {report.get('files_total', 0)} files (cap {sampling['cap']}, "
+             f"drawn by file)" if sampling else f"{report.get('files_read', 0)} files")
+    cv = report.get("cv_ade_m")
+    return f"{report.get('scenarios', 0)} scenarios from {files}" + (f", CV ADE {cv:.2f} m" if cv is not None else "")
 
 
 def print_summary(dataset: str, split: str, report: dict[str, Any], stream=None) -> None:
@@ -291,7 +304,7 @@ def print_summary(dataset: str, split: str, report: dict[str, Any], stream=None)
     skipped, unusable = report.get("skipped_files", []), report.get("unusable", {})
     if not skipped and not unusable:
         return
-    lines = [f"{dataset} {split}: {report.get('scenarios', 0)} scenarios from {report.get('files_read', 0)} files"]
+    lines = [f"{dataset} {split}: {split_headline(report)}"]
     if skipped:
         lines.append(f"  skipped {len(skipped)} malformed file(s):")
         lines += [f"    {s['message']}" for s in skipped[:MAX_LISTED_SKIPS]]

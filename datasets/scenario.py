@@ -132,6 +132,21 @@ class Scenario:
             self.lanes.validate(f"{where}: lane graph")
 
 
+def cv_forecast(hist: np.ndarray, t_fut: int, dt: float, window_s: float = 0.5) -> np.ndarray:
+    """Numpy twin of :func:`trajrobust.metrics.constant_velocity` for one (T_hist, 2) history."""
+    k = int(min(max(round(window_s / dt), 1), len(hist) - 1))
+    vel = (hist[-1] - hist[-1 - k]) / (k * dt)
+    return hist[-1] + vel * (np.arange(1, t_fut + 1) * dt)[:, None]
+
+
+def cv_ade_of(scenarios: list[Scenario]) -> float | None:
+    """Mean ADE (m) of the constant-velocity forecast over the scenarios with a future (a split's
+    difficulty, reported beside its counts); None when none has one."""
+    errs = [float(np.linalg.norm(cv_forecast(s.hist_xy_m, s.t_fut, s.dt_s) - s.fut_xy_m, axis=-1).mean())
+            for s in scenarios if s.t_fut and np.isfinite(s.fut_xy_m).all()]
+    return float(np.mean(errs)) if errs else None
+
+
 def frame_heading(hist_xy_m: np.ndarray, heading_rad: float = float("nan"), min_disp_m: float = 0.5) -> float:
     """Heading of the normalisation frame, the same rule the model applies differentiably.
 

@@ -115,8 +115,11 @@ def test_size_cap_through_the_dataset_options(tmp_path):
     root = tmp_path / "av2"
     scs = fx.write_av2_root(root, "train", 4, seed=1, **SMALL)
     s = load_split("argoverse2", "train", DatasetOptions(root=root, cache_dir=tmp_path / "c", sizes={"train": 2}))
-    first_two = sorted(scs, key=lambda x: x.scenario_id)[:2]
-    assert [x.scenario_id for x in s.scenarios] == [x.scenario_id for x in first_two]
+    from trajrobust.datasets.sampling import keyed_order, sampling_key
+
+    ids = sorted(x.scenario_id for x in scs)
+    drawn = sorted(ids[i] for i in keyed_order(4, sampling_key("argoverse2", "train", 2))[:2])
+    assert [x.scenario_id for x in s.scenarios] == drawn  # the keyed draw, kept in file order
     assert s.report["files_read"] == 2 and s.report["files_total"] == 4
 
 

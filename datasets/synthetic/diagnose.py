@@ -23,14 +23,7 @@ import numpy as np
 
 from trajrobust.datasets.labels import lateral_label
 from trajrobust.datasets.limits import motion_profile
-from trajrobust.datasets.scenario import LAT_NAMES, LaneGraph, Scenario, frame_heading
-
-
-def cv_forecast(hist: np.ndarray, t_fut: int, dt: float, window_s: float = 0.5) -> np.ndarray:
-    """Numpy twin of :func:`trajrobust.metrics.constant_velocity` for one (T_hist, 2) history."""
-    k = int(min(max(round(window_s / dt), 1), len(hist) - 1))
-    vel = (hist[-1] - hist[-1 - k]) / (k * dt)
-    return hist[-1] + vel * (np.arange(1, t_fut + 1) * dt)[:, None]
+from trajrobust.datasets.scenario import LAT_NAMES, LaneGraph, Scenario, cv_forecast, frame_heading  # noqa: F401 (re-exported)
 
 
 def _paths(g: LaneGraph, start: int, length_m: float, max_paths: int = 32) -> list[list[int]]:
