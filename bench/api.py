@@ -88,10 +88,9 @@ class Model(torch.nn.Module):
 
     def loss(self, pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor | None = None,
              weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        from trajrobust.model.lanegcn import trajectory_loss
+        from trajrobust.model.lanegcn import loss_options, trajectory_loss
 
-        return trajectory_loss(pred, fut, has_fut, weights=weights,
-                               score_weight=float(getattr(getattr(self, "cfg", None), "score_weight", 1.0)))
+        return trajectory_loss(pred, fut, has_fut, weights=weights, **loss_options(getattr(self, "cfg", None)))
 
 
 class Attack(ABC):

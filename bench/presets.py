@@ -31,6 +31,11 @@ class ModelConfig:
     # (ours) weight of LaneGCN's max-margin mode-score loss (LaneGCN: 1.0); the top-1 mode, which
     # every metric uses, is only as good as the scores
     score_weight: float = 3.0
+    # (ours as an option; LaneGCN's cls_th = 2.0) the score loss trains on scenarios whose best
+    # mode ends within this many metres of the truth: LaneGCN's 2 m suits 3 s at Argoverse's errors;
+    # on ApolloScape most scenarios' best mode ends farther (README, "The predictor on real data").
+    # Left out of the JSON (and every run key) at 2.0
+    score_dist_m: float = 2.0
     # (ours) frames whose first-to-last displacement gives the target frame's heading: 5 (ours; a
     # 0.4 s span at 10 Hz) or 2 (LaneGCN's own rule, the last displacement; docs/FRAME.md: as
     # accurate, 1.1-2x as fragile). Left out of the JSON (and every run key) at 5
@@ -40,6 +45,8 @@ class ModelConfig:
     aae_hidden: int = 128
 
     def __post_init__(self) -> None:
+        if not (self.score_dist_m > 0):
+            raise ValueError(f"model.score_dist_m must be > 0 metres, got {self.score_dist_m!r}")
         if isinstance(self.frame_frames, bool) or not isinstance(self.frame_frames, int) or self.frame_frames < 2:
             raise ValueError(f"model.frame_frames must be a whole number >= 2 (frames of the heading's displacement), "
                              f"got {self.frame_frames!r}")
@@ -47,6 +54,10 @@ class ModelConfig:
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
+
+#: model fields added after runs were published: left out of the resolved preset (and so of every
+#: run key) while at these values
+MODEL_FIELD_DEFAULTS: dict[str, Any] = {"frame_frames": 5, "score_dist_m": 2.0}
 
 OPTIMIZERS = ("projected", "zhang")
 FEASIBILITY = ("joined", "history")
@@ -211,8 +222,9 @@ class Preset:
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
-        if d["model"].get("frame_frames") == 5:  # the default frame rule: every earlier key unchanged
-            del d["model"]["frame_frames"]
+        for name, default in MODEL_FIELD_DEFAULTS.items():  # fields added later: earlier keys unchanged
+            if d["model"].get(name) == default:
+                del d["model"][name]
         # the default rule stays out of the resolved preset (and so out of every run key and logged
         # spec): runs made before the rule existed keep their keys; a changed rule gets new ones
         if self.planning == PlanningRule():
@@ -288,7 +300,23 @@ PAPER = Preset(
     extra={"synthetic_sizes": {"train": 40000, "val": 4000, "test": 4000}},
 )
 
-PRESETS: dict[str, Preset] = {p.name: p for p in (SMOKE, QUICK, PAPER)}
+#: real data on two cores (ApolloScape: README, "The benchmark on real data"): quick's widths and
+#: schedules, the whole splits, 400 attacked test scenarios per seed; the model's settings were
+#: chosen on ApolloScape's validation split (scripts/tune_predictor.py, results/apolloscape/README.md)
+REAL = Preset(
+    name="real",
+    sizes={"train": None, "val": None, "test": None},
+    model=QUICK.model,
+    train=QUICK.train,
+    eval_attack=replace(QUICK.eval_attack, subset=400),
+    train_attack=QUICK.train_attack,
+    eval_batch_size=200, torch_threads=1,
+    dataset_options=QUICK.dataset_options,
+    # generated, not read: on the synthetic world this preset is quick's sizes
+    extra={"synthetic_sizes": dict(QUICK.sizes)},
+)
+
+PRESETS: dict[str, Preset] = {p.name: p for p in (SMOKE, QUICK, REAL, PAPER)}
 
 
 def apply_overrides(preset: Preset, items: list[str]) -> Preset:

@@ -18,7 +18,7 @@ import torch
 from trajrobust.api import Defense, ScenarioSet
 from trajrobust.batch import Batch
 from trajrobust.defenses.adversarial import attack_training_batch, step_seed
-from trajrobust.model.lanegcn import trajectory_loss
+from trajrobust.model.lanegcn import loss_options, trajectory_loss
 from trajrobust.model.ssat import (LOGNORMAL_MU, LOGNORMAL_SIGMA, SSATModel, discriminator_loss, generator_loss,
                                    semi_supervised_loss)
 from trajrobust.predictor import DefendedPredictor
@@ -70,7 +70,7 @@ def ssat_update(model: SSATModel, d_opt: torch.optim.Optimizer, batch: Batch, hi
     d_opt.zero_grad(set_to_none=True)
     ld.backward()
     d_opt.step()
-    lt = trajectory_loss(pred, batch.fut, batch.has_fut, score_weight=model.cfg.score_weight)
+    lt = trajectory_loss(pred, batch.fut, batch.has_fut, **loss_options(model.cfg))
     lg = generator_loss(model, pred)
     total = lt["total"] + opts.lambda_g * lg
     out = {"traj": lt["total"].detach(), "gen": lg.detach(), "disc": ld.detach(),
@@ -143,7 +143,7 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
         if idx.numel() == 0:
             out = {"total": zero, "flip_rate": zero, **adv.logged()}
             if opts.benign_weight:  # as standard-at: the benign term does not need a successful attack
-                benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, score_weight=m.cfg.score_weight)
+                benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, **loss_options(m.cfg))
                 out["total"] = opts.benign_weight * benign["total"]
             return out
         gen = torch.Generator().manual_seed(step_seed(ctx.seed, epoch, batch, "prior"))
@@ -171,7 +171,7 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
                                   torch.ones_like(hist[:, 0, 0]))
         out = ssat_update(m, d_opt, sub, hist, opts, weights, gen)
         if opts.benign_weight:
-            benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, score_weight=m.cfg.score_weight)
+            benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, **loss_options(m.cfg))
             out["total"] = out["total"] + opts.benign_weight * benign["total"]
             out["benign"] = benign["total"].detach()
         n_lab = int(labelled.sum())

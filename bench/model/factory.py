@@ -39,6 +39,6 @@ def model_loss(model: nn.Module, pred: Any, fut: torch.Tensor, has_fut: torch.Te
     own = getattr(model, "loss", None)
     if own is not None:
         return own(pred, fut, has_fut, weights=weights)
-    from trajrobust.model.lanegcn import trajectory_loss
+    from trajrobust.model.lanegcn import loss_options, trajectory_loss
 
-    return trajectory_loss(pred, fut, has_fut, weights=weights, score_weight=model.cfg.score_weight)
+    return trajectory_loss(pred, fut, has_fut, weights=weights, **loss_options(model.cfg))

@@ -270,6 +270,12 @@ def trajectory_loss(pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor |
     return {"reg": reg_loss, "cls": cls, "total": reg_loss + score_weight * cls}
 
 
+def loss_options(cfg: ModelConfig | None) -> dict[str, float]:
+    """``trajectory_loss``'s options from a model's config (LaneGCN's where it has none)."""
+    return {"score_weight": float(getattr(cfg, "score_weight", 1.0)),
+            "cls_th": float(getattr(cfg, "score_dist_m", 2.0))}
+
+
 def init_seed_everything(seed: int) -> None:
     import random
 
@@ -280,5 +286,5 @@ def init_seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-__all__ = ["LaneGCN", "trajectory_loss", "frame_from_history", "to_local", "to_world", "num_parameters",
+__all__ = ["LaneGCN", "trajectory_loss", "loss_options", "frame_from_history", "to_local", "to_world", "num_parameters",
            "MODEL_CODE_VERSION"]
