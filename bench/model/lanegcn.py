@@ -23,7 +23,7 @@ from trajrobust.batch import Batch
 from trajrobust.model.layers import Att, GraphFuse, Linear, LinearRes, Res1d, pairs_within
 from trajrobust.presets import ModelConfig
 
-MODEL_CODE_VERSION = "lanegcn-1"  # bump when a change alters results: it is part of the run key
+MODEL_CODE_VERSION = "lanegcn-2"  # bump when a change alters results: it is part of the run key (2: A2A for the target alone, gradients differ in the last bits)
 FRAME_MIN_DISP_M = 0.5
 
 
@@ -227,9 +227,13 @@ class LaneGCN(Model):
             lanes = self.m2m(lanes, edges)
             hi, wi = pairs_within(ctrs, actor_mask, lane_ctrs, batch.lane_mask, self.cfg.m2a_dist_m)
             feats = self.m2a(feats, flat_ctrs, lanes, node_ctrs, hi, remap[wi])
-        hi, wi = pairs_within(ctrs, actor_mask, ctrs, actor_mask, self.cfg.a2a_dist_m)
-        feats = self.a2a(feats, flat_ctrs, feats, flat_ctrs, hi, wi)
-        return feats.view(b, a, -1)[:, 0], (origin, u)
+        # A2A for the target alone: every layer attends to the same context (the actors after M2A),
+        # so an actor's output depends only on its own row, and only the target's is used. Its pairs
+        # are the rows of the all-actor pairs whose query is the target, in the same order, so the
+        # result is the all-actor one's target row (at ApolloScape's 15-67 actors, 2.4x a forward pass)
+        hi, wi = pairs_within(ctrs[:, :1], actor_mask[:, :1], ctrs, actor_mask, self.cfg.a2a_dist_m)
+        target = feats.view(b, a, -1)[:, 0]
+        return self.a2a(target, ctrs[:, 0], feats, flat_ctrs, hi, wi), (origin, u)
 
     def decode(self, feat: torch.Tensor, frame: tuple) -> Prediction:
         reg, scores = self.head(feat)
