@@ -352,3 +352,22 @@ def test_tables_refuse_a_non_empty_folder_that_is_not_an_earlier_output(fake_sto
     assert (mine / "notes.txt").read_text() == "keep me" and (mine / "meta.json").exists()
     # an earlier output is rewritten without --force
     T.write_all(mine, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
+
+
+def test_table2_puts_the_papers_numbers_beside_ours_for_a_dataset_it_reports(monkeypatch):
+    """ApolloScape is in the paper's Table 2: its numbers appear in labelled reference columns, never in
+    our CSV; a dataset the paper does not report (tiny-tracking, the synthetic world) gets none."""
+    class Data:
+        datasets = ["apolloscape"]
+
+    monkeypatch.setattr(T, "cell", lambda data, ds, d, metric, **kw: T.Stat.of([1.0, 1.5]))
+    t = T.table2(Data())
+    assert t.header[5:] == ["Paper, ADE attack", "Paper, Lat. attack", "Paper, Lon. attack", "Paper, Benign"]
+    ssat = next(r for r in t.rows if r[0] == "SSAT")
+    assert ssat[5:] == ["2.90", "0.41", "1.26", "1.87"]  # the paper's ApolloScape SSAT row, as printed
+    assert ssat[1] == "1.25 ± 0.35" and "not a result of this code" in t.note
+    assert {float(r["mean"]) for r in t.csv_rows} == {1.25}  # the CSV holds our numbers only
+    assert "multicolumn{8}" in t.tex_header
+    Data.datasets = [DS]
+    t = T.table2(Data())
+    assert len(t.header) == 5 and "Paper" not in t.note and "multicolumn{4}" in t.tex_header

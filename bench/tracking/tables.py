@@ -524,10 +524,19 @@ def table1(data: ReportData) -> Table:
 
 
 def table2(data: ReportData) -> Table:
+    """Defenses x attacks; for a dataset the paper reports (its Table 2: ApolloScape, Argoverse 1
+    and 2), the paper's own numbers in clearly labelled reference columns beside ours."""
     cols = [("ade", "ADE attack"), ("lateral", "Lat. attack"), ("longitudinal", "Lon. attack"), ("benign", "Benign")]
+    paper = load_paper_tables()
+    paper_t2 = paper[paper["table"] == "table2"]
+    reported = {ds for ds in data.datasets if (paper_t2["dataset"] == ds).any()}
     multi = len(data.datasets) > 1
-    header = ["Method"] + [f"{ds}: {h}" if multi else h for ds in data.datasets for _, h in cols]
-    tex_header = " & " + " & ".join(f"\\multicolumn{{4}}{{c}}{{{_tex(ds)}}}" for ds in data.datasets) + " \\\\"
+    header = ["Method"]
+    for ds in data.datasets:
+        header += [f"{ds}: {h}" if multi else h for _, h in cols]
+        header += [f"{ds}: Paper, {h}" if multi else f"Paper, {h}" for _, h in cols] if ds in reported else []
+    tex_header = " & " + " & ".join(f"\\multicolumn{{{8 if ds in reported else 4}}}{{c}}{{{_tex(ds)}}}"
+                                     for ds in data.datasets) + " \\\\"
     rows, csv_rows = [], []
     for d in TABLE2_ROWS:
         row = [METHOD_NAMES[d]]
@@ -538,12 +547,19 @@ def table2(data: ReportData) -> Table:
                 metric = "ade" if c == "benign" else S.TABLE_METRIC[c]
                 csv_rows.append(_csv_row("table2", ds, d, "mean" if _uses(d) else "none",
                                          "none" if c == "benign" else c, metric, "value", st))
+            if ds in reported:
+                mine = paper_t2[(paper_t2["dataset"] == ds) & (paper_t2["method"] == METHOD_NAMES[d])]
+                for c, _ in cols:
+                    v = mine[mine["test_attack"] == ("none" if c == "benign" else c)]["value"]
+                    row.append(f"{float(v.iloc[0]):.2f}" if len(v) else "not reported")
         rows.append(row)
+    paper_note = (" Paper: the SSAT paper's own Table 2 numbers for the same dataset, as printed (its split, "
+                  "model and attack, not a result of this code), for comparison only." if reported else "")
     return Table("table2", "Table 2: defenses under the three attacks and on benign data (metres)", header, rows,
                  csv_rows, tex_header=tex_header,
                  note=("ADE attack: ADE; Lat. attack: lateral deviation to the right; Lon. attack: longitudinal "
                        "deviation forward; Benign: ADE on the test split. Defenses trained under an attack: mean "
-                       f"over the three train attacks. {MISSING} = not in the store."))
+                       f"over the three train attacks. {MISSING} = not in the store." + paper_note))
 
 
 def table_at(data: ReportData, name: str) -> Table:
