@@ -40,7 +40,7 @@ def _run_args(p: argparse.ArgumentParser, test_attack: bool = True) -> None:
                    help="attack to train under (defenses that train under one); others are keyed 'none'")
     if test_attack:
         p.add_argument("--test-attack", default="all", help="NAME[,NAME...] | all (the paper's three) | none")
-    p.add_argument("--preset", default="quick", choices=["smoke", "quick", "paper"])
+    p.add_argument("--preset", default="quick", choices=["smoke", "quick", "real", "paper"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--label-fraction", type=float, default=None, help="share of semantic labels used in training")
     p.add_argument("--on-error", default="raise", choices=["raise", "skip"], help="malformed dataset files")

@@ -14,7 +14,7 @@ import json
 
 def _model_args(p: argparse.ArgumentParser, common) -> None:
     """What both benchmarks need to find the trained model: preset, dataset, seed; and --json."""
-    p.add_argument("--preset", default="quick", choices=["smoke", "quick", "paper"])
+    p.add_argument("--preset", default="quick", choices=["smoke", "quick", "real", "paper"])
     p.add_argument("--dataset", default="synthetic")
     p.add_argument("--model", default="lanegcn", help="the predictor (bench list models)")
     p.add_argument("--root", default=None)

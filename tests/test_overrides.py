@@ -61,3 +61,17 @@ def test_a_bad_cache_dir_or_tracking_uri_fails_before_any_work(tmp_path, capsys)
     assert main([*base, "--cache-dir", str(tmp_path / "c"), "--tracking-uri", "garbage://x"]) == 2
     assert "--tracking-uri 'garbage://x': cannot be used" in capsys.readouterr().err
     assert not (tmp_path / "c" / "models").exists()  # nothing was trained
+
+
+def test_every_command_offers_every_builtin_preset():
+    """The CLI lists the presets by hand (importing them would load torch for `bench --help`)."""
+    from trajrobust.cli import build_parser
+    from trajrobust.presets import PRESETS
+
+    parser = build_parser()
+    for command in (["run"], ["perf", "attack"]):
+        sub = parser
+        for name in command:
+            sub = next(a for a in sub._actions if isinstance(a, __import__("argparse")._SubParsersAction)).choices[name]
+        preset = next(a for a in sub._actions if a.dest == "preset")
+        assert list(preset.choices) == list(PRESETS), command

@@ -28,7 +28,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="NAME[,NAME...] | all (the paper's nine and ssat-benign, the SSAT family's 'without AT')")
     p.add_argument("--train-attacks", default="all", help="NAME[,NAME...] | all (ade, lateral, longitudinal)")
     p.add_argument("--test-attacks", default="all", help="NAME[,NAME...] | all (ade, lateral, longitudinal)")
-    p.add_argument("--preset", default="quick", help="smoke | quick | paper (or a preset a plugin registered)")
+    p.add_argument("--preset", default="quick", help="smoke | quick | real | paper (or a preset a plugin registered)")
     p.add_argument("--seeds", default="0", help="0 | 0,1,2 | 0-4")
     p.add_argument("--executor", default="auto", choices=["auto", "sequential", "process", "submitit"],
                    help="auto (default): process workers on a CPU, one per --threads cores; sequential on a GPU")
