@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 from pathlib import Path
 
@@ -28,7 +29,7 @@ def parse_config(text: str) -> tuple[str, list[str]]:
     name, _, sets = text.partition(":")
     if not name:
         raise SystemExit(f"--config {text!r}: give NAME:KEY=VALUE,KEY=VALUE (NAME: for none)")
-    return name, [s for s in sets.split(",") if s]
+    return name, [s for s in re.split(r",(?![^\[]*\])", sets) if s]  # commas inside [..] belong to a list
 
 
 def measure(runner: Runner) -> dict[str, float]:
