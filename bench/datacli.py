@@ -31,7 +31,7 @@ import numpy as np
 
 from trajrobust.api import DatasetOptions, ScenarioSet
 from trajrobust.datasets.cache import load_split
-from trajrobust.datasets.scenario import LAT_NAMES
+from trajrobust.datasets.scenario import LAT_NAMES, cv_ade_of
 from trajrobust.registry import DATASETS
 
 CACHE_ENV = "TRAJROBUST_CACHE"
@@ -69,6 +69,8 @@ def summarize(s: ScenarioSet) -> dict[str, Any]:
     return {
         "dataset": s.dataset, "split": s.split, "scenarios": n, "with_future": int(with_future),
         "files": {"total": report.get("files_total"), "read": report.get("files_read")},
+        "sampling": report.get("sampling"),  # how a size cap drew the scenarios (None: the whole split)
+        "cv_ade_m": report.get("cv_ade_m", cv_ade_of(s.scenarios)),  # difficulty beside the counts
         "skipped": {"count": len(skipped), "by_reason": dict(Counter(x["kind"] for x in skipped)),
                     "files": skipped},
         "unusable": report.get("unusable", {}),
@@ -101,6 +103,12 @@ def print_inspect(info: dict[str, Any], stream=None) -> None:
     f = info["files"]
     w(f"  scenarios        {info['scenarios']} ({info['with_future']} with a future) from "
       f"{f.get('read')} of {f.get('total')} files")
+    samp = info.get("sampling")
+    if samp:
+        w(f"  drawn            cap {samp['cap']}, stratified by file: scenarios from {samp['files_with_scenarios']} "
+          f"of {f.get('total')} files ({samp['rule']})")
+    if info.get("cv_ade_m") is not None:
+        w(f"  constant vel.    ADE {info['cv_ade_m']:.3f} m (mean velocity of the last 0.5 s)")
     w(f"  protocol         {info['t_hist']} history + {info['t_fut']} future, dt {info['dt_s']:.4f} s")
     sk = info["skipped"]
     w(f"  skipped files    {sk['count']}" + (f"  {sk['by_reason']}" if sk["count"] else ""))
@@ -232,7 +240,7 @@ def _common(p: argparse.ArgumentParser, *, out: bool = False) -> None:
                    help="malformed files: stop with an error (raise) or skip and list them (skip)")
     p.add_argument("--cache-dir", type=Path, default=Path(os.environ.get(CACHE_ENV, DEFAULT_CACHE)),
                    help=f"cache folder (default: ${CACHE_ENV} or {DEFAULT_CACHE})")
-    p.add_argument("--max-scenarios", type=int, default=None, help="cap on the split's scenarios (first ones)")
+    p.add_argument("--max-scenarios", type=int, default=None, help="cap on the split's scenarios (a keyed draw stratified by file)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
 
 

@@ -90,3 +90,21 @@ def test_real_apolloscape_val_cap_draws_from_most_files(tmp_path):
     assert len(s.scenarios) == 1000 and total == 13
     assert len(files) >= 0.8 * total and s.report["sampling"]["files_with_scenarios"] == len(files)
     assert 2.0 < s.report["cv_ade_m"] < 4.0
+
+
+def test_inspect_reports_the_draw_and_the_cv_ade(tmp_path):
+    import io
+
+    from trajrobust.datacli import inspect_split, print_inspect
+
+    root = _apollo_root(tmp_path, "val", 3)
+    info = inspect_split("apolloscape", root, "val",
+                         DatasetOptions(root=root, cache_dir=tmp_path / "c", sizes={"val": 10}))
+    assert info["scenarios"] == 10 and info["sampling"]["files_with_scenarios"] == 3
+    whole = [s for s in load_split("apolloscape", "val", DatasetOptions(root=root, cache_dir=tmp_path / "c")).scenarios]
+    assert 0 < info["cv_ade_m"] and info["cv_ade_m"] != pytest.approx(0.0)
+    buf = io.StringIO()
+    print_inspect(info, buf)
+    text = buf.getvalue()
+    assert "cap 10, stratified by file: scenarios from 3 of 3 files" in text and "constant vel.    ADE" in text
+    assert len(whole) > 10
