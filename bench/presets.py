@@ -36,6 +36,9 @@ class ModelConfig:
     # on ApolloScape most scenarios' best mode ends farther (README, "The predictor on real data").
     # Left out of the JSON (and every run key) at 2.0
     score_dist_m: float = 2.0
+    # (ours as an option; LaneGCN: 0) weight of a smooth-L1 term on the highest-scored mode (the one
+    # every top-1 metric reads) beside the best-mode term. Left out of the JSON at 0
+    top1_weight: float = 0.0
     # (ours) frames whose first-to-last displacement gives the target frame's heading: 5 (ours; a
     # 0.4 s span at 10 Hz) or 2 (LaneGCN's own rule, the last displacement; docs/FRAME.md: as
     # accurate, 1.1-2x as fragile). Left out of the JSON (and every run key) at 5
@@ -45,6 +48,8 @@ class ModelConfig:
     aae_hidden: int = 128
 
     def __post_init__(self) -> None:
+        if not (self.top1_weight >= 0):
+            raise ValueError(f"model.top1_weight must be >= 0, got {self.top1_weight!r}")
         if not (self.score_dist_m > 0):
             raise ValueError(f"model.score_dist_m must be > 0 metres, got {self.score_dist_m!r}")
         if isinstance(self.frame_frames, bool) or not isinstance(self.frame_frames, int) or self.frame_frames < 2:
@@ -57,7 +62,7 @@ class ModelConfig:
 
 #: model fields added after runs were published: left out of the resolved preset (and so of every
 #: run key) while at these values
-MODEL_FIELD_DEFAULTS: dict[str, Any] = {"frame_frames": 5, "score_dist_m": 2.0}
+MODEL_FIELD_DEFAULTS: dict[str, Any] = {"frame_frames": 5, "score_dist_m": 2.0, "top1_weight": 0.0}
 
 OPTIMIZERS = ("projected", "zhang")
 FEASIBILITY = ("joined", "history")

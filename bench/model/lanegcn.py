@@ -251,10 +251,12 @@ def num_parameters(model: nn.Module) -> int:
 
 def trajectory_loss(pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor | None = None,
                     margin: float = 0.2, cls_th: float = 2.0, cls_ignore: float = 0.2,
-                    weights: torch.Tensor | None = None, score_weight: float = 1.0) -> dict[str, torch.Tensor]:
+                    weights: torch.Tensor | None = None, score_weight: float = 1.0,
+                    top1_weight: float = 0.0) -> dict[str, torch.Tensor]:
     """LaneGCN's loss: smooth L1 (Eq. 2 of the paper) on the best mode (by final displacement)
     plus the max-margin score loss (times ``score_weight``, LaneGCN: 1). ``weights`` (B,) weight
-    scenarios (e.g. successful attacks)."""
+    scenarios (e.g. successful attacks). ``top1_weight`` > 0 (ours) adds that times the same smooth
+    L1 on the highest-scored mode, the one every top-1 metric reads (LaneGCN: 0)."""
     traj, scores = pred.traj, pred.scores
     b = traj.shape[0]
     w = torch.ones(b, device=traj.device, dtype=traj.dtype) if weights is None else weights.to(traj.dtype)
@@ -271,13 +273,21 @@ def trajectory_loss(pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor |
     mask_scn = (min_dist < cls_th).to(traj.dtype) * w
     mask_mode = ((dist - min_dist[:, None]) > cls_ignore).to(traj.dtype) * mask_scn[:, None]
     cls = (torch.relu(margin - mgn) * mask_mode).sum() / mask_mode.sum().clamp_min(1.0)
-    return {"reg": reg_loss, "cls": cls, "total": reg_loss + score_weight * cls}
+    total = reg_loss + score_weight * cls
+    out = {"reg": reg_loss, "cls": cls}
+    if top1_weight > 0:
+        top = scores.argmax(dim=1)
+        top1 = nn.functional.smooth_l1_loss(traj[ar, top], fut, reduction="none").sum(dim=(1, 2))
+        out["top1"] = (top1 * w).sum() / (denom * fut.shape[1])
+        total = total + top1_weight * out["top1"]
+    out["total"] = total
+    return out
 
 
 def loss_options(cfg: ModelConfig | None) -> dict[str, float]:
     """``trajectory_loss``'s options from a model's config (LaneGCN's where it has none)."""
     return {"score_weight": float(getattr(cfg, "score_weight", 1.0)),
-            "cls_th": float(getattr(cfg, "score_dist_m", 2.0))}
+            "cls_th": float(getattr(cfg, "score_dist_m", 2.0)), "top1_weight": float(getattr(cfg, "top1_weight", 0.0))}
 
 
 def init_seed_everything(seed: int) -> None:
