@@ -92,3 +92,26 @@ def test_frame_rule_is_a_model_option_in_the_key():
     assert float(u5[0, 1]) < float(u2[0, 1])
     one = apply_overrides(QUICK, ["model.frame_frames=2"])
     assert "frame_frames" not in QUICK.to_json()["model"] and one.to_json()["model"]["frame_frames"] == 2
+
+
+def test_loss_options_come_from_the_config_and_stay_out_of_run_keys():
+    """score_dist_m is LaneGCN's cls_th, top1_weight a smooth-L1 term on the highest-scored mode; both
+    are out of the preset's JSON (every earlier run key) at their defaults."""
+    from dataclasses import replace
+
+    from trajrobust.api import Prediction
+    from trajrobust.model.lanegcn import loss_options
+
+    g = torch.Generator().manual_seed(0)
+    traj, scores, fut = torch.randn(5, 6, 4, 2, generator=g), torch.randn(5, 6, generator=g), torch.randn(5, 4, 2, generator=g)
+    pred = Prediction(traj=traj, scores=scores)
+    base = trajectory_loss(pred, fut, **loss_options(SMOKE.model))
+    assert "top1" not in base and set(loss_options(SMOKE.model)) == {"score_weight", "cls_th", "top1_weight"}
+    cfg = replace(SMOKE.model, top1_weight=0.5, score_dist_m=1e-6)  # no scenario within 1 um: no score loss
+    out = trajectory_loss(pred, fut, **loss_options(cfg))
+    top = traj[torch.arange(5), scores.argmax(1)]
+    expect = torch.nn.functional.smooth_l1_loss(top, fut, reduction="none").sum(dim=(1, 2)).mean() / 4
+    assert torch.allclose(out["top1"], expect) and float(out["cls"]) == 0.0
+    assert torch.allclose(out["total"], out["reg"] + 0.5 * expect)
+    assert "top1_weight" not in SMOKE.to_json()["model"] and "score_dist_m" not in SMOKE.to_json()["model"]
+    assert replace(SMOKE, model=cfg).to_json()["model"]["top1_weight"] == 0.5
