@@ -311,7 +311,9 @@ PAPER = Preset(
 REAL = Preset(
     name="real",
     sizes={"train": None, "val": None, "test": None},
-    model=QUICK.model,
+    # score weight 10: the lowest validation ADE of the configurations tried on ApolloScape (quick's 3:
+    # 2.37 m, 10: 2.23, 30: 2.33, 100: 2.28; results/apolloscape/tuning_lanegcn.md)
+    model=replace(QUICK.model, score_weight=10.0),
     train=QUICK.train,
     eval_attack=replace(QUICK.eval_attack, subset=400),
     train_attack=QUICK.train_attack,
