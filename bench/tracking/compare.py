@@ -127,7 +127,8 @@ def compare_leaderboard(expected: Path, actual: Path, tol: float) -> list[str]:
 #: committed beside the tables but not written by bench tables: the folder's notes, and the
 #: transfer table of scripts/transfer_table.py (it attacks live models, not the store's runs)
 MADE_ELSEWHERE = ("README.md", "table_transfer.md", "threat_sweep.md", "threat_sweep.csv", "threat_sweep.png",
-                  "threat_sweep_apolloscape.md", "threat_sweep_apolloscape.csv", "threat_sweep_apolloscape.png")
+                  "threat_sweep_apolloscape.md", "threat_sweep_apolloscape.csv", "threat_sweep_apolloscape.png",
+                  "tuning_lanegcn.md", "tuning_lanegcn.json")
 
 _STAMP = re.compile(rb"generated \d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ")
 VOLATILE_META = ("generated_at", "tables_code")
