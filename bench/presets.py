@@ -324,6 +324,8 @@ REAL = Preset(
 )
 
 PRESETS: dict[str, Preset] = {p.name: p for p in (SMOKE, QUICK, REAL, PAPER)}
+#: the presets this package defines (plugins may add to PRESETS)
+BUILTIN_PRESETS: tuple[str, ...] = tuple(PRESETS)
 
 
 def apply_overrides(preset: Preset, items: list[str]) -> Preset:

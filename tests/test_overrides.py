@@ -66,7 +66,7 @@ def test_a_bad_cache_dir_or_tracking_uri_fails_before_any_work(tmp_path, capsys)
 def test_every_command_offers_every_builtin_preset():
     """The CLI lists the presets by hand (importing them would load torch for `bench --help`)."""
     from trajrobust.cli import build_parser
-    from trajrobust.presets import PRESETS
+    from trajrobust.presets import BUILTIN_PRESETS
 
     parser = build_parser()
     for command in (["run"], ["perf", "attack"]):
@@ -74,4 +74,4 @@ def test_every_command_offers_every_builtin_preset():
         for name in command:
             sub = next(a for a in sub._actions if isinstance(a, __import__("argparse")._SubParsersAction)).choices[name]
         preset = next(a for a in sub._actions if a.dest == "preset")
-        assert list(preset.choices) == list(PRESETS), command
+        assert list(preset.choices) == list(BUILTIN_PRESETS), command
