@@ -65,6 +65,41 @@ def test_an_entry_under_another_threat_model_or_seeds_is_refused(tmp_path):
     assert "cheater" not in _cards(folder)
 
 
+@pytest.mark.parametrize("change, field", [
+    (lambda c: c["card"]["threat_model"]["optimizer_settings"].update(step_m=0.01), "optimizer_settings.step_m"),
+    (lambda c: c["card"]["threat_model"]["optimizer_settings"].update(patience=0), "optimizer_settings.patience"),
+    (lambda c: c["card"]["threat_model"]["optimizer_settings"].update(sign_gradient=True),
+     "optimizer_settings.sign_gradient"),
+    (lambda c: c["card"]["threat_model"].pop("optimizer_settings"), "optimizer_settings"),
+    (lambda c: c["card"]["threat_model"].update(setting="paper"), "setting"),
+    (lambda c: c.update(seeds=c["seeds"][:1]), "seeds"),
+    (lambda c: c.update(audit={"worst_case_robust_error": 0.1, "per_seed": {"0": 0.1}, "seeds": [0], "flagged": [],
+                               "members": ["pgd"], "robust_error_same_seeds": 0.1}), "audit"),
+])
+def test_admission_names_what_differs(tmp_path, change, field):
+    """A relabelled export with a weaker optimiser, fewer seeds or a smaller audit entered at rank 1;
+    now every field that defines the number must match, and the refusal names it."""
+    folder = _copy_cards(tmp_path, "quick")
+    card = min(_cards(folder).values(), key=lambda c: c["rank"])
+    other = copy.deepcopy(card)
+    other["defense"] = "cheater"
+    other["robust_error"]["mean"] = 0.01
+    change(other)
+    with pytest.raises(ValueError, match=f"not comparable with .*{field.replace('.', '[.]')}"):
+        add_entries([other], folder)
+    assert "cheater" not in _cards(folder)
+
+
+def test_audits_with_other_members_are_refused():
+    from trajrobust.tracking.leaderboard import incomparable
+
+    base = {"card": {"threat_model": {"eps_m": 1.0}}, "seeds": [0]}
+    a = {**base, "audit": {"members": ["pgd", "sign", "spsa"]}}
+    assert incomparable(a, {**base, "audit": {"members": ["spsa", "pgd", "sign"]}}) == []
+    assert incomparable(a, {**base, "audit": {"members": ["pgd"]}}) == ["audit members"]
+    assert incomparable(a, base) == ["audit (on one side only)"]
+
+
 @pytest.mark.slow
 def test_a_plugin_author_runs_the_matrix_and_adds_the_entry(tmp_path):
     """The example defense from its own distribution: matrix into its author's store, --add into a

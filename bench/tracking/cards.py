@@ -95,6 +95,9 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
                          "limits": spec.get("limits"), "optimizer": budget.get("optimizer"),
                          "iterations": budget.get("iterations"), "restarts": budget.get("restarts"),
                          "subset": budget.get("subset"), "success_tau_m": spec.get("success_tau_m"),
+                         # every optimiser setting the number depends on: a weaker step or an early stop
+                         # is a weaker attack (bench leaderboard --add compares them)
+                         "optimizer_settings": optimizer_settings(budget),
                          # what runs from before the evaluation settings did not log is left out
                          **({"setting": "default", "over_limits": budget["over_limits"],
                              "limits_source": spec.get("limits_source") or None,
@@ -105,6 +108,20 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
         "experiment_id": _one(cells.get("experiment_id")),
         "commits": sorted({str(c) for c in cells.get(S.tag("git_commit"), []) if str(c)}),
     }
+
+
+#: the evaluation budget's optimiser fields a card states (AttackBudget; the audit's at their defaults
+#: where a run's logged budget leaves them out)
+OPTIMIZER_FIELDS = ("step", "step_m", "smooth_frames", "halve_after", "sign_gradient", "patience", "min_grad_sum",
+                    "gradient", "spsa_samples", "spsa_probe_m", "eot_samples")
+
+
+def optimizer_settings(budget: dict[str, Any]) -> dict[str, Any]:
+    """The optimiser's settings of a logged evaluation budget (its JSON leaves the audit's fields out
+    at their defaults)."""
+    from trajrobust.presets import AUDIT_FIELD_DEFAULTS
+
+    return {k: budget.get(k, AUDIT_FIELD_DEFAULTS.get(k)) for k in OPTIMIZER_FIELDS}
 
 
 def _one(values: Any) -> str | None:

@@ -200,7 +200,8 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
             add_b = _over_seeds(added_boot.get(d, {}), used_a, draws if used_a == used else None)
             subset_benign = Stat.of({s: _subset_benign_ade(data, ds, d, s) for s in seeds}.values())
             group.append({
-                "dataset": ds, "preset": data.preset, "defense": d, "name": METHOD_NAMES.get(d, d), "seeds": seeds,
+                # the entry's own seeds (those with a robust error), not the store's
+                "dataset": ds, "preset": data.preset, "defense": d, "name": METHOD_NAMES.get(d, d), "seeds": used,
                 "metrics": {c: _stat_json(Stat.of(cols[d][c].values())) for c, _ in COLUMNS},
                 "benign_ade_attacked_subset": _stat_json(subset_benign),
                 "robust_error": {**_stat_json(re), "ci95": _ci(b)},
@@ -348,7 +349,28 @@ def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance
 
 #: threat-model fields two cards must share to be ranked together (bench leaderboard --add)
 COMPARABLE = ("eps_m", "feasibility", "limits", "optimizer", "iterations", "restarts", "subset", "success_tau_m",
-              "setting", "over_limits", "limits_source", "also_evaluated")
+              "setting", "over_limits", "limits_source", "also_evaluated", "optimizer_settings")
+
+
+def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
+    """What differs between two entries that must be ranked together: threat-model fields
+    (:data:`COMPARABLE`; within ``optimizer_settings``, each differing setting), the seeds, and the
+    audit (its members, or an audit on one side only: ranking by the worst case needs it on all)."""
+    a, b = entry["card"]["threat_model"], card["card"]["threat_model"]
+    out = []
+    for k in COMPARABLE:
+        if k == "optimizer_settings" and isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+            out += [f"optimizer_settings.{n}" for n in sorted(set(a[k]) | set(b[k])) if a[k].get(n) != b[k].get(n)]
+        elif a.get(k) != b.get(k):
+            out.append(k)
+    if entry.get("seeds") != card.get("seeds"):
+        out.append("seeds")
+    au_a, au_b = entry.get("audit"), card.get("audit")
+    if bool(au_a) != bool(au_b):
+        out.append("audit (on one side only)")
+    elif au_a and sorted(au_a.get("members") or []) != sorted(au_b.get("members") or []):
+        out.append("audit members")
+    return out
 
 
 def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[str, bytes] | None = None) -> list[Path]:
@@ -370,10 +392,9 @@ def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[
             for other, card in existing.items():
                 if other in mine:
                     continue
-                a, b = e["card"]["threat_model"], card["card"]["threat_model"]
-                differ = [k for k in COMPARABLE if a.get(k) != b.get(k)]
-                if differ or e["seeds"] != card["seeds"]:
-                    what = ", ".join(differ + (["seeds"] if e["seeds"] != card["seeds"] else []))
+                differ = incomparable(e, card)
+                if differ:
+                    what = ", ".join(differ)
                     raise ValueError(f"{folder / (d + '.json')}: not comparable with {other}.json ({what} differ); "
                                      f"run the matrix for {d} with the same preset, seeds and evaluation budget")
         group = list({**existing, **mine}.values())
