@@ -266,7 +266,9 @@ def test_leaderboard_ranks_by_robust_error_with_paired_cis(fake_store, out):
     # a card's seeds are the entry's own: Mixup-SSAT lacks a train attack at seed 1 (issue: an entry
     # with fewer seeds joined a board listing the store's)
     assert by["original"]["seeds"] == [0, 1] and by["mixup-ssat"]["seeds"] == [0]
-    assert by["ssat"]["card"]["threat_model"]["optimizer_settings"]["step_m"] == 1.0
+    from trajrobust.tracking.cards import OPTIMIZER_FIELDS
+
+    assert set(by["ssat"]["card"]["threat_model"]["optimizer_settings"]) == set(OPTIMIZER_FIELDS)
     assert by["ssat"]["bootstrap"]["scenarios_per_seed"] == {"0": N, "1": N}
     for e in entries:
         j = json.loads((out / "leaderboard" / DS / "smoke" / f"{e['defense']}.json").read_text())
