@@ -108,6 +108,11 @@ class AuditSettings:
             raise ValueError(f"unknown audit member(s) {', '.join(bad)}; valid: {', '.join(sorted(known))}")
         if "pgd" not in self.members:
             raise ValueError("the audit needs its 'pgd' member (the default attack the checks compare with)")
+        numbers = {"margin_m": self.margin_m, "rising_share": self.rising_share, "fd_step_m": self.fd_step_m,
+                   "fd_tolerance": self.fd_tolerance}
+        bad = [f"{k}={v!r}" for k, v in numbers.items() if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0)]
+        if bad or not self.fd_step_m > 0:
+            raise ValueError(f"audit settings need finite numbers >= 0 (fd_step_m > 0), got {', '.join(bad) or 'fd_step_m=0'}")
 
 
 def members_for(defense: Defense, settings: AuditSettings) -> list[Member]:

@@ -17,6 +17,8 @@ import argparse
 from pathlib import Path
 from typing import Any, Callable
 
+from trajrobust.argtypes import non_negative_metres
+
 
 def cmd_audit(args: argparse.Namespace) -> int:
     from trajrobust.audit import AuditSettings
@@ -91,7 +93,7 @@ def add_audit_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None]
     p.add_argument("--members", default=",".join(member_names()),
                    help=f"comma list of ensemble members (default all that apply: {', '.join(member_names())})")
     p.add_argument("--objectives", default=",".join(OBJECTIVES), help="the attacks' objectives (default the paper's three)")
-    p.add_argument("--margin", type=float, default=0.1,
+    p.add_argument("--margin", type=non_negative_metres, default=0.1,
                    help="flag when the gradient-free member beats every gradient member by more (m; default 0.1)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default audit/<dataset>/<preset>/<cell>)")
     common(p)

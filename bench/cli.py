@@ -22,6 +22,8 @@ from typing import Any
 
 from tabulate import tabulate
 
+from trajrobust.argtypes import positive_metres
+
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
@@ -49,7 +51,7 @@ def _run_args(p: argparse.ArgumentParser, test_attack: bool = True) -> None:
                    help="a defense option (repeatable), e.g. --option mixup_mode=ratio")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="override a preset field (repeatable), e.g. --set train.epochs=6 --set sizes.train=400")
-    p.add_argument("--tau", type=float, default=0.5, help="attack success threshold in metres (default 0.5)")
+    p.add_argument("--tau", type=positive_metres, default=0.5, help="attack success threshold in metres (default 0.5)")
     if test_attack:
         p.add_argument("--export", type=Path, default=None, help="write DIR/<attack>.npz arrays")
         p.add_argument("--replay", type=Path, default=None, metavar="DIR",
@@ -210,17 +212,18 @@ def format_result(result) -> str:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from trajrobust.registry import REGISTRIES
+    from trajrobust.registry import REGISTRIES, printable
 
     kinds = [args.kind] if args.kind else list(REGISTRIES)
     for kind in kinds:
         reg = REGISTRIES[kind]
-        rows = [[e.name, e.source, (e.obj.__doc__ or "").strip().splitlines()[0] if e.obj.__doc__ else ""]
+        rows = [[printable(e.name), printable(e.source),
+                 printable((e.obj.__doc__ or "").strip().splitlines()[0]) if (e.obj.__doc__ or "").strip() else ""]
                 for e in reg.entries()]
         print(f"{kind}:")
         print(tabulate(rows, headers=["name", "source", "description"]))
         for w in reg.plugin_warnings:
-            print(f"warning: {w}")
+            print(f"warning: {printable(w)}")
         print()
     return 0
 

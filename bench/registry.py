@@ -71,7 +71,7 @@ class Registry(Generic[T]):
             importlib.import_module(mod)
         for ep in metadata.entry_points(group=self.group):
             dist = getattr(ep, "dist", None)
-            source = f"{dist.name} {dist.version}" if dist is not None else f"entry point {ep.value}"
+            source = printable(f"{dist.name} {dist.version}" if dist is not None else f"entry point {ep.value}")
             self._loading_source = source
             try:
                 loaded = ep.load()
@@ -120,6 +120,13 @@ DEFENSES: Registry[Any] = Registry("defense", "trajrobust.defenses", ("trajrobus
 MODELS: Registry[Any] = Registry("model", "trajrobust.models", ("trajrobust.model.builtin",))
 
 REGISTRIES = {"datasets": DATASETS, "attacks": ATTACKS, "defenses": DEFENSES, "models": MODELS}
+
+
+def printable(text: str) -> str:
+    """``text`` with control characters (an ANSI escape in a plugin's version string or docstring)
+    written out as ``\\x1b``, so nothing a plugin declares can drive the terminal or a page."""
+    return "".join(ch if ch.isprintable() or ch == " " else ch.encode("unicode_escape").decode("ascii")
+                   for ch in str(text))
 
 
 C = TypeVar("C", bound=type)

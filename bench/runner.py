@@ -7,6 +7,7 @@ can reuse it; :func:`run` is the one-shot entry point behind ``bench run``.
 from __future__ import annotations
 
 import inspect
+import math
 import os
 import time
 from dataclasses import dataclass, field, replace
@@ -106,6 +107,9 @@ class Runner:
     def __init__(self, cfg: RunConfig):
         DATASETS.entry(cfg.dataset)
         MODELS.entry(cfg.model)  # an unknown predictor lists the valid ones
+        tau = cfg.success_tau_m
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not math.isfinite(tau) or tau <= 0:
+            raise ValueError(f"success_tau_m (--tau) must be a finite number of metres > 0, got {tau!r}")
         self.cfg = cfg
         self.preset: Preset = for_dataset(get_preset(cfg.preset), cfg.dataset, cfg.overrides)
         self.threads = int(cfg.threads or self.preset.torch_threads)

@@ -155,7 +155,14 @@ def test_bench_leaderboard_site_builds_from_the_committed_cards(tmp_path, capsys
 def test_run_links_need_an_http_server_and_well_formed_ids(monkeypatch):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     card = {"card": {"experiment_id": "1", "run_ids": ["0123456789abcdef0123456789abcdef", "../../evil"]}}
-    assert mlflow_base(None) is None and mlflow_base("sqlite:///mlflow.db") is None
+    assert mlflow_base(None) is None
+    # a given --mlflow-url that is not an http(s) server is an error, not silence (hardening round 2)
+    for bad in ("sqlite:///mlflow.db", "mlflow.example.org", "javascript:alert(1)", "data:text/html,x", ""):
+        with pytest.raises(ValueError, match="http"):
+            mlflow_base(bad)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db")
+    assert mlflow_base(None) is None  # the environment's store: no links, no error
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
     base = mlflow_base("https://mlflow.example.org/")
     assert run_links(card, base) == [{"run": "0123456789abcdef0123456789abcdef",
                                       "href": "https://mlflow.example.org/#/experiments/1/runs/"

@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from trajrobust.argtypes import positive_metres
+
 
 def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
     """Register the three commands on ``bench``'s subparsers; ``common`` adds --device etc."""
@@ -39,7 +41,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p.add_argument("--label-fraction", type=float, default=None, help="share of semantic labels used in training")
     p.add_argument("--on-error", default="raise", choices=["raise", "skip"], help="malformed dataset files")
     p.add_argument("--splits", default=None, help="train,val,test folder names of a real dataset")
-    p.add_argument("--tau", type=float, default=0.5, help="attack success threshold in metres (default 0.5)")
+    p.add_argument("--tau", type=positive_metres, default=0.5, help="attack success threshold in metres (default 0.5)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="override a preset field for every cell (repeatable), e.g. --set train.epochs=6; "
                         "tables name the result PRESET[FIELD=VALUE,...]")

@@ -64,14 +64,18 @@ def load_cards(folder: str | Path) -> list[dict[str, Any]]:
 def mlflow_base(url: str | None) -> str | None:
     """The tracking server's web address for run links: ``--mlflow-url``, else ``MLFLOW_TRACKING_URI``
     when that is an http(s) server, else none (a sqlite store has no pages to link to)."""
-    url = url or (os.environ.get("MLFLOW_TRACKING_URI") or "")
+    explicit = url is not None  # a given --mlflow-url must be a server; the environment's may be a store
+    url = url if explicit else (os.environ.get("MLFLOW_TRACKING_URI") or "")
     if not url:
+        if explicit:
+            raise ValueError("--mlflow-url '': run links need an http(s) address of an MLflow server")
         return None
     parsed = urllib.parse.urlparse(url)
     if parsed.scheme not in ("http", "https") or not parsed.netloc:
-        if url.startswith(("sqlite:", "file:", "/")) or "://" not in url:
+        if not explicit and (url.startswith(("sqlite:", "file:", "/")) or "://" not in url):
             return None
-        raise ValueError(f"--mlflow-url {url!r}: run links need an http(s) address of an MLflow server")
+        raise ValueError(f"--mlflow-url {url!r}: run links need an http(s) address of an MLflow server "
+                         f"(e.g. http://127.0.0.1:5000)")
     return url.rstrip("/")
 
 
