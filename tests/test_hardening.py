@@ -57,3 +57,82 @@ def test_bench_list_prints_no_control_characters_from_a_plugin(monkeypatch, caps
     out = capsys.readouterr().out
     assert "\x1b" not in out and "evil-dist 1.0\\x1b[31m" in out and "Looks \\x1b[2J harmless." in out
     assert printable("a\tb\nc\u200bd é") == "a\\tb\\nc\\u200bd é"
+
+
+# -- the site reads only valid, finite cards and pictures that are regular files -----------------
+
+import json  # noqa: E402
+import os  # noqa: E402
+import shutil  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from trajrobust.tracking.site import load_cards  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _smoke_cards(tmp_path: Path) -> tuple[Path, Path]:
+    dest = tmp_path / "cards"
+    shutil.copytree(ROOT / "results" / "smoke" / "leaderboard", dest / "leaderboard")
+    card = sorted((dest / "leaderboard").glob("*/*/ssat.json"))[0]
+    return dest, card
+
+
+def _edit(card: Path, fn) -> None:
+    data = json.loads(card.read_text())
+    fn(data)
+    card.write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[]", "a card is a JSON object, not list"),
+    ('{"rank": ', "not JSON"),
+    (b"\xff\xfe", "not UTF-8"),
+])
+def test_a_malformed_card_file_is_one_line_naming_it(tmp_path, text, message):
+    folder, card = _smoke_cards(tmp_path)
+    card.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(ValueError, match=message) as exc:
+        load_cards(folder)
+    assert str(card) in str(exc.value) and "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("edit, where", [
+    (lambda c: c.update(rank="1"), "rank"),
+    (lambda c: c.update(seeds=None), "seeds"),
+    (lambda c: c.update(metrics=None), "metrics"),
+    (lambda c: c["robust_error"].update(mean=float("inf")), "robust_error/mean"),
+    (lambda c: c["mitigation_pct"].update(mean=float("nan")), "mitigation_pct/mean"),
+])
+def test_a_card_against_the_schema_or_with_a_non_finite_number_is_refused(tmp_path, edit, where):
+    """These gave a traceback, or (Infinity, NaN: Python's json writes them) a blank page with rc 0."""
+    folder, card = _smoke_cards(tmp_path)
+    _edit(card, edit)
+    with pytest.raises(ValueError, match=where) as exc:
+        load_cards(folder)
+    assert str(card) in str(exc.value)
+
+
+def test_links_are_not_followed_and_devices_not_read(tmp_path):
+    folder, card = _smoke_cards(tmp_path)
+    card.unlink()
+    os.symlink("/dev/zero", card)  # was: MemoryError
+    with pytest.raises(ValueError, match="regular file"):
+        load_cards(folder)
+    folder, card = _smoke_cards(tmp_path / "b")
+    secret = tmp_path / "secret.png"
+    secret.write_bytes(b"\x89PNG\r\n\x1a\n" + b"private")
+    picture = card.with_suffix(".png")
+    if picture.exists():
+        picture.unlink()
+    os.symlink(secret, picture)  # was: embedded and published
+    with pytest.raises(ValueError, match="regular file"):
+        load_cards(folder)
+
+
+def test_the_site_checks_that_a_boards_cards_measure_the_same_thing(tmp_path, capsys):
+    folder, card = _smoke_cards(tmp_path)
+    _edit(card, lambda c: c["card"]["threat_model"]["optimizer_settings"].update(step_m=0.01))
+    assert main(["leaderboard", "--site", str(tmp_path / "site"), "--cards", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert "not comparable" in err and "optimizer_settings.step_m" in err and not (tmp_path / "site").exists()

@@ -11,6 +11,7 @@ tests on every committed card).
 from __future__ import annotations
 
 import json
+import math
 import re
 from functools import lru_cache
 from pathlib import Path
@@ -135,12 +136,88 @@ def card_schema() -> dict[str, Any]:
     return json.loads(SCHEMA_PATH.read_text())
 
 
-def validate_entry(entry: dict[str, Any]) -> None:
-    """Raise ``ValueError`` naming the entry and the first schema violation."""
+def validate_entry(entry: dict[str, Any], where_from: str | None = None) -> None:
+    """Raise ``ValueError`` naming the entry (or ``where_from``, its file) and the first schema
+    violation or non-finite number (JSON has none: a NaN or Infinity left the site's page blank)."""
     import jsonschema
 
+    name = where_from or (f"leaderboard entry {entry.get('dataset')}/{entry.get('defense')}"
+                          if isinstance(entry, dict) else "leaderboard entry")
     try:
         jsonschema.validate(entry, card_schema())
     except jsonschema.ValidationError as exc:
         where = "/".join(map(str, exc.absolute_path)) or "(top level)"
-        raise ValueError(f"leaderboard entry {entry.get('dataset')}/{entry.get('defense')}: {where}: {exc.message}") from None
+        raise ValueError(f"{name}: {where}: {exc.message}") from None
+    bad = _non_finite(entry)
+    if bad is not None:
+        raise ValueError(f"{name}: {bad or '(top level)'}: not a finite number")
+
+
+def _non_finite(obj: Any, path: str = "") -> str | None:
+    """The path of the first NaN or infinity in a JSON-like object, else None."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return path
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
+    for k, v in items:
+        found = _non_finite(v, f"{path}/{k}" if path else str(k))
+        if found is not None:
+            return found
+    return None
+
+
+#: larger than any card (about 10 kB) or picture (about 100 kB) by far; a file beyond is refused
+#: before it is read (a card symlinked to /dev/zero ran the site out of memory)
+MAX_CARD_BYTES = 2_000_000
+MAX_PICTURE_BYTES = 20_000_000
+
+
+def read_regular(path: Path, limit: int, what: str) -> bytes:
+    """The bytes of ``path``, a regular file (not a symlink) of at most ``limit`` bytes."""
+    if path.is_symlink() or not path.is_file():
+        raise ValueError(f"{path}: a {what} must be a regular file, not a link or a device")
+    size = path.stat().st_size
+    if size > limit:
+        raise ValueError(f"{path}: {size} bytes, more than any {what} ({limit})")
+    return path.read_bytes()
+
+
+def read_card(path: Path) -> dict[str, Any]:
+    """A card file, checked: a regular file of sane size, JSON without NaN or Infinity, the schema.
+    Every error is one line naming the file."""
+    raw = read_regular(path, MAX_CARD_BYTES, "card")
+    try:  # NaN and Infinity parse here, and validate_entry names the field that holds one
+        card = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not UTF-8 text") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(card, dict):
+        raise ValueError(f"{path}: a card is a JSON object, not {type(card).__name__}")
+    validate_entry(card, where_from=str(path))
+    return card
+
+
+#: threat-model fields two cards must share to be ranked together (bench leaderboard --add)
+COMPARABLE = ("eps_m", "feasibility", "limits", "optimizer", "iterations", "restarts", "subset", "success_tau_m",
+              "setting", "over_limits", "limits_source", "also_evaluated", "optimizer_settings")
+
+
+def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
+    """What differs between two entries that must be ranked together: threat-model fields
+    (:data:`COMPARABLE`; within ``optimizer_settings``, each differing setting), the seeds, and the
+    audit (its members, or an audit on one side only: ranking by the worst case needs it on all)."""
+    a, b = entry["card"]["threat_model"], card["card"]["threat_model"]
+    out = []
+    for k in COMPARABLE:
+        if k == "optimizer_settings" and isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+            out += [f"optimizer_settings.{n}" for n in sorted(set(a[k]) | set(b[k])) if a[k].get(n) != b[k].get(n)]
+        elif a.get(k) != b.get(k):
+            out.append(k)
+    if entry.get("seeds") != card.get("seeds"):
+        out.append("seeds")
+    au_a, au_b = entry.get("audit"), card.get("audit")
+    if bool(au_a) != bool(au_b):
+        out.append("audit (on one side only)")
+    elif au_a and sorted(au_a.get("members") or []) != sorted(au_b.get("members") or []):
+        out.append("audit members")
+    return out

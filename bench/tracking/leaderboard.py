@@ -36,7 +36,8 @@ import numpy as np
 from trajrobust.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from trajrobust.tracking import schema as S
 from trajrobust.tracking.leaderboard_render import render_html, render_markdown  # noqa: F401
-from trajrobust.tracking.cards import card_for, entry_dir, entry_model, safe_name, validate_entry
+from trajrobust.tracking.cards import (COMPARABLE, card_for, entry_dir, entry_model, incomparable,  # noqa: F401
+                                      read_card, safe_name, validate_entry)
 from trajrobust.tracking.worst_scenario import worst_scenario
 from trajrobust.tracking.tables import (ATTACKS3, METHOD_NAMES, TRAIN_ATTACKS3, ReportData, Stat, _uses,
                                         load_paper_tables, per_seed, table2_metric)
@@ -347,32 +348,6 @@ def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance
     return paths
 
 
-#: threat-model fields two cards must share to be ranked together (bench leaderboard --add)
-COMPARABLE = ("eps_m", "feasibility", "limits", "optimizer", "iterations", "restarts", "subset", "success_tau_m",
-              "setting", "over_limits", "limits_source", "also_evaluated", "optimizer_settings")
-
-
-def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
-    """What differs between two entries that must be ranked together: threat-model fields
-    (:data:`COMPARABLE`; within ``optimizer_settings``, each differing setting), the seeds, and the
-    audit (its members, or an audit on one side only: ranking by the worst case needs it on all)."""
-    a, b = entry["card"]["threat_model"], card["card"]["threat_model"]
-    out = []
-    for k in COMPARABLE:
-        if k == "optimizer_settings" and isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
-            out += [f"optimizer_settings.{n}" for n in sorted(set(a[k]) | set(b[k])) if a[k].get(n) != b[k].get(n)]
-        elif a.get(k) != b.get(k):
-            out.append(k)
-    if entry.get("seeds") != card.get("seeds"):
-        out.append("seeds")
-    au_a, au_b = entry.get("audit"), card.get("audit")
-    if bool(au_a) != bool(au_b):
-        out.append("audit (on one side only)")
-    elif au_a and sorted(au_a.get("members") or []) != sorted(au_b.get("members") or []):
-        out.append("audit members")
-    return out
-
-
 def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[str, bytes] | None = None) -> list[Path]:
     """Put ``new`` entries (from :func:`build_entries` on the adder's own store) into the leaderboard
     folder ``cards_dir`` (``leaderboard/<dataset>/<preset>/`` below it, created if missing) beside
@@ -380,13 +355,11 @@ def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[
     :func:`rank_group`'s rule and rewrite them. ``figures``: defense -> PNG bytes to write beside
     its card. Refuses an entry whose threat model (:data:`COMPARABLE`) or seeds differ from the
     cards it would be ranked with: those numbers do not measure the same thing."""
-    import json
-
     out = Path(cards_dir)
     written: list[Path] = []
     for (ds, preset, model) in sorted({(e["dataset"], e["preset"], entry_model(e)) for e in new}):
         folder = entry_dir(out, ds, preset, model)
-        existing = {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
+        existing = {p.stem: read_card(p) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
         mine = {e["defense"]: e for e in new if (e["dataset"], e["preset"], entry_model(e)) == (ds, preset, model)}
         for d, e in mine.items():
             for other, card in existing.items():

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from trajrobust.io import atomic_write_text
+from trajrobust.tracking.cards import MAX_PICTURE_BYTES, entry_model, incomparable, read_card, read_regular
 
 COLUMNS = [  # (key in the row object, header, numeric)
     ("rank", "Rank", True), ("name", "Defense", False), ("worst", "Worst-case robust error (m)", True),
@@ -47,18 +48,34 @@ def load_cards(folder: str | Path) -> list[dict[str, Any]]:
     ``_figure`` where a ``<defense>.png`` lies beside it (the site embeds it; not part of the card)."""
     cards = []
     for p in card_paths(folder):
-        try:
-            card = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{p}: not JSON ({exc.msg} at line {exc.lineno})") from None
+        card = read_card(p)  # a regular file, finite JSON, the schema: one line naming the file
         png = p.with_suffix(".png")
-        if png.is_file():
-            blob = png.read_bytes()
+        if png.is_symlink() or png.exists():
+            # never through a link: a picture linked to a file outside the folder would be published
+            blob = read_regular(png, MAX_PICTURE_BYTES, "picture")
             if not blob.startswith(PNG_SIGNATURE):
                 raise ValueError(f"{png}: not a PNG file (the site embeds only PNG pictures)")
             card["_figure"] = base64.b64encode(blob).decode("ascii")
+        card["_path"] = str(p)  # for errors below; not part of the card
         cards.append(card)
+    check_groups(cards)
+    for c in cards:
+        c.pop("_path")
     return cards
+
+
+def check_groups(cards: list[dict[str, Any]]) -> None:
+    """Cards ranked together (one dataset, preset and predictor) must measure the same thing, as
+    ``bench leaderboard --add`` demands: checked again when the site is built, so a card edited or
+    copied in by hand cannot sit in a ranking it would not have been admitted to."""
+    first: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for c in cards:
+        key = (str(c.get("dataset")), str(c.get("preset")), entry_model(c))
+        ref = first.setdefault(key, c)
+        differ = incomparable(c, ref) if c is not ref else []
+        if differ:
+            raise ValueError(f"{c.get('_path')}: not comparable with {ref.get('_path')} ({', '.join(differ)} differ): "
+                             f"cards of one leaderboard must share the threat model, seeds and audit")
 
 
 def mlflow_base(url: str | None) -> str | None:
@@ -104,7 +121,7 @@ def _row(card: dict[str, Any]) -> dict[str, Any]:
 
 def _script_json(value: Any) -> str:
     """JSON that is safe inside ``<script type="application/json">``: no ``<``, ``>`` or ``&``."""
-    return (json.dumps(value, sort_keys=True).replace("<", "\\u003c").replace(">", "\\u003e")
+    return (json.dumps(value, sort_keys=True, allow_nan=False).replace("<", "\\u003c").replace(">", "\\u003e")
             .replace("&", "\\u0026"))
 
 
