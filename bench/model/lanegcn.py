@@ -230,7 +230,8 @@ class LaneGCN(Model):
         # A2A for the target alone: every layer attends to the same context (the actors after M2A),
         # so an actor's output depends only on its own row, and only the target's is used. Its pairs
         # are the rows of the all-actor pairs whose query is the target, in the same order, so the
-        # result is the all-actor one's target row (at ApolloScape's 15-67 actors, 2.4x a forward pass)
+        # result is the all-actor one's target row (ApolloScape, 15 actors on average: forward + backward
+        # 1.8-2.4x faster, scripts/bench_model_pass.py)
         hi, wi = pairs_within(ctrs[:, :1], actor_mask[:, :1], ctrs, actor_mask, self.cfg.a2a_dist_m)
         target = feats.view(b, a, -1)[:, 0]
         return self.a2a(target, ctrs[:, 0], feats, flat_ctrs, hi, wi), (origin, u)
