@@ -130,5 +130,5 @@ def test_a_plugin_author_runs_the_matrix_and_adds_the_entry(tmp_path):
     assert card["card"]["source"] == "trajrobust-example-defense 0.2.0"
     assert (card_paths(folder)[0].parent / "gauss-smoothing.png").read_bytes().startswith(b"\x89PNG")
     assert sorted(c["rank"] for c in after.values()) == list(range(1, len(before) + 2))
-    bench("leaderboard", "--site", str(tmp_path / "web"), "--cards", str(folder))
+    bench("leaderboard", "--site", str(tmp_path / "web"), "--cards", str(folder), "--include-fixtures")
     assert "gauss-smoothing" in (tmp_path / "web" / "index.html").read_text()

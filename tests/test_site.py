@@ -149,7 +149,14 @@ def test_bench_leaderboard_site_builds_from_the_committed_cards(tmp_path, capsys
     page = (tmp_path / "site" / "index.html").read_text()
     assert "http://" not in page.replace("http://www.w3.org", "") and "https://cdn" not in page  # no network
     assert len(load_cards(ROOT / "results")) == len(committed_cards())
-    assert "entries from" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "entries from" in out and "CI-fixture entries left out" in out
+    # the smoke preset's cards are CI fixtures: left out of the published page unless asked for, then labelled
+    assert '"preset": "smoke"' not in page and '"preset": "quick"' in page
+    assert main(["leaderboard", "--site", str(tmp_path / "all"), "--cards", str(ROOT / "results"),
+                 "--include-fixtures"]) == 0
+    page = (tmp_path / "all" / "index.html").read_text()
+    assert '"preset": "smoke"' in page and '"fixture": true' in page and "CI fixture, not a result" in page
 
 
 def test_run_links_need_an_http_server_and_well_formed_ids(monkeypatch):

@@ -95,6 +95,8 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="with --site: where the cards are (every leaderboard/<dataset>/<preset>/*.json under DIR; "
                         "default results); with --add: the tables folder whose leaderboard/ gets the entries "
                         "(e.g. results/quick)")
+    p.add_argument("--include-fixtures", action="store_true",
+                   help="with --site: also show the smoke preset's cards (CI fixtures, labelled so)")
     p.add_argument("--mlflow-url", default=None, metavar="URL",
                    help="with --site: link each entry's runs to this MLflow server (default MLFLOW_TRACKING_URI "
                         "when it is an http(s) server; none for a sqlite store)")
@@ -247,11 +249,16 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     from trajrobust.tracking.tables import load_report_data
 
     if args.site is not None:
-        from trajrobust.tracking.site import load_cards, write_site
+        from trajrobust.tracking.site import load_cards, publishable, write_site
 
         folder = args.cards or Path("results")
-        cards = load_cards(folder)
-        print(f"wrote {write_site(cards, args.site, args.mlflow_url)} ({len(cards)} entries from {folder})")
+        every = load_cards(folder)
+        cards = publishable(every, args.include_fixtures)
+        if not cards:
+            raise ValueError(f"{folder}: only CI-fixture cards (preset smoke); pass --include-fixtures to show them")
+        left = len(every) - len(cards)
+        print(f"wrote {write_site(cards, args.site, args.mlflow_url)} ({len(cards)} entries from {folder}"
+              + (f"; {left} CI-fixture entries left out, --include-fixtures shows them" if left else "") + ")")
         return 0
     source = ExportSource(args.from_dir) if args.from_dir is not None else None
     data = load_report_data(args.tracking_uri, _datasets(args.dataset), args.preset, source=source)

@@ -226,7 +226,8 @@ function build() {
   for (const group of DATA) {
     state[group.id] = {key: null, dir: 1};
     const h2 = document.createElement("h2");
-    h2.textContent = group.dataset + " (preset " + group.preset + ", predictor " + group.model + ")";
+    h2.textContent = group.dataset + " (preset " + group.preset + ", predictor " + group.model + ")" +
+      (group.fixture ? ": CI fixture, not a result" : "");
     const note = document.createElement("p");
     note.className = "note";
     note.textContent = "Ranked by " + (group.entries[0] ? group.entries[0].row.ranked_by : "") + ". ";
@@ -266,6 +267,16 @@ build();
 """
 
 
+#: presets whose cards are CI fixtures (seconds of training, benign errors of metres), not results:
+#: left out of the site unless asked for (``--include-fixtures``), and labelled so when shown
+FIXTURE_PRESETS = ("smoke",)
+
+
+def publishable(cards: list[dict[str, Any]], include_fixtures: bool = False) -> list[dict[str, Any]]:
+    """The cards a published site shows: every one but the CI fixtures', unless asked for."""
+    return cards if include_fixtures else [c for c in cards if str(c.get("preset")) not in FIXTURE_PRESETS]
+
+
 def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboard", mlflow_url: str | None = None) -> str:
     """The page's HTML: one group per (dataset, preset), rows in rank order; each row's card opens
     with its worst-scenario picture (``_figure``) and links to its runs on ``mlflow_url``."""
@@ -276,7 +287,7 @@ def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboar
     data = []
     for i, ((ds, preset, model), group) in enumerate(sorted(groups.items())):
         group = sorted(group, key=lambda c: (c.get("rank") is None, c.get("rank") or 0, str(c.get("defense"))))
-        data.append({"id": i, "dataset": ds, "preset": preset, "model": model,
+        data.append({"id": i, "dataset": ds, "preset": preset, "model": model, "fixture": preset in FIXTURE_PRESETS,
                      "entries": [{"row": _row(c), "card": {k: v for k, v in c.items() if k != "_figure"},
                                   "figure": c.get("_figure"), "links": run_links(c, mlflow_url)} for c in group]})
     esc = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
