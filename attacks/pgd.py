@@ -228,6 +228,7 @@ def _evaluate(predictor: Predictor, batch: Batch, x: torch.Tensor, attack: Attac
     objs, surrs, mets = [], [], []
     for _ in range(int(eot_samples)):
         pred: Prediction = predictor(batch, x)
+        require_finite(pred.traj, batch, attack, "prediction")
         top = pred.top()
         obj = attack.objective(top, truth)
         objs.append(obj)
@@ -237,6 +238,22 @@ def _evaluate(predictor: Predictor, batch: Batch, x: torch.Tensor, attack: Attac
     if eot_samples == 1:
         return objs[0], surrs[0], mets[0]
     return torch.stack(objs).mean(0), torch.stack(surrs).mean(0), torch.stack(mets).mean(0)
+
+
+class NonFiniteOutput(RuntimeError):
+    """The predictor gave a NaN or infinite prediction or input gradient on an attacked history: the
+    run cannot be measured (it used to be stored with the attack "failing", attacked = benign)."""
+
+
+def require_finite(values: torch.Tensor, batch: Batch, attack: Attack, what: str) -> None:
+    """Raise :class:`NonFiniteOutput` naming the first scenario whose ``values`` (rows first) are not all finite."""
+    ok = torch.isfinite(values.detach()).flatten(1).all(dim=1)
+    if not bool(ok.all()):
+        k = int((~ok).nonzero()[0])
+        ids = getattr(batch, "scenario_id", None)
+        name = ids[k] if ids is not None and k < len(ids) else f"row {k}"
+        raise NonFiniteOutput(f"attack {attack.name!r}: the predictor's {what} is not finite for scenario {name!r} "
+                              f"under a perturbed history; a run that cannot be measured is not stored as a result")
 
 
 def probe_seeds(seed: int, scenario_ids: Sequence[str], restarts: Sequence[int]) -> list[int]:
@@ -351,6 +368,7 @@ def _optimise(predictor: Predictor, batch: Batch, scen: torch.Tensor, truth: Tru
                 (grad,) = torch.autograd.grad(surr.sum(), d_req, allow_unused=True)
         if grad is None:  # the prediction does not depend on the history at all
             grad = torch.zeros_like(d)
+        require_finite(grad, sub, attack, "input gradient")
         with torch.no_grad():
             counted = torch.where(feasible, obj.detach().double(), ben_sub)
             better = counted > best.objective[active]

@@ -136,3 +136,50 @@ def test_the_site_checks_that_a_boards_cards_measure_the_same_thing(tmp_path, ca
     assert main(["leaderboard", "--site", str(tmp_path / "site"), "--cards", str(folder)]) == 2
     err = capsys.readouterr().err
     assert "not comparable" in err and "optimizer_settings.step_m" in err and not (tmp_path / "site").exists()
+
+
+# -- a model that fails under attack fails the run ------------------------------------------------
+
+import torch  # noqa: E402
+
+from trajrobust.attacks.contract_fixtures import ContractPredictor, contract_batch  # noqa: E402
+from trajrobust.attacks.pgd import NonFiniteOutput, run_attack  # noqa: E402
+from trajrobust.datasets.limits import PhysicalLimits  # noqa: E402
+from trajrobust.presets import AttackBudget  # noqa: E402
+
+LOOSE = PhysicalLimits(1e3, 1e4, 1e4, 1e6, 1e6, source="test: loose")
+
+
+class _NanGrad(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad * float("nan")
+
+
+class NanUnderAttack(torch.nn.Module):
+    """A plugin that returns NaN for any perturbed history (it looked robust: attacked = benign, success 0)."""
+
+    def __init__(self, grad_nan: bool = False):
+        super().__init__()
+        self.inner, self.grad_nan = ContractPredictor(seed=0).double(), grad_nan
+
+    def forward(self, batch, hist):
+        pred = self.inner(batch, hist)
+        if self.grad_nan:  # finite output, NaN input gradient
+            return self.inner(batch, _NanGrad.apply(hist))
+        moved = (hist - batch.hist).abs().flatten(1).amax(1) > 0
+        return type(pred)(traj=torch.where(moved[:, None, None, None], torch.nan, pred.traj), scores=pred.scores)
+
+
+@pytest.mark.parametrize("grad_nan, what", [(False, "prediction"), (True, "input gradient")])
+def test_non_finite_output_under_attack_fails_naming_the_scenario(grad_nan, what):
+    batch = contract_batch(n=4)
+    budget = AttackBudget(iterations=3, restarts=1, subset=None)
+    with pytest.raises(NonFiniteOutput, match=f"{what} is not finite for scenario '{batch.scenario_id[0]}'"):
+        run_attack(NanUnderAttack(grad_nan), batch, "ade", budget, LOOSE, seed=0)
+    res = run_attack(ContractPredictor(seed=0).double(), batch, "ade", budget, LOOSE, seed=0)  # a sound model passes
+    assert torch.isfinite(res.adv_hist).all()
