@@ -134,7 +134,7 @@ def replay_all(runner: Any, result: Any, folder: Path) -> dict[str, dict[str, fl
     from trajrobust.evaluate import summarise_attack
     from trajrobust.predictor import DefendedPredictor
     from trajrobust.registry import ATTACKS
-    from trajrobust.replay import load_replay, replay_attack, replay_dir
+    from trajrobust.replay import check_bound, load_replay, replay_attack, replay_dir
 
     defense = result.spec.defense if result.spec else runner.cfg.defense
     predictor = DefendedPredictor(runner.model(defense, result.train_attack), runner.defense(defense))
@@ -145,7 +145,9 @@ def replay_all(runner: Any, result: Any, folder: Path) -> dict[str, dict[str, fl
         # the file's name is the attack's (its metric and success rule), after the setting that found
         # it: paper.lateral.npz holds the paper setting's lateral perturbations
         attack = ATTACKS.get(split_scoped(name)[1])()
-        rep = replay_attack(predictor, runner.split("test"), load_replay(path), attack,
+        arrays = load_replay(path)
+        check_bound(arrays, runner.preset.eval_attack.eps_m, str(path))
+        rep = replay_attack(predictor, runner.split("test"), arrays, attack,
                             batch_size=runner.preset.eval_batch_size, num_scales=runner.preset.model.num_scales,
                             device=runner.device, tau_m=runner.cfg.success_tau_m, planning=runner.preset.planning,
                             source=str(path))

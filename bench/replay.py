@@ -28,24 +28,86 @@ REQUIRED = ("scenario_id", "hist", "adv_hist")
 HIST_TOL_M = 1e-4  # float32 round trips of city coordinates stay far below this
 
 
+#: no exported attack comes near this (400 scenarios x 50 frames x 2 x 8 bytes is 320 kB); a file
+#: or an array header claiming more is refused before anything is allocated
+MAX_REPLAY_BYTES = 1_000_000_000
+
+
+def _array_headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Each member's (shape, dtype) from its .npy header, checked against the bytes the zip holds,
+    so a header claiming 10^12 rows is an error, not an allocation."""
+    import zipfile
+
+    out = {}
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                raise ValueError(f"{path}: member {info.filename!r} is not a .npy array")
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read(fh)
+            nbytes = int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
+            if nbytes > min(info.file_size, MAX_REPLAY_BYTES):
+                raise ValueError(f"{path}: array {info.filename[:-4]!r} claims shape {shape} ({nbytes} bytes) but the "
+                                 f"file holds {info.file_size}: truncated or forged")
+            out[info.filename[:-4]] = (tuple(shape), dtype)
+    return out
+
+
 def load_replay(path: str | Path) -> dict[str, np.ndarray]:
-    """The arrays of one exported attack, checked (no pickles are ever loaded)."""
+    """The arrays of one exported attack, checked before use (no pickles are ever loaded): a regular
+    file of sane size, a zip of .npy arrays whose headers match their bytes, string scenario ids
+    without duplicates, finite float histories of one shape. Every error names the file."""
     path = Path(path)
+    if path.is_symlink() or not path.is_file():
+        raise ValueError(f"{path}: a replay file must be a regular file (bench run --export DIR writes them)")
+    if path.stat().st_size > MAX_REPLAY_BYTES:
+        raise ValueError(f"{path}: {path.stat().st_size} bytes, more than any exported attack")
     try:
+        headers = _array_headers(path)
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a bench run --export file ({exc})") from None
+    except ValueError as exc:
+        raise ValueError(str(exc) if str(exc).startswith(str(path)) else
+                         f"{path}: not a bench run --export file ({exc})") from None
+    except Exception as exc:  # an empty, truncated or non-zip file: one line, not a traceback
+        raise ValueError(f"{path}: not a bench run --export file ({type(exc).__name__}: "
+                         f"{(str(exc).splitlines() or [''])[0][:200]})") from None
     missing = [k for k in REQUIRED if k not in arrays]
     if missing:
         raise ValueError(f"{path}: missing array(s) {', '.join(missing)} (write it with bench run --export DIR)")
-    n = len(arrays["scenario_id"])
+    ids = arrays["scenario_id"]
+    if ids.ndim != 1 or ids.dtype.kind != "U":
+        raise ValueError(f"{path}: scenario_id must be a 1-D array of strings, got {ids.dtype} with shape {ids.shape}")
+    seen: set[str] = set()
+    for sid in ids.tolist():
+        if sid in seen:  # one scenario repeated 16 times was counted as n = 16
+            raise ValueError(f"{path}: scenario {sid!r} appears more than once")
+        seen.add(sid)
+    n = len(ids)
     for k in ("hist", "adv_hist"):
+        if arrays[k].dtype.kind != "f":
+            raise ValueError(f"{path}: {k} must hold floating-point metres, got dtype {arrays[k].dtype}")
         if arrays[k].shape[:1] != (n,) or arrays[k].ndim != 3 or arrays[k].shape[-1] != 2:
             raise ValueError(f"{path}: {k} has shape {arrays[k].shape}, expected ({n}, T_hist, 2)")
         if not np.isfinite(arrays[k]).all():
             raise ValueError(f"{path}: {k} has non-finite values")
+    if arrays["adv_hist"].shape != arrays["hist"].shape:
+        raise ValueError(f"{path}: adv_hist has shape {arrays['adv_hist'].shape}, hist {arrays['hist'].shape}")
+    del headers
     return arrays
+
+
+def check_bound(arrays: dict[str, np.ndarray], eps_m: float, source: str) -> None:
+    """Every replayed frame within ``eps_m`` of its benign position (the threat model's bound; an
+    ``adv_hist`` of hist + 50 m was scored)."""
+    dev = np.linalg.norm(arrays["adv_hist"] - arrays["hist"], axis=-1).max(axis=-1)
+    over = np.nonzero(dev > eps_m + HIST_TOL_M)[0]
+    if len(over):
+        k = int(over[np.argmax(dev[over])])
+        raise ValueError(f"{source}: scenario {arrays['scenario_id'][k]}'s perturbation moves a frame "
+                         f"{dev[k]:.3g} m, beyond the {eps_m:g} m bound ({len(over)} scenario(s) over)")
 
 
 def replay_dir(folder: str | Path) -> dict[str, Path]:

@@ -183,3 +183,56 @@ def test_non_finite_output_under_attack_fails_naming_the_scenario(grad_nan, what
         run_attack(NanUnderAttack(grad_nan), batch, "ade", budget, LOOSE, seed=0)
     res = run_attack(ContractPredictor(seed=0).double(), batch, "ade", budget, LOOSE, seed=0)  # a sound model passes
     assert torch.isfinite(res.adv_hist).all()
+
+
+# -- replay files are validated before use --------------------------------------------------------
+
+import io  # noqa: E402
+import zipfile  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from trajrobust.replay import check_bound, load_replay  # noqa: E402
+
+IDS, HIST = np.array(["s0", "s1"]), np.zeros((2, 6, 2))
+
+
+def _npy(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    return buf.getvalue()
+
+
+def _huge_header(path: Path) -> None:
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (10**12, 6, 2)})
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("scenario_id.npy", _npy(IDS))
+        z.writestr("hist.npy", header.getvalue() + b"\0" * 64)
+        z.writestr("adv_hist.npy", header.getvalue())
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda p: p.write_bytes(b""), "not a bench run --export file"),  # each of these was a traceback
+    (lambda p: p.write_bytes(_npy(HIST)), "not a bench run --export file"),  # a .npy named .npz
+    (lambda p: np.savez(p, scenario_id=IDS, hist=np.full((2, 6, 2), "x"), adv_hist=HIST), "floating-point"),
+    (lambda p: (np.savez(p, scenario_id=IDS, hist=HIST, adv_hist=HIST), p.write_bytes(p.read_bytes()[:300])),
+     "not a bench run --export file"),
+    (_huge_header, "claims shape"),  # was an allocation of 96 TB
+    (lambda p: np.savez(p, scenario_id=np.array(["s0"] * 2), hist=HIST, adv_hist=HIST), "appears more than once"),
+    (lambda p: np.savez(p, scenario_id=np.arange(2), hist=HIST, adv_hist=HIST), "array of strings"),
+])
+def test_a_bad_replay_file_is_one_line_naming_it(tmp_path, make, message):
+    path = tmp_path / "ade.npz"
+    make(path)
+    with pytest.raises(ValueError, match=message) as exc:
+        load_replay(path)
+    assert str(path) in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_replayed_perturbation_beyond_the_bound_is_refused(tmp_path):
+    np.savez(tmp_path / "ade.npz", scenario_id=IDS, hist=HIST, adv_hist=HIST + np.array([0.6, 0.0]))
+    check_bound(load_replay(tmp_path / "ade.npz"), 1.0, "ade.npz")  # 0.6 m: within
+    np.savez(tmp_path / "far.npz", scenario_id=IDS, hist=HIST, adv_hist=HIST + np.array([50.0, 0.0]))
+    with pytest.raises(ValueError, match="s0's perturbation moves a frame 50 m, beyond the 1 m bound"):
+        check_bound(load_replay(tmp_path / "far.npz"), 1.0, "far.npz")
