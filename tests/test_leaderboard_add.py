@@ -132,3 +132,16 @@ def test_a_plugin_author_runs_the_matrix_and_adds_the_entry(tmp_path):
     assert sorted(c["rank"] for c in after.values()) == list(range(1, len(before) + 2))
     bench("leaderboard", "--site", str(tmp_path / "web"), "--cards", str(folder), "--include-fixtures")
     assert "gauss-smoothing" in (tmp_path / "web" / "index.html").read_text()
+
+
+def test_adding_a_defense_that_has_a_card_needs_replace(tmp_path):
+    """--add original overwrote the committed reference card (every mitigation's) with no warning."""
+    folder = _copy_cards(tmp_path, "quick")
+    before = _cards(folder)
+    new = copy.deepcopy(before["original"])
+    new["robust_error"]["mean"] += 1.0
+    with pytest.raises(ValueError, match="a card of original is already there; --replace"):
+        add_entries([new], folder)
+    assert _cards(folder)["original"] == before["original"]
+    add_entries([new], folder, replace=True)
+    assert _cards(folder)["original"]["robust_error"]["mean"] == pytest.approx(before["original"]["robust_error"]["mean"] + 1)

@@ -95,6 +95,9 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="with --site: where the cards are (every leaderboard/<dataset>/<preset>/*.json under DIR; "
                         "default results); with --add: the tables folder whose leaderboard/ gets the entries "
                         "(e.g. results/quick)")
+    p.add_argument("--replace", action="store_true",
+                   help="with --add: replace a card of the same defense that is already there (refused otherwise: "
+                        "adding 'original' would silently overwrite the reference every mitigation is measured from)")
     p.add_argument("--include-fixtures", action="store_true",
                    help="with --site: also show the smoke preset's cards (CI fixtures, labelled so)")
     p.add_argument("--mlflow-url", default=None, metavar="URL",
@@ -186,7 +189,7 @@ def _add(args: argparse.Namespace, data: Any, entries: list[dict[str, Any]]) -> 
         write_worst_figures(data, chosen, tmp)
         figures = {e["defense"]: figure_path(Path(tmp), e).read_bytes() for e in chosen
                    if figure_path(Path(tmp), e).exists()}
-        paths = add_entries(chosen, args.cards, figures)
+        paths = add_entries(chosen, args.cards, figures, replace=args.replace)
     for p in paths:
         print(f"wrote {p}")
     return 0

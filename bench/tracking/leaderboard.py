@@ -348,7 +348,8 @@ def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance
     return paths
 
 
-def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[str, bytes] | None = None) -> list[Path]:
+def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[str, bytes] | None = None,
+                replace: bool = False) -> list[Path]:
     """Put ``new`` entries (from :func:`build_entries` on the adder's own store) into the leaderboard
     folder ``cards_dir`` (``leaderboard/<dataset>/<preset>/`` below it, created if missing) beside
     the cards already there, then re-rank every card of each touched (dataset, preset) by
@@ -361,6 +362,10 @@ def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[
         folder = entry_dir(out, ds, preset, model)
         existing = {p.stem: read_card(p) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
         mine = {e["defense"]: e for e in new if (e["dataset"], e["preset"], entry_model(e)) == (ds, preset, model)}
+        taken = sorted(d for d in mine if safe_name(d, "defense") in existing)
+        if taken and not replace:
+            raise ValueError(f"{folder}: a card of {', '.join(taken)} is already there; --replace replaces it "
+                             f"(for 'original' that changes the reference every mitigation is measured from)")
         for d, e in mine.items():
             for other, card in existing.items():
                 if other in mine:
