@@ -96,6 +96,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     DEFENSES.entry(args.defense)
     cfg = run_config_from_args(args)
     runner = Runner(cfg)
+    if getattr(args, "replay", None) is not None:  # a bad replay folder fails now, not after the training
+        from trajrobust.replay import check_bound, load_replay, replay_dir
+
+        for path in replay_dir(args.replay).values():
+            check_bound(load_replay(path), runner.preset.eval_attack.eps_m, str(path))
     store = None
     if not args.no_track:
         try:

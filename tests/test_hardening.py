@@ -236,3 +236,18 @@ def test_a_replayed_perturbation_beyond_the_bound_is_refused(tmp_path):
     np.savez(tmp_path / "far.npz", scenario_id=IDS, hist=HIST, adv_hist=HIST + np.array([50.0, 0.0]))
     with pytest.raises(ValueError, match="s0's perturbation moves a frame 50 m, beyond the 1 m bound"):
         check_bound(load_replay(tmp_path / "far.npz"), 1.0, "far.npz")
+
+
+def test_a_bad_replay_folder_fails_before_any_training(tmp_path, monkeypatch, capsys):
+    """An empty replay folder failed only after the whole run was done."""
+    from trajrobust import runner as R
+
+    def no_training(self, *a, **k):
+        raise AssertionError("trained before checking --replay")
+
+    monkeypatch.setattr(R.Runner, "run", no_training)
+    (tmp_path / "rep").mkdir()
+    argv = ["run", "--preset", "smoke", "--replay", str(tmp_path / "rep"), "--no-track", "--cache-dir", str(tmp_path / "c")]
+    assert main(argv) == 2 and "no <attack>.npz files" in capsys.readouterr().err
+    np.savez(tmp_path / "rep" / "ade.npz", scenario_id=IDS, hist=HIST, adv_hist=HIST + 3.0)
+    assert main(argv) == 2 and "beyond the 1 m bound" in capsys.readouterr().err
