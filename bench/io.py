@@ -45,3 +45,27 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True, default=str) + "\n")
+
+
+def npz_headers(path: Path, max_bytes: int) -> dict[str, tuple[tuple[int, ...], Any]]:
+    """Each member's (shape, dtype) from its .npy header, checked against the bytes the zip holds,
+    so a header claiming 10^12 rows is an error, not an allocation."""
+    import zipfile
+
+    import numpy as np
+
+    out = {}
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                raise ValueError(f"{path}: member {info.filename!r} is not a .npy array")
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read(fh)
+            nbytes = int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
+            if nbytes > min(info.file_size, max_bytes):
+                raise ValueError(f"{path}: array {info.filename[:-4]!r} claims shape {shape} ({nbytes} bytes) but the "
+                                 f"file holds {info.file_size}: truncated or forged")
+            out[info.filename[:-4]] = (tuple(shape), dtype)
+    return out

@@ -21,6 +21,7 @@ import torch
 
 from trajrobust.api import ScenarioSet
 from trajrobust.evaluate import AttackOutcome, _groups, measure_perturbation, truth_of
+from trajrobust.io import npz_headers
 from trajrobust.planning import PlanningRule
 from trajrobust.train import batches
 
@@ -33,28 +34,6 @@ HIST_TOL_M = 1e-4  # float32 round trips of city coordinates stay far below this
 MAX_REPLAY_BYTES = 1_000_000_000
 
 
-def _array_headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    """Each member's (shape, dtype) from its .npy header, checked against the bytes the zip holds,
-    so a header claiming 10^12 rows is an error, not an allocation."""
-    import zipfile
-
-    out = {}
-    with zipfile.ZipFile(path) as zf:
-        for info in zf.infolist():
-            if not info.filename.endswith(".npy"):
-                raise ValueError(f"{path}: member {info.filename!r} is not a .npy array")
-            with zf.open(info) as fh:
-                version = np.lib.format.read_magic(fh)
-                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-                shape, _, dtype = read(fh)
-            nbytes = int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
-            if nbytes > min(info.file_size, MAX_REPLAY_BYTES):
-                raise ValueError(f"{path}: array {info.filename[:-4]!r} claims shape {shape} ({nbytes} bytes) but the "
-                                 f"file holds {info.file_size}: truncated or forged")
-            out[info.filename[:-4]] = (tuple(shape), dtype)
-    return out
-
-
 def load_replay(path: str | Path) -> dict[str, np.ndarray]:
     """The arrays of one exported attack, checked before use (no pickles are ever loaded): a regular
     file of sane size, a zip of .npy arrays whose headers match their bytes, string scenario ids
@@ -65,7 +44,7 @@ def load_replay(path: str | Path) -> dict[str, np.ndarray]:
     if path.stat().st_size > MAX_REPLAY_BYTES:
         raise ValueError(f"{path}: {path.stat().st_size} bytes, more than any exported attack")
     try:
-        headers = _array_headers(path)
+        headers = npz_headers(path, MAX_REPLAY_BYTES)
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except ValueError as exc:

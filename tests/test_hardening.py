@@ -251,3 +251,42 @@ def test_a_bad_replay_folder_fails_before_any_training(tmp_path, monkeypatch, ca
     assert main(argv) == 2 and "no <attack>.npz files" in capsys.readouterr().err
     np.savez(tmp_path / "rep" / "ade.npz", scenario_id=IDS, hist=HIST, adv_hist=HIST + 3.0)
     assert main(argv) == 2 and "beyond the 1 m bound" in capsys.readouterr().err
+
+
+# -- a run export's manifest and arrays are checked on open ---------------------------------------
+
+from trajrobust.tracking.source import ExportSource  # noqa: E402
+
+
+def _export(tmp_path: Path) -> Path:
+    dest = tmp_path / "runs"
+    shutil.copytree(ROOT / "results" / "smoke" / "runs", dest)
+    return dest
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: [], "a manifest is a JSON object, not list"),  # each was a traceback
+    (lambda m: {**m, "files": list(m["files"])}, "'files' must map names to strings"),
+    (lambda m: {**m, "records": {"r": 3}}, "'records' must map names to strings"),
+    (lambda m: {**m, "files": {**m["files"], "../../etc/passwd": "0" * 64}}, "is not a file name of this folder"),
+])
+def test_a_malformed_export_manifest_is_one_line_naming_it(tmp_path, edit, message):
+    folder = _export(tmp_path)
+    manifest = folder / "manifest.json"
+    manifest.write_text(json.dumps(edit(json.loads(manifest.read_text()))))
+    with pytest.raises(ValueError, match=message) as exc:
+        ExportSource(folder)
+    assert str(manifest) in str(exc.value)
+
+
+def test_an_exports_array_with_forged_dimensions_is_refused_before_reading(tmp_path):
+    import hashlib
+
+    folder = _export(tmp_path)
+    _huge_header(folder / "exports.npz")
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"]["exports.npz"] = hashlib.sha256((folder / "exports.npz").read_bytes()).hexdigest()
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    source = ExportSource(folder)
+    with pytest.raises(ValueError, match="claims shape"):
+        source.export("any", "ade")

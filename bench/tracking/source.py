@@ -29,11 +29,12 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
-from trajrobust.io import atomic_write_bytes, atomic_write_json
+from trajrobust.io import atomic_write_bytes, atomic_write_json, npz_headers
 from trajrobust.tracking import store
 
 FORMAT = "trajrobust-runs/1"
 MANIFEST = "manifest.json"
+MAX_EXPORT_BYTES = 4_000_000_000  # an array header claiming more is refused before it is read
 
 
 class RunSource(Protocol):
@@ -104,10 +105,21 @@ class ExportSource:
             self.manifest = json.loads(mpath.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"{mpath}: not JSON ({exc.msg} at line {exc.lineno})") from None
+        if not isinstance(self.manifest, dict):
+            raise ValueError(f"{mpath}: a manifest is a JSON object, not {type(self.manifest).__name__}")
         if self.manifest.get("format") != FORMAT:
             raise ValueError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
+        for key in ("files", "records"):
+            table = self.manifest.get(key, {})
+            if not isinstance(table, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in table.items()):
+                raise ValueError(f"{mpath}: {key!r} must map names to strings")
+        for name in list(self.manifest.get("files", {})) + list(self.manifest.get("records", {}).values()):
+            if Path(name).name != name or name in ("", ".", ".."):  # one file of this folder, never a path out
+                raise ValueError(f"{mpath}: {name!r} is not a file name of this folder")
         for name, digest in sorted(self.manifest.get("files", {}).items()):
             path = self.folder / name
+            if path.is_symlink():
+                raise ValueError(f"{path}: a link; an export holds its own files")
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: listed in {mpath} but missing")
             if _sha256(path.read_bytes()) != digest:
@@ -142,6 +154,7 @@ class ExportSource:
 
     def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
         if self._exports is None:
+            npz_headers(self.folder / "exports.npz", MAX_EXPORT_BYTES)  # headers that match their bytes
             with np.load(self.folder / "exports.npz", allow_pickle=False) as z:
                 self._exports = {k: z[k] for k in z.files}
         prefix = f"{run_id}/{attack}/"
