@@ -31,6 +31,7 @@ disagree with autograd's directional derivative: median relative error above
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import time
@@ -43,6 +44,7 @@ import pandas as pd
 import torch
 
 from trajrobust.api import Attack, Defense, ScenarioSet
+from trajrobust.io import atomic_write_bytes, atomic_write_figure, atomic_write_text
 from trajrobust.presets import AttackBudget
 
 OBJECTIVES = ("ade", "lateral", "longitudinal")
@@ -369,9 +371,7 @@ def plot_curves(curves: dict[str, dict[str, dict[str, list[float]]]], path: str 
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    path = atomic_write_figure(path, fig, dpi=110)
     plt.close(fig)
     return path
 
@@ -381,9 +381,12 @@ def write_audit(result: AuditResult, out_dir: str | Path, title: str = "") -> li
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "audit.json", out / "audit.md", out / "records.parquet"]
-    paths[0].write_text(json.dumps(result.to_json(), indent=1, sort_keys=True) + "\n")
-    paths[1].write_text(render_markdown(result, title))
-    result.records.to_parquet(paths[2], index=False)
+    # every file through a rename: never half-written, and a planted symlink is replaced, not followed
+    atomic_write_text(paths[0], json.dumps(result.to_json(), indent=1, sort_keys=True) + "\n")
+    atomic_write_text(paths[1], render_markdown(result, title))
+    buf = io.BytesIO()
+    result.records.to_parquet(buf, index=False)
+    atomic_write_bytes(paths[2], buf.getvalue())
     paths.append(plot_curves(result.curves, out / "budget.png", title))
     return paths
 

@@ -43,6 +43,17 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
+def atomic_write_figure(path: str | os.PathLike, fig: Any, **savefig: Any) -> Path:
+    """A matplotlib figure saved as PNG through :func:`atomic_write_bytes`: ``savefig(path)`` follows
+    a symlink planted in an output folder and overwrites what it points to; a rename replaces the link."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", **savefig)
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
+
+
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True, default=str) + "\n")
 

@@ -290,3 +290,26 @@ def test_an_exports_array_with_forged_dimensions_is_refused_before_reading(tmp_p
     source = ExportSource(folder)
     with pytest.raises(ValueError, match="claims shape"):
         source.export("any", "ade")
+
+
+def test_a_symlink_planted_in_an_output_folder_is_replaced_not_followed(tmp_path):
+    """bench audit --out and fig_budget.png overwrote the file a planted symlink pointed to."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from trajrobust.io import atomic_write_figure, atomic_write_text
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("audit.json", "fig_budget.png"):
+        os.symlink(victim, out / name)
+    atomic_write_text(out / "audit.json", "{}")
+    fig = plt.figure()
+    atomic_write_figure(out / "fig_budget.png", fig)
+    plt.close(fig)
+    assert victim.read_text() == "keep me"
+    assert not (out / "audit.json").is_symlink() and (out / "fig_budget.png").read_bytes()[:4] == b"\x89PNG"

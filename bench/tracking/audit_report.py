@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from trajrobust.io import atomic_write_text
+from trajrobust.io import atomic_write_figure, atomic_write_text
 from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, _uses
 
 MEMBER_ORDER = ("pgd", "zhang", "sign", "expected", "spsa", "eot", "worst")
@@ -164,8 +164,7 @@ def fig_budget(data: ReportData, out: Path) -> list[Path]:
         axes[1, j].grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    path = out / "fig_budget.png"
-    fig.savefig(path, dpi=110)
+    path = atomic_write_figure(out / "fig_budget.png", fig, dpi=110)  # a planted symlink is replaced, not followed
     plt.close(fig)
     return [path]
 
