@@ -26,6 +26,7 @@ from trajrobust.datasets.limits import parse_limits_rule
 from trajrobust.settings import for_dataset, scoped, setting_budget
 from trajrobust.hashing import stable_hash
 from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_attack, summarise_benign
+from trajrobust.model.contract import runtime_check
 from trajrobust.model.factory import DEFAULT_MODEL, build_model
 from trajrobust.model.lanegcn import init_seed_everything, num_parameters
 from trajrobust.predictor import DefendedPredictor
@@ -276,6 +277,9 @@ class Runner:
         test = self.split("test")
         ev = dict(batch_size=self.preset.eval_batch_size, num_scales=self.preset.model.num_scales, device=self.device,
                   progress=self.cfg.progress)
+        # the contract's cheap checks first: a run that cannot be measured is not a result
+        runtime_check(predictor, test, num_modes=self.preset.model.num_modes, num_scales=self.preset.model.num_scales,
+                      device=self.device)
         benign_rec = evaluate_benign(predictor, test, **ev)
         bad = benign_rec[~np.isfinite(benign_rec["ade"].to_numpy(dtype=float))]
         if len(bad):  # a NaN result must never be stored as a finished run

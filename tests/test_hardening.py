@@ -313,3 +313,38 @@ def test_a_symlink_planted_in_an_output_folder_is_replaced_not_followed(tmp_path
     plt.close(fig)
     assert victim.read_text() == "keep me"
     assert not (out / "audit.json").is_symlink() and (out / "fig_budget.png").read_bytes()[:4] == b"\x89PNG"
+
+
+# -- the runtime check before a run's results are stored ------------------------------------------
+
+from trajrobust.api import Prediction, ScenarioSet  # noqa: E402
+from trajrobust.attacks.contract_fixtures import contract_scenarios  # noqa: E402
+from trajrobust.model.contract import ModelCheckFailed, runtime_check  # noqa: E402
+
+
+def _contract_set() -> ScenarioSet:
+    scen = contract_scenarios(4)
+    return ScenarioSet(dataset="contract", split="test", scenarios=scen, limits=LOOSE, dt_s=0.1,
+                       t_hist=scen[0].t_hist, t_fut=scen[0].t_fut, has_map=False)
+
+
+class _Wrapped:
+    def __init__(self, fn):
+        self.model, self.fn = ContractPredictor(seed=0).double(), fn
+
+    def __call__(self, batch, hist):
+        return self.fn(self.model(batch, hist.double()), batch, hist)
+
+
+@pytest.mark.parametrize("fn, message", [
+    (lambda p, b, h: Prediction(traj=p.traj[:, :, :1], scores=p.scores), "traj has shape"),  # a one-step future
+    (lambda p, b, h: Prediction(traj=p.traj[:, :1], scores=p.scores[:, :1]), "traj has shape"),  # K = 1
+    (lambda p, b, h: Prediction(traj=p.traj.detach(), scores=p.scores), "input gradient on a benign history is missing"),
+    (lambda p, b, h: Prediction(traj=p.traj.detach() + 0 * h.sum(), scores=p.scores), "is zero"),
+    (lambda p, b, h: Prediction(traj=torch.where((h - b.hist).abs().amax() > 0, torch.nan, p.traj), scores=p.scores),
+     "non-finite outputs on a perturbed history"),
+])
+def test_a_model_that_cannot_be_measured_fails_before_anything_is_stored(fn, message):
+    with pytest.raises(ModelCheckFailed, match=message):
+        runtime_check(_Wrapped(fn), _contract_set(), num_modes=3, num_scales=2)
+    runtime_check(_Wrapped(lambda p, b, h: p), _contract_set(), num_modes=3, num_scales=2)  # a sound model passes

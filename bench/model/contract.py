@@ -146,3 +146,47 @@ def check_model(model: Any, cfg: ModelConfig | None = None, *, device: str | tor
     _require(any(q.grad is not None and bool(q.grad.abs().sum() > 0) for q in net.parameters()),
              f"model {name!r}: the loss's gradient reaches no parameter")
     return name
+
+
+class ModelCheckFailed(RuntimeError):
+    """The predictor a run is about to measure fails :func:`runtime_check`: nothing is stored."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ModelCheckFailed(msg)
+
+
+def runtime_check(predictor: Any, test_set: Any, *, num_modes: int, num_scales: int,
+                  device: str | torch.device = "cpu", n: int = 4) -> None:
+    """The contract's cheap checks on the predictor a run is about to measure, before any result is
+    stored (``Runner.run``): output shapes (B, K, Tf, 2) and (B, K), finite outputs on the benign and
+    on a perturbed history, and a finite, non-zero input gradient. A model that returns NaN under
+    attack, ignores its input or broadcasts a one-step future was stored as a finished run."""
+    from trajrobust.train import batches
+
+    scen = [s for s in test_set.scenarios if s.has_future][:n]
+    if not scen:
+        return
+    sub = type(test_set)(**{**test_set.__dict__, "scenarios": scen})
+    _, batch = next(iter(batches(sub, len(scen), num_scales, device=device)))
+    b, tf = len(scen), test_set.t_fut
+    name = type(getattr(predictor, "model", predictor)).__name__
+    gen = torch.Generator().manual_seed(0)
+    push = 0.3 * torch.rand(batch.hist.shape, generator=gen, dtype=torch.float64).to(batch.hist)
+    for label, hist in (("benign", batch.hist), ("perturbed", batch.hist + push)):
+        x = hist.detach().clone().requires_grad_(True)
+        pred = predictor(batch, x)
+        _check(tuple(pred.traj.shape) == (b, num_modes, tf, 2),
+                 f"predictor {name}: traj has shape {tuple(pred.traj.shape)} on the test split, expected "
+                 f"(B, K, Tf, 2) = {(b, num_modes, tf, 2)}")
+        _check(tuple(pred.scores.shape) == (b, num_modes),
+                 f"predictor {name}: scores have shape {tuple(pred.scores.shape)}, expected {(b, num_modes)}")
+        _check(bool(torch.isfinite(pred.traj).all() and torch.isfinite(pred.scores).all()),
+                 f"predictor {name}: non-finite outputs on a {label} history of scenario {scen[0].scenario_id!r}")
+        grad = (torch.autograd.grad(pred.traj.sum(), x, allow_unused=True)[0]
+                if pred.traj.requires_grad else None)  # a detached output has no gradient to take
+        _check(grad is not None and bool(torch.isfinite(grad).all()) and bool(grad.abs().sum() > 0),
+                 f"predictor {name}: the input gradient on a {label} history is "
+                 f"{'missing' if grad is None else 'not finite' if not bool(torch.isfinite(grad).all()) else 'zero'}; "
+                 f"a gradient attack cannot measure it (a gradient-masking defense is the audit's case: bench audit)")
