@@ -165,6 +165,8 @@ def runtime_check(predictor: Any, test_set: Any, *, num_modes: int, num_scales: 
     attack, ignores its input or broadcasts a one-step future was stored as a finished run."""
     from trajrobust.train import batches
 
+    if hasattr(predictor, "eval"):
+        predictor.eval()  # as it is measured (evaluate_benign does the same)
     scen = [s for s in test_set.scenarios if s.has_future][:n]
     if not scen:
         return
