@@ -96,11 +96,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     DEFENSES.entry(args.defense)
     cfg = run_config_from_args(args)
     runner = Runner(cfg)
+    replays = None
     if getattr(args, "replay", None) is not None:  # a bad replay folder fails now, not after the training
         from trajrobust.replay import check_bound, load_replay, replay_dir
 
-        for path in replay_dir(args.replay).values():
-            check_bound(load_replay(path), runner.preset.eval_attack.eps_m, str(path))
+        replays = {name: (path, load_replay(path)) for name, path in replay_dir(args.replay).items()}
+        for path, arrays in replays.values():
+            check_bound(arrays, runner.preset.eval_attack.eps_m, str(path))
     store = None
     if not args.no_track:
         try:
@@ -123,7 +125,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise
     print(format_result(result))
     if getattr(args, "replay", None) is not None:
-        print(format_replay(replay_all(runner, result, args.replay), result))
+        print(format_replay(replay_all(runner, result, args.replay, replays), result))
     if cfg.export_dir is not None:
         from trajrobust.export import write_exports
 
@@ -134,8 +136,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def replay_all(runner: Any, result: Any, folder: Path) -> dict[str, dict[str, float]]:
-    """Every ``<attack>.npz`` of ``folder`` replayed on the run's model: attack -> summary."""
+def replay_all(runner: Any, result: Any, folder: Path,
+               loaded: dict[str, tuple[Path, dict[str, Any]]] | None = None) -> dict[str, dict[str, float]]:
+    """Every ``<attack>.npz`` of ``folder`` replayed on the run's model: attack -> summary
+    (``loaded``: name -> (path, arrays) already read and checked, as ``cmd_run`` does before training)."""
     from trajrobust.evaluate import summarise_attack
     from trajrobust.predictor import DefendedPredictor
     from trajrobust.registry import ATTACKS
@@ -146,12 +150,14 @@ def replay_all(runner: Any, result: Any, folder: Path) -> dict[str, dict[str, fl
     out = {}
     from trajrobust.settings import split_scoped
 
-    for name, path in replay_dir(folder).items():
+    if loaded is None:
+        loaded = {name: (path, load_replay(path)) for name, path in replay_dir(folder).items()}
+        for path, arrays in loaded.values():
+            check_bound(arrays, runner.preset.eval_attack.eps_m, str(path))
+    for name, (path, arrays) in loaded.items():
         # the file's name is the attack's (its metric and success rule), after the setting that found
         # it: paper.lateral.npz holds the paper setting's lateral perturbations
         attack = ATTACKS.get(split_scoped(name)[1])()
-        arrays = load_replay(path)
-        check_bound(arrays, runner.preset.eval_attack.eps_m, str(path))
         rep = replay_attack(predictor, runner.split("test"), arrays, attack,
                             batch_size=runner.preset.eval_batch_size, num_scales=runner.preset.model.num_scales,
                             device=runner.device, tau_m=runner.cfg.success_tau_m, planning=runner.preset.planning,
