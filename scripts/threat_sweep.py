@@ -7,7 +7,9 @@ the dataset's default limits. Per point: Original's and SSAT's robust error (mea
 over the ADE, lateral and longitudinal attacks, as the leaderboard's), SSAT's mitigation, and how
 many scenarios each attack could use. The models are trained once (or loaded from the cache);
 only the evaluation's limits change, so every point measures the same two models. Writes
-``OUT/threat_sweep.md``, ``.csv`` and ``.png``.
+``OUT/threat_sweep.md``, ``.csv`` and ``.png``. Each finished point is appended to
+``OUT/threat_sweep.rows.jsonl`` as it ends, so an interrupted sweep run again with the same options
+computes only the points it lacks (a file written under other options is refused, not mixed in).
 
     python scripts/threat_sweep.py --dataset synthetic --preset quick --out results/quick
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -73,6 +76,34 @@ def runner_of(args: argparse.Namespace) -> Runner:
                             cache_dir=args.cache_dir, progress=False))
 
 
+def sweep_options(args: argparse.Namespace) -> dict:
+    """What makes two sweeps' points comparable: the checkpoint's first line."""
+    return {"options": {"dataset": args.dataset, "root": str(args.root), "preset": args.preset,
+                        "seed": args.seed, "train_attack": args.train_attack}}
+
+
+def load_checkpoint(path: Path, options: dict) -> dict[tuple[str, str], dict]:
+    """The points an earlier sweep under the same options finished, keyed by (sweep, point)."""
+    if not path.exists():
+        path.write_text(json.dumps(options) + "\n")
+        return {}
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    parsed = []
+    for i, ln in enumerate(lines, 1):
+        try:
+            parsed.append(json.loads(ln))
+        except json.JSONDecodeError as exc:
+            if i == len(lines) and i > 1:  # the point in flight when a sweep was killed: computed again
+                print(f"{path}: line {i} was cut short; its point runs again", flush=True)
+                break
+            raise SystemExit(f"{path}: line {i}: not JSON ({exc.msg}); delete it to start the sweep again")
+    head, rows = (parsed[0] if parsed else None), parsed[1:]
+    if head != options:
+        raise SystemExit(f"{path}: written by a sweep with options {head}, not {options}; "
+                         "use another --out or delete the file")
+    return {(r["sweep"], r["point"]): r for r in rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_run_args(ap)
@@ -91,16 +122,24 @@ def main(argv: list[str] | None = None) -> int:
         points.append(("percentile", p.strip(), 1.0, lim))
     for e in args.eps.split(","):
         points.append(("bound", f"{float(e):g} m", float(e), default))
+    args.out.mkdir(parents=True, exist_ok=True)
+    checkpoint = args.out / "threat_sweep.rows.jsonl"
+    done = load_checkpoint(checkpoint, sweep_options(args))
     rows = []
     for kind, label, eps, lim in points:
+        if (kind, label) in done:
+            rows.append(done[(kind, label)])
+            print(f"kept from {checkpoint}: {kind} {label}", flush=True)
+            continue
         re_o, n_o = robust_error(runner, models["original"], lim, eps, args.seed)
         re_s, n_s = robust_error(runner, models["ssat"], lim, eps, args.seed)
         rows.append({"sweep": kind, "point": label, "eps_m": eps, "lat_jerk_limit": lim.lat_jerk,
                      "original_robust_error": re_o, "ssat_robust_error": re_s,
                      "ssat_mitigation_pct": 100.0 * (1.0 - re_s / re_o) if re_o else float("nan"),
                      "scenarios": min(n_o, n_s)})
+        with checkpoint.open("a") as fh:  # one line per point: a kill loses at most the point in flight
+            fh.write(json.dumps(rows[-1]) + "\n")
         print(rows[-1], flush=True)
-    args.out.mkdir(parents=True, exist_ok=True)
     head = list(rows[0])
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=head, lineterminator="\n")
