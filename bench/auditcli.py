@@ -41,6 +41,8 @@ def cmd_audit(args: argparse.Namespace) -> int:
     if args.out is not None and len(cells) > 1:
         raise ValueError(f"--out names one folder, but {len(cells)} models are audited; leave it out "
                          f"(each goes to audit/<dataset>/<preset>/<defense>-<train attack>-s<seed>)")
+    for defense, train_attack in cells:  # before any training: an --out that cannot be written
+        check_out_folder(args.out or default_out(args, defense, train_attack))
     runner = None
     for defense, train_attack in cells:
         args.defense, args.train_attack = defense, train_attack if train_attack != "none" else "ade"
@@ -51,6 +53,21 @@ def cmd_audit(args: argparse.Namespace) -> int:
         runner = fresh
         _audit_one(runner, args, settings, defense, train_attack)
     return 0
+
+
+def default_out(args: argparse.Namespace, defense: str, train_attack: str) -> Path:
+    return Path("audit") / args.dataset / args.preset / f"{defense}-{train_attack}-s{args.seed}"
+
+
+def check_out_folder(out: Path) -> None:
+    """An output folder the audit can write: absent, or a real folder (not a file, not a symlink)."""
+    if out.is_symlink():
+        raise ValueError(f"--out {out}: is a symlink; the audit writes only into a real folder")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, not a folder")
+    for parent in out.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"--out {out}: {parent} is a file, not a folder")
 
 
 def _audit_one(runner: Any, args: argparse.Namespace, settings: Any, defense_name: str, train_attack: str) -> None:
@@ -66,7 +83,7 @@ def _audit_one(runner: Any, args: argparse.Namespace, settings: Any, defense_nam
                        batch_size=p.eval_batch_size, num_scales=p.model.num_scales, device=runner.device,
                        tau_m=cfg.success_tau_m, settings=settings, progress=cfg.progress)
     label = f"{defense_name} ({train_attack}), {args.dataset}/{args.preset}, seed {cfg.seed}"
-    out = args.out or Path("audit") / args.dataset / args.preset / f"{defense_name}-{train_attack}-s{cfg.seed}"
+    out = args.out or default_out(args, defense_name, train_attack)
     for path in write_audit(result, out, label):
         print(f"wrote {path}")
     print(render_markdown(result, label))

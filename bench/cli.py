@@ -281,6 +281,22 @@ def _add_optional(sub, perf) -> None:
         tracking_cli.add_parsers(sub, _common)
 
 
+def error_line(exc: BaseException) -> str:
+    """One line for a user error. A bare ``KeyError('seed')`` from a lookup in a file's record would
+    print as ``'seed'``: say it is a missing field, and where the code looked for it."""
+    if isinstance(exc, KeyError) and len(exc.args) == 1 and not str(exc.args[0]).count(" "):
+        import traceback
+
+        frames = [f for f in traceback.extract_tb(exc.__traceback__) if "trajrobust" in f.filename
+                  or "/bench/" in f.filename or "/attacks/" in f.filename or "/defenses/" in f.filename
+                  or "/datasets/" in f.filename]
+        where = f" (looked up in {Path(frames[-1].filename).name}:{frames[-1].lineno}, {frames[-1].name})" if frames else ""
+        return f"a record has no field {exc.args[0]!r}{where}: the input this command read lacks it"
+    if isinstance(exc, ValueError) and "could not be broadcast" in str(exc):
+        return f"arrays of mismatched shapes: {exc} (an input file's arrays do not match its scenarios)"
+    return str(exc)
+
+
 def main(argv: list[str] | None = None) -> int:
     # MKL may use fewer threads when the machine is busy, which changes float reduction order and
     # so the numbers; a fixed thread count needs it off (set before torch is first imported)
@@ -296,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         # user errors (unknown names list the valid ones; bad files name file, row and problem)
         if os.environ.get("TRAJROBUST_TRACEBACK"):
             raise
-        print(f"bench: error: {exc}", file=sys.stderr)
+        print(f"bench: error: {error_line(exc)}", file=sys.stderr)
         print("(set TRAJROBUST_TRACEBACK=1 for the traceback)", file=sys.stderr)
         return 2
     finally:

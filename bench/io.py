@@ -80,3 +80,126 @@ def npz_headers(path: Path, max_bytes: int) -> dict[str, tuple[tuple[int, ...], 
                                  f"file holds {info.file_size}: truncated or forged")
             out[info.filename[:-4]] = (tuple(shape), dtype)
     return out
+
+
+# renameat2(2)'s flag that swaps two paths in one step (Linux >= 3.15; glibc >= 2.28 exports it)
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the folders ``a`` and ``b`` atomically; False where the system cannot (then nothing moved)."""
+    import ctypes
+    import errno
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):  # a kernel or filesystem without the flag
+        return False
+    raise OSError(err, f"swapping {a} and {b}: {os.strerror(err)}")
+
+
+def _previous(target: Path) -> Path:
+    return target.with_name(f".{target.name}.previous")
+
+
+def recover_dir(target: str | os.PathLike) -> None:
+    """Undo a swap that :func:`replace_dir`'s two-rename fallback left half done (killed between its
+    renames): the previous folder comes back. A no-op where the swap was atomic."""
+    target = Path(target)
+    prev = _previous(target)
+    if prev.is_dir() and not target.exists():
+        os.rename(prev, target)
+    elif prev.is_dir():
+        import shutil
+
+        shutil.rmtree(prev)  # the swap finished; only its clean-up was cut short
+
+
+def replace_dir(staged: str | os.PathLike, target: str | os.PathLike) -> None:
+    """Make the folder ``staged`` the folder ``target`` in one step, removing the old one: a reader or
+    a kill sees the whole old folder or the whole new one. Both must be on one filesystem."""
+    import shutil
+
+    staged, target = Path(staged), Path(target)
+    if not target.exists():
+        os.rename(staged, target)
+    elif target.is_symlink() or not target.is_dir():
+        raise ValueError(f"{target}: not a folder (a file or a symlink); refusing to replace it")
+    elif _exchange(staged, target):
+        shutil.rmtree(staged)  # now the old folder
+    else:  # not atomic between the renames; recover_dir undoes a kill there
+        os.rename(target, _previous(target))
+        os.rename(staged, target)
+        shutil.rmtree(_previous(target))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def staging_dir(target: str | os.PathLike, keep: Any = None) -> Path:
+    """A new folder beside ``target`` for writing its next version: it starts with the files of
+    ``target`` (hard links where possible, symlinks copied as links, never followed) whose path
+    relative to ``target`` passes ``keep`` (default: none). Staging folders that a killed writer left
+    are removed first. Finish with :func:`replace_dir`, or remove it on error."""
+    import shutil
+
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    recover_dir(target)
+    for old in target.parent.glob(f".{target.name}.staging-*"):
+        pid = old.name.rsplit("-", 2)[-2]
+        if old.is_dir() and pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    staged = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.staging-{os.getpid()}-"))
+    os.chmod(staged, 0o777 & ~_UMASK)
+    if keep is not None and target.is_dir():
+        for src in sorted(target.rglob("*")):
+            rel = src.relative_to(target)
+            if src.is_dir() and not src.is_symlink():
+                continue
+            if not keep(rel.as_posix()):
+                continue
+            dst = staged / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if src.is_symlink():
+                os.symlink(os.readlink(src), dst)
+                continue
+            try:
+                os.link(src, dst)  # the writers replace files by rename, so a shared inode is never changed
+            except OSError:
+                shutil.copy2(src, dst)
+    return staged
+
+
+class staged_output:
+    """``with staged_output(target, keep) as folder:`` write into ``folder``; on success it replaces
+    ``target`` whole (:func:`replace_dir`), on an exception it is removed and ``target`` is untouched."""
+
+    def __init__(self, target: str | os.PathLike, keep: Any = None) -> None:
+        self.target, self.keep = Path(target), keep
+
+    def __enter__(self) -> Path:
+        self.folder = staging_dir(self.target, self.keep)
+        return self.folder
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        import shutil
+
+        if exc_type is None:
+            replace_dir(self.folder, self.target)
+        else:
+            shutil.rmtree(self.folder, ignore_errors=True)

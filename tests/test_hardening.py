@@ -348,3 +348,39 @@ def test_a_model_that_cannot_be_measured_fails_before_anything_is_stored(fn, mes
     with pytest.raises(ModelCheckFailed, match=message):
         runtime_check(_Wrapped(fn), _contract_set(), num_modes=3, num_scales=2)
     runtime_check(_Wrapped(lambda p, b, h: p), _contract_set(), num_modes=3, num_scales=2)  # a sound model passes
+
+
+@pytest.mark.parametrize("make", ["file", "symlink", "under-a-file"])
+def test_audit_refuses_an_unwritable_out_before_any_training(make, tmp_path, capsys, monkeypatch):
+    """Case 19: `bench audit --out FILE` used to fail only after the model was trained and audited."""
+    import trajrobust.runner as R
+
+    target = tmp_path / "out"
+    if make == "file":
+        target.write_text("x")
+    elif make == "symlink":
+        (tmp_path / "real").mkdir()
+        target.symlink_to(tmp_path / "real")
+    else:
+        target.write_text("x")
+        target = target / "inner"
+    monkeypatch.setattr(R.Runner, "model", lambda *a, **k: pytest.fail("trained before checking --out"))
+    rc = main(["audit", "--preset", "smoke", "--out", str(target), "--no-track", "--quiet"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"--out {target}" in err and ("symlink" in err or "is a file" in err)
+
+
+def test_a_bare_missing_key_is_reported_as_a_missing_field_with_where_it_was_looked_up():
+    """Case 18: a lookup in a file's record printed just `'seed'`."""
+    from trajrobust.cli import error_line
+
+    def read(record):
+        return record["seed"]
+
+    try:
+        read({})
+    except KeyError as exc:
+        line = error_line(exc)
+    assert line == "a record has no field 'seed': the input this command read lacks it"
+    assert "unknown defense 'x'; have: a, b" in error_line(KeyError("unknown defense 'x'; have: a, b"))

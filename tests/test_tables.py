@@ -377,3 +377,37 @@ def test_table2_puts_the_papers_numbers_beside_ours_for_a_dataset_it_reports(mon
     Data.datasets = [DS]
     t = T.table2(Data())
     assert len(t.header) == 5 and "Paper" not in t.note and "multicolumn{4}" in t.tex_header
+
+
+def test_a_rewrite_removes_what_it_no_longer_writes_and_keeps_the_rest(fake_store, tmp_path):
+    """Case 15: rerunning with a narrower --where into the same folder left a stale card at rank 1."""
+    folder = tmp_path / "t"
+    T.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
+    cards = lambda: sorted(p.stem for p in (folder / "leaderboard").rglob("*.json"))  # noqa: E731
+    assert "unsup-ssat" in cards()
+    (folder / "README.md").write_text("the folder's own notes")
+    narrower = {"defense": "original"}  # one defense left: every other card is stale
+    T.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True,
+                where=narrower)
+    assert cards() == ["original"]
+    assert (folder / "README.md").read_text() == "the folder's own notes"
+    assert not [p for p in tmp_path.iterdir() if p.name != "t"]  # no staging folder left beside it
+
+
+def test_a_failure_part_way_leaves_the_previous_output_untouched(fake_store, tmp_path, monkeypatch):
+    """Case 15: an error after the first files (an export with a '../' defense) left the tables and
+    7 of 9 cards written, with no meta.json."""
+    from trajrobust.tracking import claims
+
+    folder = tmp_path / "t"
+    T.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
+    before = {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+    def broken(*a, **k):
+        raise ValueError("defense '../x': not one path component")
+
+    monkeypatch.setattr(claims, "build_claims", broken)  # runs after the tables, figures and cards
+    with pytest.raises(ValueError, match="not one path component"):
+        T.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=30, allow_dirty=True, allow_mixed=True)
+    assert {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()} == before
+    assert not [p for p in tmp_path.iterdir() if p.name != "t"]

@@ -17,7 +17,7 @@ import urllib.parse
 from pathlib import Path
 from typing import Any
 
-from trajrobust.io import atomic_write_text
+from trajrobust.io import atomic_write_text, staged_output
 from trajrobust.tracking.cards import MAX_PICTURE_BYTES, entry_model, incomparable, read_card, read_regular
 
 COLUMNS = [  # (key in the row object, header, numeric)
@@ -306,10 +306,12 @@ def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboar
 
 
 def write_site(cards: list[dict[str, Any]], out_dir: str | Path, mlflow_url: str | None = None) -> Path:
-    """``out_dir/index.html`` (and nothing else: the page needs no other file)."""
+    """``out_dir/index.html`` (and nothing else: the page needs no other file; other files there stay).
+    The folder is swapped whole, so a reader or a kill sees the old page or the new one."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--site {out}: is a file, not a folder")
-    path = out / "index.html"
-    atomic_write_text(path, render_site(cards, mlflow_url=mlflow_base(mlflow_url)))
-    return path
+    page = render_site(cards, mlflow_url=mlflow_base(mlflow_url))
+    with staged_output(out, keep=lambda rel: rel != "index.html") as stage:  # a kill leaves the old page
+        atomic_write_text(stage / "index.html", page)
+    return out / "index.html"

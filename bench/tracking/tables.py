@@ -36,7 +36,7 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
-from trajrobust.io import atomic_write_json, atomic_write_text
+from trajrobust.io import atomic_write_json, atomic_write_text, staged_output
 from trajrobust.tracking import schema as S
 from trajrobust.tracking import store
 
@@ -733,9 +733,9 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
               export_runs: bool = False, force: bool = False, model: str = DEFAULT_MODEL) -> list[Path]:
     """Write the tables, figures, leaderboard, claims, reference tables and meta.json; returns the
     paths. ``source`` (default: the store at ``tracking_uri``) may be a committed run export;
-    ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.tracking.source`)."""
-    from trajrobust.tracking import audit_report, claims, figures, leaderboard, worst_scenario
-    from trajrobust.tracking.source import write_export
+    ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.tracking.source`). The folder
+    is replaced whole, in one step, when every file is written."""
+    from trajrobust.tracking import leaderboard
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -759,7 +759,36 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
                          "seed": leaderboard.BOOTSTRAP_SEED, "interval": "95 % percentile"}
     prov["where"] = dict(where or {})
     line = data.provenance_line(prov)
-    out.mkdir(parents=True, exist_ok=True)
+    # everything goes to a staging folder that replaces ``out`` whole at the end: a kill leaves the
+    # previous output complete, and the earlier run's files this one no longer writes are gone
+    with staged_output(out, keep=_not_ours(out, export_runs)) as stage:
+        written = _write_outputs(data, stage, prov, line, bootstrap, export_runs)
+    return [out / p.relative_to(stage) for p in written]
+
+
+def _not_ours(out: Path, export_runs: bool) -> Any:
+    """Which of ``out``'s files a rewrite keeps: those an earlier ``bench tables`` did not write (its
+    meta.json lists them; a README or a script's table beside them stays), and ``runs/`` unless
+    this run writes a new export."""
+    meta = out / "meta.json"
+    ours: set[str] = set()
+    if meta.is_file():
+        try:
+            files = json.loads(meta.read_text()).get("files", [])
+        except (json.JSONDecodeError, AttributeError) as exc:
+            raise ValueError(f"{meta}: not the meta.json of a bench tables output ({exc}); "
+                             "move it away or choose another --out") from None
+        if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+            raise ValueError(f"{meta}: 'files' is not a list of paths; move it away or choose another --out")
+        ours = set(files)
+    return lambda rel: rel not in ours and not (export_runs and rel.split("/", 1)[0] == "runs")
+
+
+def _write_outputs(data: ReportData, out: Path, prov: dict[str, Any], line: str, bootstrap: int,
+                   export_runs: bool) -> list[Path]:
+    from trajrobust.tracking import audit_report, claims, figures, leaderboard, worst_scenario
+    from trajrobust.tracking.source import write_export
+
     written: list[Path] = []
     for t in all_tables(data):
         for ext, text in (("md", t.markdown(line)), ("tex", t.tex(line)), ("csv", t.csv())):
