@@ -8,7 +8,7 @@ author runs it from pytest on their own attack::
     def test_my_attack():
         check_attack("my-attack")          # or the class, or an instance
 
-What it checks (issue 3, METHOD.md section 3), with the shared optimiser
+What it checks (issue 3, docs/METHOD.md §3), with the shared optimiser
 (:func:`trajrobust.attacks.pgd.run_attack`):
 
 1. the class is well formed (name, metric_name, metric_sign, step_scale; objective and metric

@@ -1,7 +1,7 @@
 """FDE attack: maximise the squared final displacement of the top mode (Zhang et al. 2022, extra).
 
 Zhang et al., CVPR 2022 (https://arxiv.org/abs/2201.05057), code ``attack/loss.py`` ``fde``. Not
-in the SSAT paper's tables (ours, extra); judged by ADE like the ADE attack (METHOD.md section 3).
+in the SSAT paper's tables (ours, extra); judged by ADE like the ADE attack (docs/METHOD.md §3).
 """
 
 from __future__ import annotations

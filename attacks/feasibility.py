@@ -1,4 +1,4 @@
-"""Feasibility of a perturbed history: Zhang et al.'s theta scaling, vectorised (METHOD.md section 3).
+"""Feasibility of a perturbed history: Zhang et al.'s theta scaling, vectorised (docs/METHOD.md §3).
 
 Zhang's ``hard_constraint`` (AdvTrajectoryPrediction, ``prediction/attack/constraint.py``) tries
 theta = 1.00, 0.99, ... one after another until theta * delta passes every check. Here every

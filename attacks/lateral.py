@@ -1,7 +1,7 @@
 """Lateral attack: shift the predicted trajectory to the right (SSAT paper's "Lateral attack").
 
 Zhang et al., CVPR 2022 (https://arxiv.org/abs/2201.05057), code ``attack/loss.py``
-``horizonal_distance`` with goal "right"; METHOD.md section 2 for the directions.
+``horizonal_distance`` with goal "right"; docs/METHOD.md §2 for the directions.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Longitudinal attack: shift the predicted trajectory forward (SSAT paper's "Longitudinal attack").
 
 Zhang et al., CVPR 2022 (https://arxiv.org/abs/2201.05057), code ``attack/loss.py``
-``vertical_distance`` with goal "front"; METHOD.md section 2 for the directions.
+``vertical_distance`` with goal "front"; docs/METHOD.md §2 for the directions.
 """
 
 from __future__ import annotations

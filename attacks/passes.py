@@ -98,13 +98,13 @@ def resolve_attack(attack: Attack | type[Attack] | str) -> Attack:
 
 
 def truth_of(batch: Batch) -> Truth:
-    """The benign truth of a batch (directions of travel from the benign history, METHOD.md s. 2)."""
+    """The benign truth of a batch (directions of travel from the benign history, docs/METHOD.md §2)."""
     return directions(batch.fut, batch.hist[:, -1], batch.heading, batch.hist[:, -2])
 
 
 def attack_success(attack: Attack, benign_metric: torch.Tensor, adv_metric: torch.Tensor, tau: float = 0.5,
                    absolute: float | None = None) -> torch.Tensor:
-    """(B,) bool: did the attack succeed (METHOD.md section 3, "Success")?
+    """(B,) bool: did the attack succeed (docs/METHOD.md §3, "Success")?
 
     Default (ours): the attacked metric moved by more than ``tau`` metres in the attacked direction,
     ``sign * (adv - benign) > tau`` with ``sign = attack.metric_sign``. With ``absolute`` set, the

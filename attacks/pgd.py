@@ -2,7 +2,7 @@
 literal rule (``AttackBudget.optimizer``).
 
 Zhang et al., CVPR 2022 (https://arxiv.org/abs/2201.05057), code AdvTrajectoryPrediction,
-``prediction/attack/gradient.py`` (``GradientAttacker.run``); METHOD.md section 3 is the authority.
+``prediction/attack/gradient.py`` (``GradientAttacker.run``); docs/METHOD.md §3 is the authority.
 Per restart r of a scenario (a "row"), for up to ``budget.iterations`` iterations:
 
 1. theta = largest of {1.00, ..., 0.02} with ``hist + theta * delta`` feasible
@@ -295,7 +295,7 @@ def _projected_step(d: torch.Tensor, upd: torch.Tensor, smoother: torch.Tensor, 
 def run_attack(predictor: Predictor, batch: Batch, attack: Attack | type[Attack] | str, budget: AttackBudget,
                limits: PhysicalLimits, *, seed: int, truth: Truth | None = None,
                restarts_batched: bool = True) -> AttackResult:
-    """Attack every scenario of ``batch`` (METHOD.md section 3); see the module docstring.
+    """Attack every scenario of ``batch`` (docs/METHOD.md §3); see the module docstring.
 
     ``predictor(batch, hist)`` is the defense's whole inference path (differentiable in hist);
     ``truth`` defaults to :func:`truth_of` ``(batch)`` (benign). ``budget.subset`` is not applied

@@ -1,4 +1,4 @@
-"""Prediction metrics of METHOD.md section 2, on the top-scoring mode, in metres.
+"""Prediction metrics of docs/METHOD.md §2, on the top-scoring mode, in metres.
 
 Direction of travel u_t = normalise(s_t - s_{t-1}) with s_0 the last observed (benign) position:
 the backward difference of Zhang's code, which also defines the last frame. Where a step is

@@ -44,7 +44,7 @@ class ModelConfig:
     # accurate, 1.1-2x as fragile). Left out of the JSON (and every run key) at 5
     frame_frames: int = 5
     # SSAT head
-    z_gauss_dim: int = 16  # (ours) METHOD.md section 5
+    z_gauss_dim: int = 16  # (ours) docs/METHOD.md §5
     aae_hidden: int = 128
 
     def __post_init__(self) -> None:
@@ -63,6 +63,8 @@ class ModelConfig:
 #: model fields added after runs were published: left out of the resolved preset (and so of every
 #: run key) while at these values
 MODEL_FIELD_DEFAULTS: dict[str, Any] = {"frame_frames": 5, "score_dist_m": 2.0, "top1_weight": 0.0}
+#: the same for TrainConfig's later fields
+TRAIN_FIELD_DEFAULTS: dict[str, Any] = {"grad_clip_norm": 10.0}
 
 OPTIMIZERS = ("projected", "zhang")
 FEASIBILITY = ("joined", "history")
@@ -72,7 +74,7 @@ GRADIENTS = ("autograd", "spsa")
 
 @dataclass(frozen=True)
 class AttackBudget:
-    """An attack's budget and optimiser (METHOD.md section 3; trajrobust.attacks.pgd).
+    """An attack's budget and optimiser (docs/METHOD.md §3; trajrobust.attacks.pgd).
 
     ``optimizer``: ``"projected"`` (ours, the default: the applied theta x delta becomes the
     stored perturbation after every step, zero / smooth starts, normalised smoothed steps of
@@ -167,8 +169,12 @@ class TrainConfig:
     # (ours) SSAT's AAE stage: epochs in which only the new latent layers train (extractor and
     # decoder, both starting from the trained LaneGCN, frozen), before all train jointly
     aae_warmup_epochs: int = 1
+    # (ours) every training stage clips the gradient's global norm to this (LaneGCN's code: none)
+    grad_clip_norm: float = 10.0
 
     def __post_init__(self) -> None:
+        if not (self.grad_clip_norm > 0):
+            raise ValueError(f"train.grad_clip_norm must be > 0, got {self.grad_clip_norm!r}")
         if self.finetune_decay not in ("cosine", "constant"):
             raise ValueError(f"train.finetune_decay must be 'cosine' or 'constant', not {self.finetune_decay!r}")
         if not (self.finetune_lr_scale > 0):
@@ -230,6 +236,9 @@ class Preset:
         for name, default in MODEL_FIELD_DEFAULTS.items():  # fields added later: earlier keys unchanged
             if d["model"].get(name) == default:
                 del d["model"][name]
+        for name, default in TRAIN_FIELD_DEFAULTS.items():
+            if d["train"].get(name) == default:
+                del d["train"][name]
         # the default rule stays out of the resolved preset (and so out of every run key and logged
         # spec): runs made before the rule existed keep their keys; a changed rule gets new ones
         if self.planning == PlanningRule():

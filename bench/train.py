@@ -169,7 +169,7 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
                     if epoch < held:  # frozen: no gradient, so neither the clipping nor Adam's moments see it
                         for p in g.params:
                             p.grad = None
-                torch.nn.utils.clip_grad_norm_(params, 10.0)
+                torch.nn.utils.clip_grad_norm_(params, ctx.preset.train.grad_clip_norm)
                 opt.step()
             for k, v in out.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach() if isinstance(v, torch.Tensor) else v)

@@ -121,7 +121,7 @@ class FileDataset(Dataset):
 
     def limits(self, root: Path, split: str, opts: DatasetOptions, outcome: ParseOutcome) -> PhysicalLimits:
         """The declared reference limits, else limits from the *whole* training split's vehicle
-        tracks (METHOD.md section 3), cached by its files. A preset's size cap never enters: the
+        tracks (docs/METHOD.md §3), cached by its files. A preset's size cap never enters: the
         limits describe the dataset, not the subset a preset trains on."""
         declared = self.declared_limits(opts)
         if declared is not None:

@@ -1,4 +1,4 @@
-"""ApolloScape Trajectory adapter (Ma et al., TrafficPredict, AAAI 2019; DATASETS.md).
+"""ApolloScape Trajectory adapter (Ma et al., TrafficPredict, AAAI 2019; docs/DATASETS.md).
 
 Layout: ``<root>/prediction_train/result_<n>_<m>_frame.txt``: space-separated, no header, CRLF,
 ten columns ``frame_id object_id object_type position_x position_y position_z object_length
@@ -9,7 +9,7 @@ Splits **(ours)**: the official release has no labelled validation or test set, 
 SHA-256(file name) as an integer, modulo 100: below 70 ``train``, below 85 ``val``, else ``test``
 (:func:`split_of`). A file's split never changes when other files are added or removed.
 
-Protocol (METHOD.md section 1): 6 history + 6 future frames (dt 0.5 s), sliding windows over each
+Protocol (docs/METHOD.md §1): 6 history + 6 future frames (dt 0.5 s), sliding windows over each
 file with stride ``opts.extra["window_stride"]`` (default 1 frame) **(ours)**. Targets: vehicles
 (types 1 and 2) present in all 12 frames of a window; neighbours: every other object but type 5
 present at the last observed frame, with validity masks over the 6 history frames. Heading from

@@ -1,9 +1,9 @@
-"""Argoverse 1 Motion Forecasting adapter (Chang et al., CVPR 2019; DATASETS.md).
+"""Argoverse 1 Motion Forecasting adapter (Chang et al., CVPR 2019; docs/DATASETS.md).
 
 Layout: ``<root>/{train,val,test_obs,forecasting_sample}/data/<sequence id>.csv`` and, optionally,
 ``<root>/map_files/pruned_argoverse_{MIA_10316,PIT_10314}_vector_map.xml``.
 
-Protocol (METHOD.md section 1): 50 frames, 20 observed + 30 future. The frame index is the rank
+Protocol (docs/METHOD.md §1): 50 frames, 20 observed + 30 future. The frame index is the rank
 of the sorted unique TIMESTAMP (the real step varies from 0.09 to 0.135 s, so never
 (t - t0) / 0.1); ``dt_s`` is the scenario's mean step. The target is the AGENT track; there is no
 heading column, so ``heading_rad`` is NaN (the frame heading comes from the last displacement).

@@ -1,9 +1,9 @@
-"""Argoverse 2 Motion Forecasting adapter (Wilson et al., NeurIPS Datasets 2021; DATASETS.md).
+"""Argoverse 2 Motion Forecasting adapter (Wilson et al., NeurIPS Datasets 2021; docs/DATASETS.md).
 
 Layout: ``<root>/<split>/<scenario_id>/scenario_<scenario_id>.parquet`` and
 ``log_map_archive_<scenario_id>.json`` beside it, splits ``train``, ``val``, ``test``.
 
-Protocol (METHOD.md section 1): 110 steps at 10 Hz, 50 observed + 60 future; we take the last 20
+Protocol (docs/METHOD.md §1): 110 steps at 10 Hz, 50 observed + 60 future; we take the last 20
 observed (timesteps 30-49) as history and the first 30 future (50-79) as future **(ours)**. The
 target is ``focal_track_id``; its heading at timestep 49 is the scenario's ``heading_rad``.
 Neighbours: every other track of a dynamic type (vehicle, pedestrian, motorcyclist, cyclist, bus)
@@ -52,7 +52,7 @@ VEHICLE_TYPES = ("vehicle", "bus")
 SCORED_CATEGORIES = (2, 3)  # SCORED_TRACK, FOCAL_TRACK
 TURN_ANGLE_RAD = np.radians(45.0)
 
-# column -> kind of Arrow type it must have (DATASETS.md, "Argoverse 2 Motion Forecasting")
+# column -> kind of Arrow type it must have (docs/DATASETS.md, "Argoverse 2 Motion Forecasting")
 COLUMNS = {
     "observed": "bool", "track_id": "string", "object_type": "string", "object_category": "integer",
     "timestep": "integer", "position_x": "floating", "position_y": "floating", "heading": "floating",
@@ -216,7 +216,7 @@ class _Point(msgspec.Struct, gc=False):  # z is not used
     y: float
 
 
-class _LaneSegment(msgspec.Struct, gc=False):  # DATASETS.md; keys the adapter does not use are ignored
+class _LaneSegment(msgspec.Struct, gc=False):  # docs/DATASETS.md; keys the adapter does not use are ignored
     id: int
     is_intersection: bool
     # the boundaries stay raw JSON (checked for syntax only) until a lane without a centreline

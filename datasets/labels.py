@@ -1,4 +1,4 @@
-"""Semantic labels, one rule for every dataset (METHOD.md section 5, "Semantic labels").
+"""Semantic labels, one rule for every dataset (docs/METHOD.md §5, "Semantic labels").
 
 Lateral intent, from the ground-truth future relative to the heading at the last observed frame:
 ``left``/``right`` when the end point is more than 1.5 m to that side or the heading turns by more

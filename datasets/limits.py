@@ -1,4 +1,4 @@
-"""Physical limits of vehicle motion, per dataset (METHOD.md section 3; README, "Physical limits").
+"""Physical limits of vehicle motion, per dataset (docs/METHOD.md §3; README, "Physical limits").
 
 Where a dataset adapter declares published reference limits (``Dataset.reference_limits``:
 ApolloScape declares Zhang et al.'s five constants, exactly), those are the limits. Every other

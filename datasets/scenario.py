@@ -28,7 +28,7 @@ import numpy as np
 
 from trajrobust.datasets.ragged import ragged_arange
 
-# Lateral intent classes (METHOD.md section 5). -1 means "no label".
+# Lateral intent classes (docs/METHOD.md §5). -1 means "no label".
 LAT_FORWARD, LAT_LEFT, LAT_RIGHT, LAT_NONE = 0, 1, 2, -1
 LAT_NAMES = {LAT_FORWARD: "forward", LAT_LEFT: "left", LAT_RIGHT: "right", LAT_NONE: "none"}
 
@@ -86,7 +86,7 @@ class Scenario:
     nbr_valid: np.ndarray  # (N, T_hist) bool
     lanes: LaneGraph | None = None
     heading_rad: float = float("nan")  # target heading at the last observed frame, if the data has it
-    lat_label: int = LAT_NONE  # 0 forward, 1 left, 2 right, -1 none (METHOD.md section 5)
+    lat_label: int = LAT_NONE  # 0 forward, 1 left, 2 right, -1 none (docs/METHOD.md §5)
     headway_s: float = float("nan")  # time headway label, NaN = none
     # Anything a dataset wants to keep for diagnostics (true manoeuvre, driver headway, city...).
     diagnostics: dict[str, Any] = field(default_factory=dict)

@@ -1,5 +1,5 @@
 """Mixup-SSAT: SSAT trained on MixUp of adversarial and benign histories (the paper's
-"Mixup-SSAT", mixup ratio 2; METHOD.md section 5 for our reading).
+"Mixup-SSAT", mixup ratio 2; docs/METHOD.md §5 for our reading).
 
 Default reading (ours): x = lambda * x_adv + (1 - lambda) * x_benign with lambda ~ Beta(a, a),
 a = the mixup ratio (2), per sample, on the samples whose attack succeeded; the target is the

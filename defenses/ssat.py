@@ -1,5 +1,5 @@
 """SSAT: Semi-supervised Semantics-guided Adversarial Training (the paper's method, Sec. 3 and
-Algorithm 1; METHOD.md section 5).
+Algorithm 1; docs/METHOD.md §5).
 
 Starts from the shared benign AAE model (`ssat-benign`), then per batch: attack with the train
 attack (model in eval mode), keep the samples whose attack succeeded, weight L_semi by

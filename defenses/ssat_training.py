@@ -1,5 +1,5 @@
 """The SSAT training steps shared by `ssat-benign`, `ssat`, `mixup-ssat` and `unsup-ssat`
-(the SSAT paper's Algorithm 1; METHOD.md section 5).
+(the SSAT paper's Algorithm 1; docs/METHOD.md §5).
 
 One step = the discriminator step (Eq. 4, discriminators only) then the main step on
 L_traj + lambda_G * L_G (Eq. 3, non-saturating, over F and G) + lambda_semi * L_semi (Eq. 5,

@@ -26,7 +26,7 @@ def smooth_random_curves(n: int, t: int, eps_m: float, generator: torch.Generato
 
     A sum of ``num_waves`` sinusoids per axis with random frequency (0.2-``max_cycles`` cycles per
     window), phase and amplitude, rescaled so its largest norm is U(0.3, 1) * eps. i.i.d. noise per
-    frame would be scaled to almost nothing by the jerk limits (METHOD.md section 4).
+    frame would be scaled to almost nothing by the jerk limits (docs/METHOD.md §4).
     """
     s = torch.linspace(0.0, 1.0, t)[None, None, :, None]  # (1, 1, t, 1)
     freq = 0.2 + (max_cycles - 0.2) * torch.rand(n, num_waves, 1, 2, generator=generator)

@@ -49,7 +49,7 @@ class ModelHolder:
 
 def zhang_theta(hist: np.ndarray, delta: np.ndarray, dt: float, eps: float, limits: dict[str, float],
                 fut: np.ndarray | None = None) -> float:
-    """Zhang's ``hard_constraint`` loop as METHOD.md states it, one theta at a time (float64 numpy),
+    """Zhang's ``hard_constraint`` loop as docs/METHOD.md states it, one theta at a time (float64 numpy),
     on the perturbed history joined to ``fut`` (the whole trace) when given; ``limits`` already
     raised to the benign trace's maxima. 0.0 where nothing passes."""
     for k in range(100, 1, -1):
@@ -65,7 +65,7 @@ def zhang_theta(hist: np.ndarray, delta: np.ndarray, dt: float, eps: float, limi
 def zhang_reference_attack(predictor, batch: Batch, attack: Attack, budget: AttackBudget, limits: PhysicalLimits,
                            seed: int) -> dict:
     """Literal transliteration of Zhang's ``GradientAttacker.run`` for a batch of ONE scenario, with
-    METHOD.md's readings (no loss penalties, theta = 0 counted when infeasible, 0.01 for the step,
+    docs/METHOD.md's readings (no loss penalties, theta = 0 counted when infeasible, 0.01 for the step,
     best feasible kept), under ``budget.feasibility``. Plain Python loops over restarts, iterations
     and thetas; float64."""
     assert batch.size == 1 and budget.optimizer == "zhang"

@@ -1,4 +1,4 @@
-"""Writers of fixture files in the exact formats of the real datasets (DATASETS.md), for tests and
+"""Writers of fixture files in the exact formats of the real datasets (docs/DATASETS.md), for tests and
 for ``bench perf data``: Argoverse 1 CSV and vector-map XML, Argoverse 2 parquet and map JSON,
 ApolloScape text (CRLF), each with malformed variants. Each writer returns what it wrote (track
 positions, lane links) so a test can compare an adapter's output with the raw values.

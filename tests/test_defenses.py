@@ -1,4 +1,4 @@
-"""Each defense's own mechanism (METHOD.md sections 4 and 5)."""
+"""Each defense's own mechanism (docs/METHOD.md §4 and §5)."""
 
 from __future__ import annotations
 

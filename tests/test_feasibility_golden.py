@@ -1,4 +1,4 @@
-"""Feasibility scaling (METHOD.md section 3) against spec/golden_feasibility.json and Zhang's loop."""
+"""Feasibility scaling (docs/METHOD.md §3) against spec/golden_feasibility.json and Zhang's loop."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The joined feasibility rule (METHOD.md section 3, corrected): the perturbed history joined to the
+"""The joined feasibility rule (docs/METHOD.md §3, corrected): the perturbed history joined to the
 real future, checked over every frame, as Zhang's ``hard_constraint`` receives it.
 
 ``tests/data/golden_feasibility_joined.json`` pins it. Its thetas come from :func:`pure_theta`
@@ -109,7 +109,7 @@ def make_cases() -> list[dict]:
 
 def write_golden() -> None:
     GOLDEN.write_text(json.dumps({
-        "description": "Joined feasibility rule (METHOD.md section 3): theta = largest of 1.00..0.02 with "
+        "description": "Joined feasibility rule (docs/METHOD.md §3): theta = largest of 1.00..0.02 with "
                        "[hist + theta*delta, fut] within the limits over every frame and |theta*delta_t| <= eps "
                        "on the history; limits raised to the benign trace's (hist + fut) own maxima. "
                        "theta_history: the same under the history-only rule. Computed by "

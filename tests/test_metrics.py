@@ -1,4 +1,4 @@
-"""Metric sign conventions against hand-computed cases (METHOD.md section 2)."""
+"""Metric sign conventions against hand-computed cases (docs/METHOD.md §2)."""
 
 import math
 

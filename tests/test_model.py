@@ -115,3 +115,17 @@ def test_loss_options_come_from_the_config_and_stay_out_of_run_keys():
     assert torch.allclose(out["total"], out["reg"] + 0.5 * expect)
     assert "top1_weight" not in SMOKE.to_json()["model"] and "score_dist_m" not in SMOKE.to_json()["model"]
     assert replace(SMOKE, model=cfg).to_json()["model"]["top1_weight"] == 0.5
+
+
+def test_gradient_clipping_is_an_option_that_keeps_earlier_keys_at_its_default():
+    """train.grad_clip_norm (ours; LaneGCN clips nothing): out of the resolved preset, so of every run
+    key, at its default 10; in it, and so in a new key, when changed; refused when not positive."""
+    import pytest
+
+    from trajrobust.presets import apply_overrides
+
+    assert SMOKE.train.grad_clip_norm == 10.0 and "grad_clip_norm" not in SMOKE.to_json()["train"]
+    changed = apply_overrides(SMOKE, ["train.grad_clip_norm=1"])
+    assert changed.train.grad_clip_norm == 1.0 and changed.to_json()["train"]["grad_clip_norm"] == 1.0
+    with pytest.raises(ValueError, match="grad_clip_norm must be > 0"):
+        apply_overrides(SMOKE, ["train.grad_clip_norm=0"])

@@ -1,5 +1,5 @@
 """SSAT's semi-supervised adversarial autoencoder on top of the LaneGCN feature extractor
-(the SSAT paper, Sec. 3.1 and Fig. 3; METHOD.md section 5).
+(the SSAT paper, Sec. 3.1 and Fig. 3; docs/METHOD.md §5).
 
 F: LaneGCN up to the target's feature after actor-actor fusion. G: an MLP encoder to the latent
 z = [z_lon (1, positive: time headway, LogNormal prior), z_lat (3-class probabilities: forward,

@@ -2,7 +2,7 @@
 
 As RobustBench keeps the paper's ``reported`` number beside its own re-evaluation, an entry keeps
 the SSAT paper's Table 2 values beside ours where the paper has the same dataset (``reported``,
-else null). Defenses are ranked by robust error (METHOD.md section 7): the mean over the paper's
+else null). Defenses are ranked by robust error (docs/METHOD.md §7): the mean over the paper's
 three attacks of the defense's Table 2 cells (for defenses trained under an attack, each cell is
 the mean over the three train attacks). Mitigation = 1 - robust error / the original model's, in
 percent. With several seeds each seed's value comes first, then mean and standard deviation.

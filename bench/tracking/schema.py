@@ -13,8 +13,8 @@ Metrics (``<attack>`` is a registered attack name, e.g. ``ade``, ``lateral``, ``
 ``v1/<attack>/benign_<m>``             the same scenarios without attack
 ``v1/<attack>/attack_metric``          mean of the attack's own metric under attack (ADE for
                                        ``ade``/``fde``, the signed deviation in the attacked direction
-                                       otherwise; METHOD.md section 2) and ``.../benign_attack_metric``
-``v1/<attack>/success_rate``           share of scenarios whose attack succeeded (METHOD.md section 3)
+                                       otherwise; docs/METHOD.md §2) and ``.../benign_attack_metric``
+``v1/<attack>/success_rate``           share of scenarios whose attack succeeded (docs/METHOD.md §3)
 ``v1/<attack>/limited_share``          share with theta < 1 (the physical limits scaled the attack down)
 ``v1/<attack>/effective_deviation_m``  mean over scenarios of mean_t ||theta * delta_t||
 ``v1/<attack>/seconds``                wall time of the attack; ``.../seconds_per_scenario``
@@ -88,7 +88,7 @@ BENIGN_METRICS = ("ade", "fde", "lateral", "longitudinal", "min_ade", "min_fde",
 PLANNING_PREFIXES = ("lane_invasion_", "benign_lane_invasion_", "offroad_", "benign_offroad_", "measured_")
 RESERVED_SCOPES = ("benign", "run")  # no attack may be called this
 
-# The metric each of the paper's attacks is judged by in its tables (METHOD.md section 7).
+# The metric each of the paper's attacks is judged by in its tables (docs/METHOD.md §7).
 TABLE_METRIC = {"ade": "ade", "lateral": "lateral", "longitudinal": "longitudinal", "fde": "fde",
                 "lateral-left": "lateral", "longitudinal-back": "longitudinal"}
 

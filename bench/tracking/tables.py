@@ -1,4 +1,4 @@
-"""``bench tables``: the paper's Tables 1-5 (METHOD.md section 7) from the MLflow store only.
+"""``bench tables``: the paper's Tables 1-5 (docs/METHOD.md §7) from the MLflow store only.
 
 Writes ``DIR/table1..table5`` as ``.md``, ``.tex`` and ``.csv``, ``DIR/meta.json`` (provenance:
 commits, preset, seeds, date, wall times, versions), ``DIR/paper_reference.md`` (the paper's own
@@ -655,7 +655,7 @@ def paper_reference_markdown() -> str:
     out = ["# Published numbers of the SSAT paper (reference only)", "",
            "These are the paper's own numbers as printed (transcribed in `paper_tables.csv`), **not results of "
            "this benchmark**; our tables are `table1.md` ... `table5.md`. The paper's tables disagree with each "
-           "other in places (METHOD.md section 7): they are shown as printed, never reconciled.", ""]
+           "other in places (docs/METHOD.md §7): they are shown as printed, never reconciled.", ""]
     t1 = p[p["table"] == "table1"]
     out += ["## Table 1 (paper): benign / attack, dataset not named in the paper", "",
             "| Method | ADE | Lateral | Longitudinal |", "|---|---|---|---|"]

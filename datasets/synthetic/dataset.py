@@ -1,4 +1,4 @@
-"""The embedded default dataset, ``synthetic`` (METHOD.md section 6): generated from a seed, no download.
+"""The embedded default dataset, ``synthetic`` (docs/METHOD.md §6): generated from a seed, no download.
 
 Options (``DatasetOptions``): ``seed``; ``sizes[split]`` scenarios (None: train 2400, val 200,
 test 300); ``limits_percentile``; ``extra``: ``num_scales`` (pre/suc dilations, default 6),

@@ -1,7 +1,7 @@
 """Initial vehicles and their drivers for one scene of the synthetic world.
 
 Drivers follow the Intelligent Driver Model (Treiber et al. 2000) with a desired time headway drawn
-from the log-normal prior of METHOD.md section 5 (LogNormal(mu=0.0682, sigma=0.647), the SSAT
+from the log-normal prior of docs/METHOD.md §5 (LogNormal(mu=0.0682, sigma=0.647), the SSAT
 paper's fit on Argoverse 1), clipped to [0.5, 3.5] s. Vehicles start with gaps at or above their
 equilibrium and speeds they can hold behind their leader, so the simulation starts without
 emergency braking; a warm-up before the recorded window settles the rest.

@@ -19,7 +19,7 @@ class SpeedUpAttack(Attack):
 
     Weighting frame t by t/T rewards a deviation that grows along the horizon, i.e. a predicted
     speed above the true one rather than a constant offset. Sign convention: u_t is the true
-    direction of travel (METHOD.md section 2), positive = ahead. Judged by the signed longitudinal
+    direction of travel (docs/METHOD.md §2), positive = ahead. Judged by the signed longitudinal
     deviation (``metric``); success = it moved forward by more than tau. Defaults:
     ``step_scale = 1.0``. Shapes: ``pred`` (B, T_fut, 2) -> (B,).
 

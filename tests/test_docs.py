@@ -1,0 +1,45 @@
+"""The repository explains itself: every docstring's pointer into docs/METHOD.md or docs/DATASETS.md
+names a section that exists, and every option of METHOD.md's list of our choices is in the README's."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def sections(doc: Path) -> set[str]:
+    """The section numbers of a doc's numbered headings: '## 3. Threat model' -> '3', '### 3.2 ...' -> '3.2'."""
+    return {m.group(1) for m in re.finditer(r"^#{2,3} (\d+(?:\.\d+)?)\.? ", doc.read_text(), re.M)}
+
+
+def python_files() -> list[Path]:
+    out = subprocess.run(["git", "ls-files", "*.py"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    return [ROOT / f for f in out.split()]
+
+
+def test_every_docstring_citation_names_an_existing_section():
+    have = {name: sections(ROOT / "docs" / name) for name in ("METHOD.md", "DATASETS.md")}
+    cited, broken = 0, []
+    for path in python_files():
+        text = path.read_text()
+        assert not re.search(r"(?<![/\w])(METHOD|DATASETS)\.md", text), f"{path}: cites a spec file outside docs/"
+        for m in re.finditer(r"docs/(METHOD|DATASETS)\.md §(\d+(?:\.\d+)?)(?: and §(\d+(?:\.\d+)?))?", text):
+            for num in filter(None, m.groups()[1:]):
+                cited += 1
+                if num not in have[f"{m.group(1)}.md"]:
+                    broken.append(f"{path.relative_to(ROOT)}: docs/{m.group(1)}.md §{num}")
+    assert cited >= 30 and not broken, broken
+
+
+def test_the_readme_lists_every_option_of_our_choices():
+    method = (ROOT / "docs" / "METHOD.md").read_text()
+    ours = method[method.index("## 9. Choices the paper does not make"):]
+    readme = (ROOT / "README.md").read_text()
+    deviations = readme[readme.index("## Deviations from the paper"):]
+    options = set(re.findall(r"`--(?:set|option) ([a-z_.]+)=", ours))
+    assert len(options) >= 10
+    missing = sorted(o for o in options if o + "=" not in deviations and o not in deviations)
+    assert not missing, f"README's deviations lack: {missing}"
