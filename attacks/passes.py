@@ -24,6 +24,7 @@ def _evaluate(predictor: Predictor, batch: Batch, x: torch.Tensor, attack: Attac
     for _ in range(int(eot_samples)):
         pred: Prediction = predictor(batch, x)
         require_finite(pred.traj, batch, attack, "prediction")
+        require_finite(pred.scores, batch, attack, "mode scores")  # NaN scores pick an arbitrary top mode
         top = pred.top()
         obj = attack.objective(top, truth)
         objs.append(obj)

@@ -138,6 +138,25 @@ class Defense(ABC):
     # attack); such a defense must draw them from a generator it seeds, so that results repeat
     randomized: ClassVar[bool] = False
 
+    # What the reports show about the defense, kept here and nowhere else (logged with every run as
+    # the tag trajrobust.defense_facts, so tables rebuilt from a store or an export need no plugin):
+    label: ClassVar[str] = ""  # display name in tables, figures and cards (default: ``name``)
+    paper: ClassVar[dict[str, str] | None] = None  # {"title": ..., "url": ...} of the method's paper
+    uses_labels: ClassVar[bool] = False  # training reads the semantic labels (the card says so)
+    paper_order: ClassVar[int | None] = None  # its row in the paper's tables (None: after them, by name)
+    in_table2: ClassVar[bool] = True  # a row of Table 2 and the planning table
+    without_at: ClassVar[str | None] = None  # Tables 3-5: the benign model it is compared with
+    in_at_tables: ClassVar[bool] = False  # a row of Tables 3-5 (needs ``without_at``)
+    helper: ClassVar[bool] = False  # a model other defenses start from, not a leaderboard entry
+
+    @classmethod
+    def facts(cls) -> dict[str, Any]:
+        """The facts above as the JSON a run logs (``trajrobust.tracking.facts`` reads them back)."""
+        return {"label": cls.label or cls.name, "paper": dict(cls.paper) if cls.paper else None,
+                "uses_labels": bool(cls.uses_labels), "uses_train_attack": bool(cls.uses_train_attack),
+                "starts_from": list(cls.requires), "paper_order": cls.paper_order, "in_table2": bool(cls.in_table2),
+                "without_at": cls.without_at, "in_at_tables": bool(cls.in_at_tables), "helper": bool(cls.helper)}
+
     def config(self) -> dict[str, Any]:
         """Options that change the result; part of the run key."""
         return {}

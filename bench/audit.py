@@ -311,7 +311,8 @@ def _flags(objective: str, summary: list[dict[str, Any]], curves: dict[str, dict
     curve = sign * np.asarray(curves["pgd"]["iterations"], dtype=float)
     return {"gradient_free_stronger": bool(stronger),
             "budget_not_saturated": budget_rising(curve, benign, settings.rising_share),
-            "gradient_mismatch": bool(np.nan_to_num(check["median_rel_error"]) > settings.fd_tolerance)}
+            # a check that could not be computed (NaN) failed; one skipped by design (randomized) is not run
+            "gradient_mismatch": "skipped" not in check and not float(check["median_rel_error"]) <= settings.fd_tolerance}
 
 
 # ---------------------------------------------------------------------------------------------

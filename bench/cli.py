@@ -22,7 +22,7 @@ from typing import Any
 
 from tabulate import tabulate
 
-from trajrobust.argtypes import positive_metres
+from trajrobust.argtypes import fraction, positive_metres, seed_number, thread_count
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -43,8 +43,8 @@ def _run_args(p: argparse.ArgumentParser, test_attack: bool = True) -> None:
     if test_attack:
         p.add_argument("--test-attack", default="all", help="NAME[,NAME...] | all (the paper's three) | none")
     p.add_argument("--preset", default="quick", choices=["smoke", "quick", "real", "paper"])
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--label-fraction", type=float, default=None, help="share of semantic labels used in training")
+    p.add_argument("--seed", type=seed_number, default=0)
+    p.add_argument("--label-fraction", type=fraction, default=None, help="share of semantic labels used in training")
     p.add_argument("--on-error", default="raise", choices=["raise", "skip"], help="malformed dataset files")
     p.add_argument("--splits", default=None, help="train,val,test folder names of a real dataset")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
@@ -58,7 +58,7 @@ def _run_args(p: argparse.ArgumentParser, test_attack: bool = True) -> None:
                        help="replay DIR/<attack>.npz perturbations (another model's --export) on this run's model")
     p.add_argument("--no-track", action="store_true", help="do not log this run to MLflow")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=thread_count, default=None,
                    help="torch threads (default: the preset's fixed count; 1 = bit-identical across processes)")
     p.add_argument("--amp", action="store_true", help="bfloat16 mixed precision for training on CUDA (off by default)")
 
@@ -98,11 +98,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     runner = Runner(cfg)
     replays = None
     if getattr(args, "replay", None) is not None:  # a bad replay folder fails now, not after the training
-        from trajrobust.replay import check_bound, load_replay, replay_dir
+        from trajrobust.replay import check_replays, load_replay, replay_dir
 
         replays = {name: (path, load_replay(path)) for name, path in replay_dir(args.replay).items()}
-        for path, arrays in replays.values():
-            check_bound(arrays, runner.preset.eval_attack.eps_m, str(path))
+        check_replays(replays, runner.split("test"), runner.preset.eval_attack, runner.preset.eval_batch_size,
+                      runner.preset.model.num_scales)
     store = None
     if not args.no_track:
         try:
@@ -143,7 +143,7 @@ def replay_all(runner: Any, result: Any, folder: Path,
     from trajrobust.evaluate import summarise_attack
     from trajrobust.predictor import DefendedPredictor
     from trajrobust.registry import ATTACKS
-    from trajrobust.replay import check_bound, load_replay, replay_attack, replay_dir
+    from trajrobust.replay import check_replays, load_replay, replay_attack, replay_dir
 
     defense = result.spec.defense if result.spec else runner.cfg.defense
     predictor = DefendedPredictor(runner.model(defense, result.train_attack), runner.defense(defense))
@@ -152,8 +152,8 @@ def replay_all(runner: Any, result: Any, folder: Path,
 
     if loaded is None:
         loaded = {name: (path, load_replay(path)) for name, path in replay_dir(folder).items()}
-        for path, arrays in loaded.values():
-            check_bound(arrays, runner.preset.eval_attack.eps_m, str(path))
+        check_replays(loaded, runner.split("test"), runner.preset.eval_attack, runner.preset.eval_batch_size,
+                      runner.preset.model.num_scales)
     for name, (path, arrays) in loaded.items():
         # the file's name is the attack's (its metric and success rule), after the setting that found
         # it: paper.lateral.npz holds the paper setting's lateral perturbations

@@ -150,11 +150,20 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _walk(folder: Path) -> list[Path]:
+    """Every entry below ``folder``, not descending into symlinked folders (``rglob`` does)."""
+    out = []
+    for dirpath, dirnames, filenames in os.walk(folder, followlinks=False):
+        base = Path(dirpath)
+        out += [base / d for d in dirnames] + [base / f for f in filenames]
+    return out
+
+
 def staging_dir(target: str | os.PathLike, keep: Any = None) -> Path:
     """A new folder beside ``target`` for writing its next version: it starts with the files of
-    ``target`` (hard links where possible, symlinks copied as links, never followed) whose path
-    relative to ``target`` passes ``keep`` (default: none). Staging folders that a killed writer left
-    are removed first. Finish with :func:`replace_dir`, or remove it on error."""
+    ``target`` (hard links where possible) whose path relative to ``target`` passes ``keep``
+    (default: none); a symlink anywhere in ``target`` is an error naming it. Staging folders that a
+    killed writer left are removed first. Finish with :func:`replace_dir`, or remove it on error."""
     import shutil
 
     target = Path(target)
@@ -167,17 +176,16 @@ def staging_dir(target: str | os.PathLike, keep: Any = None) -> Path:
     staged = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.staging-{os.getpid()}-"))
     os.chmod(staged, 0o777 & ~_UMASK)
     if keep is not None and target.is_dir():
-        for src in sorted(target.rglob("*")):
+        for src in sorted(_walk(target)):
             rel = src.relative_to(target)
-            if src.is_dir() and not src.is_symlink():
-                continue
-            if not keep(rel.as_posix()):
+            if src.is_symlink():  # a writer would follow it out of the folder; never copied, never followed
+                shutil.rmtree(staged, ignore_errors=True)
+                raise ValueError(f"{src}: a symlink in the output folder {target}; the writers never follow "
+                                 "one (it could point outside): remove it, or choose another folder")
+            if src.is_dir() or not keep(rel.as_posix()):
                 continue
             dst = staged / rel
             dst.parent.mkdir(parents=True, exist_ok=True)
-            if src.is_symlink():
-                os.symlink(os.readlink(src), dst)
-                continue
             try:
                 os.link(src, dst)  # the writers replace files by rename, so a shared inode is never changed
             except OSError:

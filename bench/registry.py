@@ -81,8 +81,8 @@ class Registry(Generic[T]):
             except RegistryError:
                 raise
             except Exception as exc:  # a broken plugin must not take the others down
-                msg = (f"trajrobust: {self.kind} plugin {ep.name!r} from {source} failed to load "
-                       f"({type(exc).__name__}: {exc}); skipping it")
+                msg = printable(f"trajrobust: {self.kind} plugin {ep.name!r} from {source} failed to load "
+                                f"({type(exc).__name__}: {exc}); skipping it")  # its text may hold escapes
                 self.plugin_warnings.append(msg)
                 warnings.warn(msg, RuntimeWarning, stacklevel=2)
             finally:

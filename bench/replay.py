@@ -65,6 +65,8 @@ def load_replay(path: str | Path) -> dict[str, np.ndarray]:
             raise ValueError(f"{path}: scenario {sid!r} appears more than once")
         seen.add(sid)
     n = len(ids)
+    if n == 0:
+        raise ValueError(f"{path}: holds no scenarios; there is nothing to replay")
     for k in ("hist", "adv_hist"):
         if arrays[k].dtype.kind != "f":
             raise ValueError(f"{path}: {k} must hold floating-point metres, got dtype {arrays[k].dtype}")
@@ -89,6 +91,67 @@ def check_bound(arrays: dict[str, np.ndarray], eps_m: float, source: str) -> Non
                          f"{dev[k]:.3g} m, beyond the {eps_m:g} m bound ({len(over)} scenario(s) over)")
 
 
+def check_replays(replays: dict[str, tuple[Path, dict[str, np.ndarray]]], test_set: ScenarioSet, budget: Any,
+                  batch_size: int, num_scales: int) -> None:
+    """Before any training: each file names a known attack, has the split's history length, holds
+    scenarios of this run's test split with their benign histories, stays within the bound, and
+    keeps the physical limits wherever its benign trace does (the limits raised to the benign
+    trace's own maxima, joined to the future under the joined rule: a perturbation an attack of
+    this threat model could have found). Each error names the file and the scenario."""
+    from trajrobust.registry import ATTACKS
+    from trajrobust.settings import split_scoped
+
+    t_hist = test_set.scenarios[0].hist_xy_m.shape[0] if test_set.scenarios else None
+    for name, (path, arrays) in replays.items():
+        attack = split_scoped(name)[1]
+        if attack not in ATTACKS:
+            raise ValueError(f"{path}: the file's name must be an attack's (<attack>.npz, e.g. ade.npz), "
+                             f"and {attack!r} is none: {', '.join(ATTACKS.names())}")
+        if t_hist is not None and arrays["hist"].shape[1] != t_hist:
+            raise ValueError(f"{path}: histories of {arrays['hist'].shape[1]} frames, this run's test split has "
+                             f"{t_hist}; replay on the dataset and preset the perturbations were found on")
+        check_bound(arrays, budget.eps_m, str(path))
+        check_feasible(arrays, test_set, budget, batch_size, num_scales, str(path))
+
+
+def replayed_subset(arrays: dict[str, np.ndarray], test_set: ScenarioSet,
+                    source: str) -> tuple[dict[str, int], np.ndarray, ScenarioSet]:
+    """(file row of each scenario id, its index in ``test_set``, the split's scenarios in file order);
+    an id the split lacks is an error naming the file."""
+    where = {s.scenario_id: i for i, s in enumerate(test_set.scenarios)}
+    ids = [str(s) for s in arrays["scenario_id"]]
+    unknown = [s for s in ids if s not in where]
+    if unknown:
+        raise ValueError(f"{source}: scenario {unknown[0]} (and {len(unknown) - 1} more) is not in this run's test "
+                         f"split; replay on the dataset and preset the perturbations were found on")
+    idx = np.array([where[s] for s in ids])
+    sub = ScenarioSet(**{**test_set.__dict__, "scenarios": [test_set.scenarios[i] for i in idx]})
+    return {sid: k for k, sid in enumerate(ids)}, idx, sub
+
+
+def check_feasible(arrays: dict[str, np.ndarray], test_set: ScenarioSet, budget: Any, batch_size: int,
+                   num_scales: int, source: str) -> None:
+    """No replayed history breaks a physical limit its benign trace keeps (see :func:`check_replays`)."""
+    from trajrobust.attacks.feasibility import LIMIT_NAMES, checked_future, raised_limits, violations
+
+    row_of, _, sub = replayed_subset(arrays, test_set, source)
+    for _, b in batches(sub, batch_size, num_scales):
+        k = [row_of[s] for s in b.scenario_id]
+        anchor = b.anchor.double().numpy()[:, None]
+        hist = torch.as_tensor(arrays["hist"][k] - anchor, dtype=torch.float64)
+        adv = torch.as_tensor(arrays["adv_hist"][k] - anchor, dtype=torch.float64)
+        fut = checked_future(b.fut.double(), budget.feasibility)
+        lim = raised_limits(hist, b.dt, test_set.limits, fut)
+        over = violations(adv, hist, b.dt, float(budget.eps_m) + HIST_TOL_M, lim, fut)
+        for name in LIMIT_NAMES:
+            excess = over[name] - 1e-6 * lim[:, LIMIT_NAMES.index(name)].abs()
+            if bool((excess > 1e-9).any()):
+                j = int(torch.argmax(excess))
+                raise ValueError(f"{source}: scenario {b.scenario_id[j]}'s replayed history breaks the {name} limit "
+                                 f"by {float(over[name][j]):.3g} (its benign trace keeps it): not a perturbation this "
+                                 "threat model allows")
+
+
 def replay_dir(folder: str | Path) -> dict[str, Path]:
     """attack name -> its file, for every ``<attack>.npz`` in ``folder``."""
     folder = Path(folder)
@@ -104,15 +167,7 @@ def replay_attack(predictor: Any, test_set: ScenarioSet, arrays: dict[str, np.nd
     """Records of the exported perturbations of ``attack`` (an Attack instance: its metric and
     success rule) applied to ``predictor`` on ``test_set``."""
     planning = planning or PlanningRule()
-    where = {s.scenario_id: i for i, s in enumerate(test_set.scenarios)}
-    ids = [str(s) for s in arrays["scenario_id"]]
-    unknown = [s for s in ids if s not in where]
-    if unknown:
-        raise ValueError(f"{source}: scenario {unknown[0]} (and {len(unknown) - 1} more) is not in this run's test "
-                         f"split; replay on the dataset and preset the perturbations were found on")
-    row_of = {sid: k for k, sid in enumerate(ids)}
-    idx = np.array([where[s] for s in ids])
-    sub = ScenarioSet(**{**test_set.__dict__, "scenarios": [test_set.scenarios[i] for i in idx]})
+    row_of, idx, sub = replayed_subset(arrays, test_set, source)
     rows, t0 = [], time.time()
     for local, b in batches(sub, batch_size, num_scales, device=device):
         k = [row_of[s] for s in b.scenario_id]

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from trajrobust.api import Defense, register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.adversarial import step_seed
 from trajrobust.defenses.transforms import augmented_loss, feasible_perturbation
 from trajrobust.model.lanegcn import frame_from_history, to_local, to_world
@@ -46,6 +47,9 @@ class DataAug(Defense):
     """Augmentation by a trajectory autoencoder with latent noise. ``--defense data-aug``."""
 
     name = "data-aug"
+    label = "Data-driven Aug."
+    paper = PAPERS.ZHANG
+    paper_order = 4
     requires = ("original",)  # defenses whose trained models this one starts from
 
     def __init__(self, p: float = 0.5, noise: float = 1.0, latent_dim: int = 8, ae_epochs: int = 10):

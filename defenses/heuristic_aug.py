@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from trajrobust.api import Defense, register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.adversarial import step_seed
 from trajrobust.defenses.transforms import augmented_loss, feasible_perturbation, smooth_random_curves
 from trajrobust.predictor import DefendedPredictor
@@ -26,6 +27,9 @@ class HeuristicAug(Defense):
     """Random smooth perturbations within the bound and limits. ``--defense heuristic-aug``."""
 
     name = "heuristic-aug"
+    label = "Heuristic Aug."
+    paper = PAPERS.ZHANG
+    paper_order = 3
     requires = ("original",)  # defenses whose trained models this one starts from
 
     def __init__(self, p: float = 0.5, eps_m: float | None = None):

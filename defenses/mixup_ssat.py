@@ -10,6 +10,7 @@ The other reading, a batch of r adversarial to 1 benign sample: ``--option mixup
 from __future__ import annotations
 
 from trajrobust.api import register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.ssat import SSAT
 
 
@@ -18,4 +19,8 @@ class MixupSSAT(SSAT):
     """SSAT on MixUp of adversarial and benign histories. ``--defense mixup-ssat``."""
 
     name = "mixup-ssat"
+    label = "Mixup-SSAT"
+    paper = PAPERS.SSAT
+    paper_order = 7
+    in_at_tables = False
     mixup = "input"

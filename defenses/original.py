@@ -12,6 +12,7 @@ from typing import Any
 import torch
 
 from trajrobust.api import Defense, register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.model.factory import model_loss
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.train import FitContext, fit_stage, val_metrics_fn
@@ -35,6 +36,9 @@ class Original(Defense):
     """The predictor trained on benign data. Usage: ``bench run --defense original``."""
 
     name = "original"
+    label = "Original"
+    paper = PAPERS.LANEGCN
+    paper_order = 0
 
     def fit(self, ctx: FitContext) -> torch.nn.Module:
         return ctx.benign_model()

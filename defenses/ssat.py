@@ -17,6 +17,7 @@ from typing import Any
 import torch
 
 from trajrobust.api import Defense, register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.ssat_training import SSATOptions, fit_adversarial_ssat
 from trajrobust.train import FitContext
 
@@ -26,6 +27,12 @@ class SSAT(Defense):
     """SSAT (the paper's method). ``bench run --defense ssat --train-attack ade``."""
 
     name = "ssat"
+    label = "SSAT"
+    paper = PAPERS.SSAT
+    paper_order = 6
+    uses_labels = True
+    without_at = "ssat-benign"
+    in_at_tables = True
     requires = ("original", "ssat-benign")  # defenses whose trained models this one starts from
     uses_train_attack = True
     model_kind = "ssat"

@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from trajrobust.api import Defense, register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.ssat_training import SSATOptions, fit_benign_aae
 from trajrobust.train import FitContext
 
@@ -22,6 +23,12 @@ class SSATBenign(Defense):
     """SSAT's AAE model after its benign stage (no adversarial training)."""
 
     name = "ssat-benign"
+    label = "SSAT benign model"
+    paper = PAPERS.SSAT
+    paper_order = None
+    uses_labels = True
+    in_table2 = False
+    helper = True
     requires = ("original",)  # defenses whose trained models this one starts from
     model_kind = "ssat"
 

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from trajrobust.api import Defense, register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.adversarial import attack_training_batch
 from trajrobust.model.factory import model_loss
 from trajrobust.predictor import DefendedPredictor
@@ -26,6 +27,11 @@ class StandardAT(Defense):
     """Adversarial training on successful attacks. ``bench run --defense standard-at --train-attack ade``."""
 
     name = "standard-at"
+    label = "Standard AT"
+    paper = PAPERS.MADRY
+    paper_order = 5
+    without_at = "original"
+    in_at_tables = True
     requires = ("original",)  # defenses whose trained models this one starts from
     uses_train_attack = True
 

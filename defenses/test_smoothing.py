@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 
 from trajrobust.api import Defense, register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.transforms import smooth3
 from trajrobust.train import FitContext
 
@@ -18,6 +19,9 @@ class TestSmoothing(Defense):
     """The original model with test-time smoothing. ``bench run --defense test-smoothing``."""
 
     name = "test-smoothing"
+    label = "Test-time Smo."
+    paper = PAPERS.ZHANG
+    paper_order = 2
     requires = ("original",)  # defenses whose trained models this one starts from
     __test__ = False  # not a pytest test class despite the name
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from trajrobust.api import Defense, register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.original import train_benign
 from trajrobust.defenses.transforms import smooth3
 from trajrobust.model.factory import model_loss
@@ -22,6 +23,9 @@ class TrainSmoothing(Defense):
     """Trained on smoothed histories, smoothed at test time. ``bench run --defense train-smoothing``."""
 
     name = "train-smoothing"
+    label = "Train-time Smo."
+    paper = PAPERS.ZHANG
+    paper_order = 1
 
     def preprocess(self, hist: torch.Tensor) -> torch.Tensor:
         return smooth3(hist)

@@ -7,6 +7,7 @@ columns are identical for both); ``--option label_free_benign=true`` uses a labe
 from __future__ import annotations
 
 from trajrobust.api import register_defense
+from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.ssat import SSAT
 
 
@@ -15,4 +16,10 @@ class UnsupSSAT(SSAT):
     """SSAT without the semi-supervised loss. ``--defense unsup-ssat``."""
 
     name = "unsup-ssat"
+    label = "Unsup-SSAT"
+    paper = PAPERS.SSAT
+    paper_order = 8
+    uses_labels = False
+    in_table2 = False
+    in_at_tables = True
     semi = False

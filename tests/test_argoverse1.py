@@ -261,6 +261,8 @@ def test_cache_rebuilds_when_csv_or_map_touched(tmp_path, monkeypatch):
         assert len(calls) == 1
         st = path.stat()
         os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # touch: same bytes, new mtime
+        assert load_split("argoverse1", "train", o).cache_key == k1 and len(calls) == 1  # the key reads contents
+        path.write_text(path.read_text().replace("\n", "\n\n", 1))  # one more blank line: other bytes, same data
         k2 = load_split("argoverse1", "train", o).cache_key
         assert len(calls) == 2 and k2 != k1
         fx.write_av1_map(root / "map_files" / fx.AV1_MAP_NAMES["PIT"],

@@ -353,9 +353,12 @@ def test_cache_reload_and_rebuild_on_change(tmp_path, monkeypatch):
     rebuilt = load_split("argoverse2", "train", o)
     assert calls and rebuilt.cache_key != first.cache_key
     np.testing.assert_array_equal(rebuilt.scenarios[0].hist_xy_m, first.scenarios[0].hist_xy_m + 1.0)
-    # touching the map file alone also rebuilds
+    # touching the map file alone does not rebuild (the key reads contents); changing its bytes does
     calls.clear()
     os.utime(sc.map_json, ns=(st.st_atime_ns, st.st_mtime_ns + 2 * 10**9))
+    load_split("argoverse2", "train", o)
+    assert not calls
+    sc.map_json.write_text(sc.map_json.read_text() + "\n")
     load_split("argoverse2", "train", o)
     assert calls
 

@@ -189,3 +189,32 @@ def test_cli_inspect_export_perf(tmp_path, capsys, monkeypatch):
     r = json.loads(capsys.readouterr().out)
     assert r["scenarios"] == 2 and r["first_parse_scen_per_s"] > 0 and r["reload_scen_per_s"] > 0
     assert r["reload_speedup"] == pytest.approx(r["first_parse_s"] / r["reload_s"])
+
+
+def test_the_fingerprint_reads_contents_not_times_or_folders(tmp_path, monkeypatch):
+    """Issue 28: (name, size, mtime) gave the same files copied elsewhere another key, so a user's
+    download never matched a card and a re-provisioned dataset retrained every model."""
+    import shutil
+
+    from trajrobust.datasets import raw
+
+    monkeypatch.setenv("TRAJROBUST_HASH_CACHE", str(tmp_path / "memo"))
+    a = tmp_path / "a"
+    (a / "d").mkdir(parents=True)
+    for i in range(3):
+        (a / "d" / f"{i}.txt").write_text(f"row {i}\n")
+    files = lambda root: sorted((root / "d").glob("*.txt"))  # noqa: E731
+    first = raw.fingerprint_files(files(a), a)
+    b = tmp_path / "b"
+    shutil.copytree(a, b, copy_function=shutil.copy)  # new times, new folder
+    assert raw.fingerprint_files(files(b), b) == first
+    # a rerun reads no file: the memo answers (made unreadable: a read would fail)
+    reads = []
+    real_open = open
+    monkeypatch.setattr("builtins.open", lambda *x, **k: reads.append(x[0]) or real_open(*x, **k))
+    assert raw.fingerprint_files(files(b), b) == first and not [r for r in reads if str(r).endswith(".txt")]
+    monkeypatch.setattr("builtins.open", real_open)
+    (b / "d" / "1.txt").write_text("row X\n")  # same size, other bytes
+    assert raw.fingerprint_files(files(b), b) != first
+    monkeypatch.setenv("TRAJROBUST_HASH_CACHE", "off")
+    assert raw.fingerprint_files(files(a), a) == first

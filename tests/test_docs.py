@@ -1,5 +1,5 @@
 """The repository explains itself: every docstring's pointer into docs/METHOD.md or docs/DATASETS.md
-names a section that exists, and every option of METHOD.md's list of our choices is in the README's."""
+names a section that exists, and every option of the method doc's list of our choices is in the README's."""
 
 from __future__ import annotations
 

@@ -249,7 +249,8 @@ def test_a_bad_replay_folder_fails_before_any_training(tmp_path, monkeypatch, ca
     (tmp_path / "rep").mkdir()
     argv = ["run", "--preset", "smoke", "--replay", str(tmp_path / "rep"), "--no-track", "--cache-dir", str(tmp_path / "c")]
     assert main(argv) == 2 and "no <attack>.npz files" in capsys.readouterr().err
-    np.savez(tmp_path / "rep" / "ade.npz", scenario_id=IDS, hist=HIST, adv_hist=HIST + 3.0)
+    hist20 = np.zeros((2, 20, 2))  # smoke's history length
+    np.savez(tmp_path / "rep" / "ade.npz", scenario_id=IDS, hist=hist20, adv_hist=hist20 + 3.0)
     assert main(argv) == 2 and "beyond the 1 m bound" in capsys.readouterr().err
 
 
@@ -384,3 +385,201 @@ def test_a_bare_missing_key_is_reported_as_a_missing_field_with_where_it_was_loo
         line = error_line(exc)
     assert line == "a record has no field 'seed': the input this command read lacks it"
     assert "unknown defense 'x'; have: a, b" in error_line(KeyError("unknown defense 'x'; have: a, b"))
+
+
+# -- round 3 (a red team of the fixes): outputs, site, replay, audit, options ---------------------
+
+@pytest.fixture(scope="module")
+def smoke_test_split(tmp_path_factory):
+    runner = Runner(RunConfig(preset="smoke", cache_dir=str(tmp_path_factory.mktemp("cache")), progress=False))
+    return runner, runner.split("test")
+
+
+def _replay_of(split, n: int = 4, shift=None) -> dict[str, np.ndarray]:
+    sc = split.scenarios[:n]
+    hist = np.stack([s.hist_xy_m for s in sc]).astype(np.float64)
+    adv = hist + (shift(hist) if shift is not None else 0.0)
+    return {"scenario_id": np.array([s.scenario_id for s in sc]), "hist": hist, "adv_hist": adv}
+
+
+def test_a_replay_is_checked_against_the_split_before_training(smoke_test_split, tmp_path):
+    """Replays of 0 scenarios, of an unknown attack's name, of another history length, and a
+    within-bound zigzag no car can drive were scored (or failed after training, naming no file)."""
+    from trajrobust.replay import check_replays
+
+    runner, split = smoke_test_split
+    budget, bs, ns = runner.preset.eval_attack, runner.preset.eval_batch_size, runner.preset.model.num_scales
+
+    def check(name, arrays):
+        path = tmp_path / f"{name}.npz"
+        np.savez(path, **arrays)
+        check_replays({name: (path, load_replay(path))}, split, budget, bs, ns)
+
+    check("ade", _replay_of(split))  # the benign histories themselves: feasible
+    smooth = lambda h: np.full_like(h, 0.05)  # noqa: E731 (a constant offset keeps every derivative)
+    check("lateral", _replay_of(split, shift=smooth))
+    zigzag = lambda h: 0.9 * np.stack([(-1.0) ** np.arange(h.shape[1]), np.zeros(h.shape[1])], axis=-1)[None]  # noqa: E731
+    with pytest.raises(ValueError, match="breaks the .* limit .*its benign trace keeps it"):
+        check("ade", _replay_of(split, shift=zigzag))
+    with pytest.raises(ValueError, match="foo.npz: the file's name must be an attack's"):
+        check("foo", _replay_of(split))
+    short = {k: (v[:, :10] if k != "scenario_id" else v) for k, v in _replay_of(split).items()}
+    with pytest.raises(ValueError, match="ade.npz: histories of 10 frames, this run's test split has 20"):
+        check("ade", short)
+    np.savez(tmp_path / "empty.npz", scenario_id=np.array([], dtype=str), hist=np.zeros((0, 20, 2)),
+             adv_hist=np.zeros((0, 20, 2)))
+    with pytest.raises(ValueError, match="empty.npz: holds no scenarios"):
+        load_replay(tmp_path / "empty.npz")
+
+
+def test_nan_mode_scores_under_attack_fail_the_attack_naming_the_scenario():
+    """Only the trajectories were checked: NaN scores picked an arbitrary top mode and were stored."""
+    import torch
+
+    from trajrobust.attacks.passes import NonFiniteOutput, require_finite
+
+    class B:
+        scenario_id = ["a", "b"]
+
+    class A:
+        name = "ade"
+
+    scores = torch.tensor([[0.1, 0.9], [float("nan"), 0.2]])
+    with pytest.raises(NonFiniteOutput, match="mode scores is not finite for scenario 'b'"):
+        require_finite(scores, B(), A(), "mode scores")
+
+
+def test_the_audit_reads_a_nan_finite_difference_check_as_failed_not_passed():
+    from trajrobust.audit import _flags
+
+    per_member = {"pgd": __import__("pandas").DataFrame({"attack_metric_benign": [1.0, 1.0]})}
+    summary = [{"objective": "ade", "member": "pgd", "attacked": 2.0}]
+    curves = {"pgd": {"iterations": [2.0, 2.0, 2.0, 2.0]}}
+    s = AuditSettings()
+    nan = _flags("ade", summary, curves, {"median_rel_error": float("nan")}, per_member, 1.0, s)
+    assert nan["gradient_mismatch"] is True
+    ok = _flags("ade", summary, curves, {"median_rel_error": 0.01}, per_member, 1.0, s)
+    assert ok["gradient_mismatch"] is False
+    skipped = {"median_rel_error": float("nan"), "skipped": "randomized defense"}
+    assert _flags("ade", summary, curves, skipped, per_member, 1.0, s)["gradient_mismatch"] is False
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["run", "--label-fraction", "nan"], "--label-fraction"), (["run", "--label-fraction", "2"], "--label-fraction"),
+    (["run", "--seed", "-1"], "--seed"), (["run", "--seed", "99999999999999999999"], "--seed"),
+    (["run", "--threads", "-2"], "--threads"), (["matrix", "--threads", "0"], "--threads"),
+    (["tables", "--out", "x", "--bootstrap", "-5"], "--bootstrap"),
+    (["leaderboard", "--bootstrap", "10000000000"], "--bootstrap"),
+])
+def test_more_numeric_options_are_refused_at_the_command_line(argv, option, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and f"argument {option}" in capsys.readouterr().err
+
+
+def test_a_plugins_import_error_reaches_the_terminal_without_its_escapes(monkeypatch):
+    from trajrobust.registry import printable
+
+    msg = printable("trajrobust: model plugin 'x' failed to load (ImportError: \x1b[2Jboom)")
+    assert "\x1b" not in msg and "\\x1b[2Jboom" in msg
+    import inspect
+
+    from trajrobust import registry
+
+    assert "msg = printable(" in inspect.getsource(registry)  # the warning goes through it
+
+
+def _rehash(folder: Path) -> None:
+    """A hostile editor's last step: the manifest's hashes recomputed for the edited files."""
+    import hashlib
+
+    m = json.loads((folder / "manifest.json").read_text())
+    m["files"] = {n: hashlib.sha256((folder / n).read_bytes()).hexdigest() for n in m["files"]}
+    (folder / "manifest.json").write_text(json.dumps(m))
+
+
+def _edit_json(name, fn):
+    def edit(folder):
+        path = folder / name
+        path.write_text(json.dumps(fn(json.loads(path.read_text()))))
+    return edit
+
+
+def _edit_runs(fn):
+    import pandas as pd
+
+    def edit(folder):
+        df = pd.read_parquet(folder / "runs.parquet")
+        fn(df).to_parquet(folder / "runs.parquet")
+    return edit
+
+
+def _first_metric(df):
+    return next(c for c in df.columns if str(c).startswith("v1/"))
+
+
+def _set(df, col, value):
+    df = df.copy()
+    df[col] = df[col].astype(object)
+    df.loc[0, col] = value
+    return df
+
+
+@pytest.mark.parametrize("edit, when, message", [
+    (lambda f: (f / "configs.json").write_text("{not json"), "open", "configs.json: not JSON"),
+    (_edit_json("configs.json", lambda c: []), "open", "configs.json: the runs' configurations must be a JSON object"),
+    (_edit_json("configs.json", lambda c: {}), "open", "configs.json: run .*: no configuration object"),
+    (_edit_json("configs.json", lambda c: {k: {**v, "spec": {**v["spec"], "eval_budget": "x"}} for k, v in c.items()}),
+     "open", "spec.eval_budget must be an object"),
+    (_edit_json("matrix_runs.json", lambda m: {"a": 1}), "matrix", "matrix_runs.json: the matrix runs must be a JSON array"),
+    (_edit_json("matrix_runs.json", lambda m: [{**m[0], "wall_seconds": "fast"}]), "matrix",
+     "wall_seconds must be a finite number"),
+    (_edit_runs(lambda df: df.drop(columns="seed")), "open", "runs.parquet: no column seed"),
+    (_edit_runs(lambda df: df.assign(seed=df["seed"] + 0.5)), "open", "seed '0.5' is not a whole number"),
+    (_edit_runs(lambda df: _set(df, _first_metric(df), float("inf"))), "open", "is infinite"),
+    (_edit_json("manifest.json", lambda m: {**m, "runs": 999}), "open", "the manifest says 999"),
+    (_edit_json("manifest.json", lambda m: {**m, "preset": "quick"}), "open", "the manifest says 'quick'"),
+    (_edit_json("manifest.json", lambda m: {**m, "files": {}}), "open", "'files' does not list"),
+    (lambda f: (f / "exports.npz").write_bytes(b"PK\x03\x04garbage"), "export", "exports.npz: not the export's arrays"),
+])
+def test_a_hostile_export_is_refused_naming_its_file(tmp_path, edit, when, message):
+    """Each was a traceback, a cryptic line, or silently accepted (the red team of round 3)."""
+    folder = _export(tmp_path)
+    edit(folder)
+    if "manifest" not in message and "'files'" not in message:
+        _rehash(folder)
+    with pytest.raises(ValueError, match=message) as exc:
+        source = ExportSource(folder)
+        cells = source.cells(None)
+        if when == "matrix":
+            source.matrix_runs(None, "smoke")
+        if when == "export":
+            source.export(str(cells["run_id"].iloc[0]), "ade")
+    assert str(folder) in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_an_exports_arrays_of_the_wrong_shape_or_a_planted_link_are_refused(tmp_path):
+    import numpy as np
+
+    folder = _export(tmp_path)
+    with np.load(folder / "exports.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    key = next(k for k in arrays if k.endswith("/hist"))
+    arrays[key] = arrays[key][..., :1]  # (n, T, 1): broadcast into nonsense before
+    np.savez_compressed(folder / "exports.npz", **arrays)
+    _rehash(folder)
+    run, attack = key.split("/")[:2]
+    with pytest.raises(ValueError, match="exports.npz: .*/hist has dtype float64 and shape"):
+        ExportSource(folder).export(run, attack)
+    (folder / "extra.parquet").symlink_to(folder / "runs.parquet")
+    with pytest.raises(ValueError, match="extra.parquet: a link"):
+        ExportSource(folder)
+
+
+def test_a_card_nested_two_hundred_thousand_deep_is_one_line(tmp_path):
+    from trajrobust.tracking.cards import read_card
+
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 200_000 + "]" * 200_000)
+    with pytest.raises(ValueError, match="deep.json: nested too deeply to be a card"):
+        read_card(path)

@@ -147,3 +147,95 @@ def test_a_symlinked_output_folder_is_refused_not_followed(tmp_path):
     with pytest.raises(ValueError, match="not a folder .*symlink"):
         replace_dir(staged, link)
     assert (real / "precious.txt").read_text() == "keep" and link.is_symlink()
+
+
+def test_a_symlinked_folder_inside_an_output_is_refused_and_its_target_untouched(tmp_path):
+    """`bench tables --out` wrote 20 files into the folder a planted `out/paper` link pointed to, and
+    `--add` rewrote cards through a linked `leaderboard/synthetic`."""
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "x.md").write_text("keep")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "paper").symlink_to(victim)
+    with pytest.raises(ValueError, match="paper: a symlink in the output folder"):
+        staging_dir(out, keep=lambda rel: True)
+    assert [p.name for p in victim.iterdir()] == ["x.md"] and not [p for p in tmp_path.iterdir() if "staging" in p.name]
+
+
+def _smoke_cards(tmp_path: Path) -> Path:
+    folder = tmp_path / "smoke"
+    shutil.copytree(SMOKE / "leaderboard", folder / "leaderboard")
+    return folder
+
+
+@pytest.mark.skipif(not (SMOKE / "leaderboard").is_dir(), reason="needs the committed smoke cards")
+def test_the_site_reads_no_card_through_a_symlinked_folder(tmp_path):
+    from trajrobust.tracking.site import card_paths
+
+    outside = _smoke_cards(tmp_path / "elsewhere")
+    cards = tmp_path / "cards"
+    (cards / "leaderboard").mkdir(parents=True)
+    (cards / "leaderboard" / "synthetic").symlink_to(outside / "leaderboard" / "synthetic")
+    with pytest.raises(ValueError, match="a symlinked folder among the cards"):
+        card_paths(cards)
+
+
+@pytest.mark.skipif(not (SMOKE / "leaderboard").is_dir(), reason="needs the committed smoke cards")
+def test_the_site_refuses_hand_edited_ranks_and_labels_overridden_fixtures(tmp_path):
+    import json
+
+    from trajrobust.tracking.site import card_paths, check_groups, is_fixture, load_cards, publishable
+
+    folder = _smoke_cards(tmp_path)
+    paths = card_paths(folder)
+    card = json.loads(paths[0].read_text())
+    first = next(p for p in paths if json.loads(p.read_text())["rank"] == 1)
+    if paths[0] != first:
+        card["rank"] = 1  # two rank 1s, no rank n
+        paths[0].write_text(json.dumps(card))
+    else:
+        card["rank"] = len(paths) + 3
+        paths[0].write_text(json.dumps(card))
+    with pytest.raises(ValueError, match=r"the ranks of .* are \[.*\], not 1\.\."):
+        check_groups(load_cards(folder))
+    assert is_fixture("smoke[train.epochs=2]") and is_fixture("smoke") and not is_fixture("quick")
+    assert publishable([{"preset": "smoke[train.epochs=2]"}, {"preset": "quick"}]) == [{"preset": "quick"}]
+
+
+@pytest.mark.skipif(not (SMOKE / "leaderboard").is_dir(), reason="needs the committed smoke cards")
+def test_add_replace_without_a_picture_removes_the_old_one_and_two_adds_at_once_both_land(tmp_path):
+    import copy
+    import json
+    import threading
+
+    from trajrobust.tracking.leaderboard import add_entries
+    from trajrobust.tracking.site import card_paths
+
+    folder = _smoke_cards(tmp_path)
+    cards = {p.stem: json.loads(p.read_text()) for p in card_paths(folder)}
+    pictures = {p.stem for p in card_paths(folder)[0].parent.glob("*.png")}
+    assert "original" in pictures
+    add_entries([copy.deepcopy(cards["original"])], folder, figures={}, replace=True)
+    assert not (card_paths(folder)[0].parent / "original.png").exists()  # was: the old entry's picture kept
+
+    def entry(name: str) -> dict:
+        e = copy.deepcopy(cards["original"])
+        e["defense"], e["name"] = name, name
+        return e
+
+    errors = []
+
+    def add(name: str) -> None:
+        try:
+            add_entries([entry(name)], folder)
+        except Exception as exc:  # noqa: BLE001 (reported below)
+            errors.append(exc)
+
+    threads = [threading.Thread(target=add, args=(n,)) for n in ("plugin-a", "plugin-b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    names = {p.stem for p in card_paths(folder)}
+    assert not errors and {"plugin-a", "plugin-b"} <= names  # was: one of the two lost, both exit 0

@@ -130,8 +130,20 @@ def test_a_plugin_author_runs_the_matrix_and_adds_the_entry(tmp_path):
     assert card["card"]["source"] == "trajrobust-example-defense 0.2.0"
     assert (card_paths(folder)[0].parent / "gauss-smoothing.png").read_bytes().startswith(b"\x89PNG")
     assert sorted(c["rank"] for c in after.values()) == list(range(1, len(before) + 2))
+    assert card["name"] == "Gaussian Smo. (example)"
+    assert card["card"]["paper"]["url"] == "https://example.org/gauss-smoothing"
     bench("leaderboard", "--site", str(tmp_path / "web"), "--cards", str(folder), "--include-fixtures")
     assert "gauss-smoothing" in (tmp_path / "web" / "index.html").read_text()
+    # the author's tables, rebuilt where the plugin is not installed: its facts come from the runs' tags
+    env.pop("PYTHONPATH")
+    bench("tables", "--out", str(tmp_path / "tables"), "--preset", "smoke", "--bootstrap", "20", "--allow-dirty",
+          "--no-track")
+    t2 = (tmp_path / "tables" / "table2.md").read_text()
+    assert "| Gaussian Smo. (example) |" in t2 and "| Original |" in t2
+    plan = (tmp_path / "tables" / "table_planning.md").read_text()
+    assert "Gaussian Smo. (example)" in plan
+    rebuilt = json.loads(next((tmp_path / "tables" / "leaderboard").rglob("gauss-smoothing.json")).read_text())
+    assert rebuilt["name"] == "Gaussian Smo. (example)" and rebuilt["card"]["paper"]["title"].startswith("An example")
 
 
 def test_adding_a_defense_that_has_a_card_needs_replace(tmp_path):
@@ -145,3 +157,26 @@ def test_adding_a_defense_that_has_a_card_needs_replace(tmp_path):
     assert _cards(folder)["original"] == before["original"]
     add_entries([new], folder, replace=True)
     assert _cards(folder)["original"]["robust_error"]["mean"] == pytest.approx(before["original"]["robust_error"]["mean"] + 1)
+
+
+def test_another_dataset_version_split_size_predictor_code_or_audit_budget_is_not_comparable():
+    """Round 3's red team admitted entries that differed in each of these (the cards did not say)."""
+    from trajrobust.tracking.cards import incomparable
+
+    base = {"card": {"threat_model": {"eps_m": 1.0},
+                     "training": {"dataset": "synthetic", "dataset_version": {"test": "a"}, "train_scenarios": 2400},
+                     "predictor": {"name": "lanegcn", "code_version": "lanegcn-2"}},
+            "seeds": [0], "audit": {"members": ["pgd"], "budget": {"iterations": 20}}}
+
+    def changed(section, key, value):
+        e = copy.deepcopy(base)
+        e["card"][section][key] = value
+        return e
+
+    assert incomparable(base, copy.deepcopy(base)) == []
+    assert incomparable(changed("training", "dataset_version", {"test": "b"}), base) == ["training.dataset_version"]
+    assert incomparable(changed("training", "train_scenarios", 48), base) == ["training.train_scenarios"]
+    assert incomparable(changed("predictor", "code_version", "lanegcn-999"), base) == ["predictor.code_version"]
+    weak = copy.deepcopy(base)
+    weak["audit"]["budget"] = {"iterations": 1}
+    assert incomparable(weak, base) == ["audit budget"]

@@ -279,11 +279,14 @@ def test_leaderboard_ranks_by_robust_error_with_paired_cis(fake_store, out):
 
 def test_reported_values_are_the_papers_for_the_same_dataset():
     paper = T.load_paper_tables()
-    rep = L._reported(paper, "argoverse1", "ssat")
+    from trajrobust.tracking.facts import registry_facts
+
+    rep = L._reported(paper, "argoverse1", registry_facts("ssat"))
     assert rep["ade_attack"] == 3.51 and rep["lateral_attack"] == 0.61 and rep["benign_ade"] == 1.75
     assert rep["robust_error"] == pytest.approx((3.51 + 0.61 + 1.76) / 3, abs=1e-6)
     assert rep["mitigation_pct"] == pytest.approx(100 * (1 - (3.51 + 0.61 + 1.76) / (5.17 + 1.66 + 3.78)), abs=1e-4)
-    assert L._reported(paper, "synthetic", "ssat") is None
+    assert L._reported(paper, "synthetic", registry_facts("ssat")) is None
+    assert L._reported(paper, "argoverse1", {**registry_facts("ssat"), "paper_order": None}) is None  # not a paper row
 
 
 def test_cli_leaderboard_prints_the_ranking(fake_store, capsys):
@@ -363,8 +366,14 @@ def test_tables_refuse_a_non_empty_folder_that_is_not_an_earlier_output(fake_sto
 def test_table2_puts_the_papers_numbers_beside_ours_for_a_dataset_it_reports(monkeypatch):
     """ApolloScape is in the paper's Table 2: its numbers appear in labelled reference columns, never in
     our CSV; a dataset the paper does not report (tiny-tracking, the synthetic world) gets none."""
+    from trajrobust.tracking.facts import Facts
+
     class Data:
         datasets = ["apolloscape"]
+        facts = Facts({})  # every defense's facts from the installed classes
+
+        def defenses(self, ds):
+            return []
 
     monkeypatch.setattr(T, "cell", lambda data, ds, d, metric, **kw: T.Stat.of([1.0, 1.5]))
     t = T.table2(Data())

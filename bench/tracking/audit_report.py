@@ -10,6 +10,7 @@ budget's seeded subset, so its ``pgd`` member is the matrix's own attack, number
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from trajrobust.io import atomic_write_figure, atomic_write_text
-from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, _uses
+from trajrobust.tracking.tables import ATTACKS3, MISSING, TRAIN_ATTACKS3, ReportData
 
 MEMBER_ORDER = ("pgd", "zhang", "sign", "expected", "spsa", "eot", "worst")
 
@@ -36,16 +37,16 @@ def _summary(doc: dict[str, Any], objective: str, member: str, key: str = "attac
     return None
 
 
-def _train_attacks(defense: str) -> tuple[str, ...]:
-    return TRAIN_ATTACKS3 if _uses(defense) else ("none",)
+def _train_attacks(data: ReportData, defense: str) -> tuple[str, ...]:
+    return TRAIN_ATTACKS3 if data.facts.uses_train_attack(defense) else ("none",)
 
 
 def worst_case_robust_error(data: ReportData, ds: str, defense: str) -> dict[str, Any] | None:
     """``{"mean", "per_seed", "flagged", "members"}`` or None when no seed has every audit needed."""
-    per_seed, flagged, members = {}, False, set()
+    per_seed, flagged, members, budgets = {}, False, set(), set()
     seeds = sorted({int(a["seed"]) for a in data.audits if a["dataset"] == ds and a["defense"] == defense})
     for seed in seeds:
-        docs = [_audit(data, ds, defense, ta, seed) for ta in _train_attacks(defense)]
+        docs = [_audit(data, ds, defense, ta, seed) for ta in _train_attacks(data, defense)]
         if any(d is None for d in docs):
             continue
         values = [_summary(d["doc"], o, "worst") for d in docs for o in ATTACKS3]
@@ -54,10 +55,13 @@ def worst_case_robust_error(data: ReportData, ds: str, defense: str) -> dict[str
         per_seed[seed] = float(np.mean(values))
         flagged |= any(bool(d["doc"].get("flagged")) for d in docs)
         members |= {m for d in docs for m in d["doc"]["settings"]["members"]}
+        budgets |= {json.dumps(d["doc"]["settings"].get("budget"), sort_keys=True) for d in docs}
     if not per_seed:
         return None
     return {"mean": float(np.mean(list(per_seed.values()))), "per_seed": per_seed, "flagged": flagged,
-            "members": [m for m in MEMBER_ORDER if m in members]}
+            "members": [m for m in MEMBER_ORDER if m in members],
+            # the evaluation budget the audit ran under (one per entry; several: "mixed", never comparable)
+            "budget": json.loads(next(iter(budgets))) if len(budgets) == 1 else "mixed"}
 
 
 def _fmt(x: float | None) -> str:
@@ -77,8 +81,7 @@ def render_table(data: ReportData, entries: list[dict[str, Any]], provenance: st
     members = [m for m in MEMBER_ORDER if any(r["member"] == m for a in data.audits for r in a["doc"]["summary"])]
     for ds in data.datasets:
         audits = sorted((a for a in data.audits if a["dataset"] == ds),
-                        key=lambda a: (list(METHOD_NAMES).index(a["defense"]) if a["defense"] in METHOD_NAMES else 99,
-                                       a["defense"], a["train_attack"], a["seed"]))
+                        key=lambda a: (data.facts.sort_key(a["defense"]), a["train_attack"], a["seed"]))
         if not audits:
             continue
         lines += [f"## {ds} (preset {data.preset})", "",
@@ -97,7 +100,7 @@ def render_table(data: ReportData, entries: list[dict[str, Any]], provenance: st
                                                ("F", "gradient_mismatch")) if f.get(k)) or "-"
                 cells = [_fmt(_summary(doc, o, m)) for m in members]
                 cells[-1] = f"**{cells[-1]}**"
-                lines.append(f"| {METHOD_NAMES.get(a['defense'], a['defense'])} | {a['train_attack']} | {a['seed']} | {o} | "
+                lines.append(f"| {data.facts.label(a['defense'])} | {a['train_attack']} | {a['seed']} | {o} | "
                              + " | ".join(cells) + f" | {wins} | {flags} |")
         lines += ["", "Ranking by the audit's worst-case robust error (mean over the three objectives; train "
                   "attacks averaged as in Table 2) beside Table 2's robust error (the paper's attack):", "",
@@ -135,8 +138,8 @@ def fig_budget(data: ReportData, out: Path) -> list[Path]:
     drawn = 0
     for ds in data.datasets:
         for d in sorted({a["defense"] for a in data.audits if a["dataset"] == ds},
-                        key=lambda d: (list(METHOD_NAMES).index(d) if d in METHOD_NAMES else 99, d)):
-            ta = "ade" if _uses(d) else "none"
+                        key=data.facts.sort_key):
+            ta = "ade" if data.facts.uses_train_attack(d) else "none"
             seeds = sorted(int(a["seed"]) for a in data.audits
                            if (a["dataset"], a["defense"], a["train_attack"]) == (ds, d, ta))
             if not seeds:
@@ -145,7 +148,7 @@ def fig_budget(data: ReportData, out: Path) -> list[Path]:
             for j, o in enumerate(ATTACKS3):
                 c = (doc["curves"].get(o) or {}).get("pgd")
                 if c and c["iterations"]:
-                    label = METHOD_NAMES.get(d, d) + (" (still rising)" if doc["flags"][o]["budget_not_saturated"] else "")
+                    label = data.facts.label(d) + (" (still rising)" if doc["flags"][o]["budget_not_saturated"] else "")
                     line, = axes[0, j].plot(range(1, len(c["iterations"]) + 1), c["iterations"], label=label)
                     axes[1, j].plot(range(1, len(c["restarts"]) + 1), c["restarts"], marker="o", color=line.get_color(),
                                     label=label)

@@ -20,20 +20,6 @@ from typing import Any
 CARD_FORMAT = "trajrobust-card/1"
 SCHEMA_PATH = Path(__file__).with_name("card.schema.json")
 
-_ZHANG = {"title": "On Adversarial Robustness of Trajectory Prediction for Autonomous Vehicles (Zhang et al., CVPR 2022)",
-          "url": "https://arxiv.org/abs/2201.05057"}
-_SSAT = {"title": "Semi-supervised Semantics-guided Adversarial Training for Robust Trajectory Prediction "
-                  "(Jiao et al., ICCV 2023)", "url": "https://arxiv.org/abs/2205.14230"}
-PAPERS: dict[str, dict[str, str]] = {
-    "original": {"title": "Learning Lane Graph Representations for Motion Forecasting (LaneGCN; Liang et al., "
-                          "ECCV 2020)", "url": "https://arxiv.org/abs/2007.13732"},
-    "train-smoothing": _ZHANG, "test-smoothing": _ZHANG, "heuristic-aug": _ZHANG, "data-aug": _ZHANG,
-    "standard-at": {"title": "Towards Deep Learning Models Resistant to Adversarial Attacks (Madry et al., ICLR 2018)",
-                    "url": "https://arxiv.org/abs/1706.06083"},
-    "ssat": _SSAT, "mixup-ssat": _SSAT, "unsup-ssat": _SSAT, "ssat-benign": _SSAT,
-}
-#: defenses whose training reads the semantic labels (lateral behaviour, headway); Unsup-SSAT does not
-USES_LABELS = ("ssat", "mixup-ssat", "ssat-benign")
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -80,18 +66,23 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
     kind = DEFENSES.get(defense).model_kind if defense in DEFENSES else None
     model = getattr(data, "model", "lanegcn")
     label_fraction = spec.get("label_fraction")
+    facts = data.facts.of(defense)
     return {
         "format": CARD_FORMAT,
         "source": DEFENSES.source(defense) if defense in DEFENSES else "not installed where the tables were made",
-        "paper": PAPERS.get(defense),
+        "paper": facts["paper"],
         "numbers": "re-run by trajrobust (the paper's own numbers, where it has this dataset, are under 'reported')",
         "predictor": {"name": model,
                       "head": f"ssat ({MODEL_NAMES.get(model, model)} features + AAE head)" if kind == "ssat" else model,
                       "source": MODELS.source(model) if model in MODELS else "not installed where the tables were made",
-                      "num_parameters": int(n_params.iloc[0]) if len(n_params) else None},
+                      "num_parameters": int(n_params.iloc[0]) if len(n_params) else None,
+                      # the predictor's code (part of its model key): another version is another model
+                      "code_version": spec.get("model_code_version")},
         "training": {"dataset": dataset, "train_scenarios": (preset.get("sizes") or {}).get("train"),
-                     "extra_data": False, "semantic_labels": defense in USES_LABELS,
-                     "label_fraction": label_fraction if defense in USES_LABELS else None},
+                     # the dataset's version and split as the cache keys them (adapter, files, sizes)
+                     "dataset_version": spec.get("dataset_cache_keys"),
+                     "extra_data": False, "semantic_labels": bool(facts["uses_labels"]),
+                     "label_fraction": label_fraction if facts["uses_labels"] else None},
         "threat_model": {"eps_m": budget.get("eps_m"), "feasibility": budget.get("feasibility"),
                          "limits": spec.get("limits"), "optimizer": budget.get("optimizer"),
                          "iterations": budget.get("iterations"), "restarts": budget.get("restarts"),
@@ -191,6 +182,8 @@ def read_card(path: Path) -> dict[str, Any]:
         raise ValueError(f"{path}: not UTF-8 text") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:  # 200,000 nested arrays: no card is nested like that
+        raise ValueError(f"{path}: nested too deeply to be a card") from None
     if not isinstance(card, dict):
         raise ValueError(f"{path}: a card is a JSON object, not {type(card).__name__}")
     validate_entry(card, where_from=str(path))
@@ -200,6 +193,16 @@ def read_card(path: Path) -> dict[str, Any]:
 #: threat-model fields two cards must share to be ranked together (bench leaderboard --add)
 COMPARABLE = ("eps_m", "feasibility", "limits", "optimizer", "iterations", "restarts", "subset", "success_tau_m",
               "setting", "over_limits", "limits_source", "also_evaluated", "optimizer_settings")
+
+
+def same_numbers_as(code_version: Any) -> Any:
+    """The first of the code versions declared to give the same numbers (``SAME_NUMBERS``)."""
+    from trajrobust.model.lanegcn import SAME_NUMBERS
+
+    for group in SAME_NUMBERS:
+        if code_version in group:
+            return group[0]
+    return code_version
 
 
 def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
@@ -213,6 +216,13 @@ def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
             out += [f"optimizer_settings.{n}" for n in sorted(set(a[k]) | set(b[k])) if a[k].get(n) != b[k].get(n)]
         elif a.get(k) != b.get(k):
             out.append(k)
+    for section, key in (("training", "dataset"), ("training", "dataset_version"), ("training", "train_scenarios"),
+                         ("predictor", "name"), ("predictor", "code_version")):
+        mine, theirs = (entry["card"].get(section) or {}).get(key), (card["card"].get(section) or {}).get(key)
+        if key == "code_version":
+            mine, theirs = same_numbers_as(mine), same_numbers_as(theirs)
+        if mine != theirs:
+            out.append(f"{section}.{key}")
     if entry.get("seeds") != card.get("seeds"):
         out.append("seeds")
     au_a, au_b = entry.get("audit"), card.get("audit")
@@ -220,4 +230,6 @@ def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
         out.append("audit (on one side only)")
     elif au_a and sorted(au_a.get("members") or []) != sorted(au_b.get("members") or []):
         out.append("audit members")
+    elif au_a and au_a.get("budget") != au_b.get("budget"):
+        out.append("audit budget")
     return out

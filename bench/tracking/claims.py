@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from trajrobust.tracking.leaderboard import BOOTSTRAP_SEED, _ci, _over_seeds, scenario_values, seed_draws
-from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, MISSING, TRAIN_ATTACKS3, ReportData, fmt_csv
+from trajrobust.tracking.facts import Facts
+from trajrobust.tracking.tables import ATTACKS3, MISSING, TRAIN_ATTACKS3, ReportData, fmt_csv
 
 
 @dataclass(frozen=True)
@@ -32,8 +33,8 @@ class Side:
     attack: str
     train_attack: str | None = None
 
-    def label(self) -> str:
-        name = METHOD_NAMES.get(self.defense, self.defense)
+    def label(self, facts: Facts) -> str:
+        name = facts.label(self.defense)
         return name + (f" (trained on {self.train_attack})" if self.train_attack else "")
 
 
@@ -116,8 +117,8 @@ def build_claims(data: ReportData, *, resamples: int = 1000, bootstrap_seed: int
     for ds in data.datasets:
         for c in paper_claims():
             d = paired_difference(data, ds, c.left, c.right, resamples=resamples, bootstrap_seed=bootstrap_seed)
-            rows.append({"dataset": ds, "group": c.group, "claim": c.text, "left": c.left.label(),
-                         "right": c.right.label(), **d, "verdict": verdict(d["ci95"])})
+            rows.append({"dataset": ds, "group": c.group, "claim": c.text, "left": c.left.label(data.facts),
+                         "right": c.right.label(data.facts), **d, "verdict": verdict(d["ci95"])})
     return rows
 
 

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
-from trajrobust.argtypes import positive_metres
+from trajrobust.argtypes import fraction, positive_metres, resample_count, thread_count
 
 
 def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -36,9 +36,9 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="auto (default): process workers on a CPU, one per --threads cores; sequential on a GPU")
     p.add_argument("--jobs", type=int, default=0,
                    help="parallel workers (process, submitit; default 0 = cores // threads)")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=thread_count, default=None,
                    help="torch threads per cell (default: the preset's torch_threads), the same for every executor")
-    p.add_argument("--label-fraction", type=float, default=None, help="share of semantic labels used in training")
+    p.add_argument("--label-fraction", type=fraction, default=None, help="share of semantic labels used in training")
     p.add_argument("--on-error", default="raise", choices=["raise", "skip"], help="malformed dataset files")
     p.add_argument("--splits", default=None, help="train,val,test folder names of a real dataset")
     p.add_argument("--tau", type=positive_metres, default=0.5, help="attack success threshold in metres (default 0.5)")
@@ -61,7 +61,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="dataset(s) to include (repeat or comma list; default every dataset in the store)")
     p.add_argument("--preset", default=None,
                    help="preset to report, e.g. smoke or smoke[train.epochs=6] (default: the only one in the store)")
-    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the leaderboard's CIs")
+    p.add_argument("--bootstrap", type=resample_count, default=1000, help="bootstrap resamples for the leaderboard's CIs")
     p.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
                    help="read a committed run export (e.g. results/quick/runs) instead of the store")
     p.add_argument("--export-runs", action="store_true",
@@ -85,7 +85,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p = sub.add_parser("leaderboard", help="print the leaderboard (robust error, mitigation, CIs) from the store")
     p.add_argument("--dataset", action="append", default=None, help="dataset(s) (default every one in the store)")
     p.add_argument("--preset", default=None, help="preset (default: the only one in the store)")
-    p.add_argument("--bootstrap", type=int, default=1000)
+    p.add_argument("--bootstrap", type=resample_count, default=1000)
     p.add_argument("--json", action="store_true", help="print the JSON entries instead of the table")
     p.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
                    help="read a committed run export (e.g. results/quick/runs) instead of the store")

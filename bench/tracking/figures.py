@@ -27,7 +27,7 @@ import numpy as np
 
 from trajrobust.io import atomic_write_bytes, atomic_write_text
 from trajrobust.tracking import schema as S
-from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, TRAIN_ATTACKS3, ReportData, cell, fmt_csv
+from trajrobust.tracking.tables import ATTACKS3, TRAIN_ATTACKS3, ReportData, cell, fmt_csv
 
 FIG3_METHODS = ("original", "standard-at", "ssat")
 SERIES = ("hist", "adv_hist", "fut", "pred_benign", "pred_adv")
@@ -191,7 +191,7 @@ def fig3(data: ReportData, out: Path) -> list[Path]:
                                train_attack=None if method == "original" else ta) if data.datasets else None)
                     x = a_i + (m - 1) * width
                     rows.append({"dataset": ds, "train_attack": ta, "test_attack": attack,
-                                 "method": METHOD_NAMES[method], "defense": method,
+                                 "method": data.facts.label(method), "defense": method,
                                  "metric": S.TABLE_METRIC[attack], "n_seeds": st.n if st else 0,
                                  "mean": fmt_csv(st.mean if st else None), "std": fmt_csv(st.std if st else None)})
                     if st is None or st.missing:
@@ -200,7 +200,7 @@ def fig3(data: ReportData, out: Path) -> list[Path]:
                     xs.append(x)
                     means.append(st.mean)
                     stds.append(st.std or 0.0)
-                ax.bar(xs, means, width, yerr=stds, color=colors[method], label=METHOD_NAMES[method], capsize=2)
+                ax.bar(xs, means, width, yerr=stds, color=colors[method], label=data.facts.label(method), capsize=2)
             ax.set_xticks(range(len(ATTACKS3)), [f"{a} attack" for a in ATTACKS3], fontsize=8)
             ax.set_title(f"{ds}: trained under the {ta} attack", fontsize=10)
             ax.set_ylabel("error under attack (m)")
@@ -279,7 +279,7 @@ def fig_mixup(data: ReportData, out: Path) -> list[Path]:
                     xytext=(0.30, 0.62 - 0.07 * i), fontsize=8, color="tab:purple",
                     arrowprops={"arrowstyle": "-", "color": "tab:purple", "lw": 0.6, "alpha": 0.7})
     for r, marker in zip([r for r in rows if r["series"] != "mixup-ssat"], ("s", "^", "D")):
-        ax.plot([r["benign_ade"]], [r["robust_error"]], marker, label=METHOD_NAMES.get(r["series"], r["series"]))
+        ax.plot([r["benign_ade"]], [r["robust_error"]], marker, label=data.facts.label(r["series"]))
     ax.set_xlabel("benign ADE (m)")
     ax.set_ylabel("robust error (m, mean of the three attacks)")
     ax.set_title(f"Mixup ratio: accuracy vs robustness ({sweep[0]['pairs']} seed x train-attack cells)", fontsize=9)

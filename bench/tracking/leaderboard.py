@@ -39,23 +39,15 @@ from trajrobust.tracking.leaderboard_render import render_html, render_markdown 
 from trajrobust.tracking.cards import (COMPARABLE, card_for, entry_dir, entry_model, incomparable,  # noqa: F401
                                       read_card, safe_name, validate_entry)
 from trajrobust.tracking.worst_scenario import worst_scenario
-from trajrobust.tracking.tables import (ATTACKS3, METHOD_NAMES, TRAIN_ATTACKS3, ReportData, Stat, _uses,
+from trajrobust.tracking.tables import (ATTACKS3, TRAIN_ATTACKS3, ReportData, Stat,
                                         load_paper_tables, per_seed, table2_metric)
 
-EXCLUDE = ("ssat-benign",)  # a helper model, not a defense
-ORDER = ("original", "train-smoothing", "test-smoothing", "heuristic-aug", "data-aug", "standard-at", "ssat",
-         "mixup-ssat", "unsup-ssat")
 COLUMNS = (("ade_attack", "ade"), ("lateral_attack", "lateral"), ("longitudinal_attack", "longitudinal"),
            ("benign_ade", "benign"))
 
 
 #: seeds the paired bootstrap of the leaderboard and the claims (``default_rng([seed, ...])``)
 BOOTSTRAP_SEED = 0
-
-
-def _order(defenses: list[str]) -> list[str]:
-    known = [d for d in ORDER if d in defenses]
-    return known + sorted(d for d in defenses if d not in ORDER and d not in EXCLUDE)
 
 
 def _stat_json(st: Stat) -> dict[str, Any]:
@@ -72,7 +64,7 @@ def scenario_values(data: ReportData, ds: str, defense: str, seed: int, attacks:
     trained under an attack, else none) of each scenario's value: its attacked metric (attack
     ``"none"``: its benign ADE), with ``added`` minus its benign value of the same metric. NaN values
     (no direction of travel) are left out; None when a needed record is missing."""
-    tas = train_attacks or (TRAIN_ATTACKS3 if _uses(defense) else ("none",))
+    tas = train_attacks or (TRAIN_ATTACKS3 if data.facts.uses_train_attack(defense) else ("none",))
     parts = []
     for attack in attacks:
         per_ta = []
@@ -149,8 +141,11 @@ def _ci(samples: np.ndarray | None) -> list[float] | None:
     return [_r(float(lo)), _r(float(hi))]
 
 
-def _reported(paper, ds: str, defense: str) -> dict[str, Any] | None:
-    name = METHOD_NAMES.get(defense)
+def _reported(paper, ds: str, facts: dict[str, Any]) -> dict[str, Any] | None:
+    """The paper's Table 2 numbers of a defense it reports (one with a paper row)."""
+    if facts["paper_order"] is None:
+        return None
+    name = facts["label"]
     t2 = paper[(paper["table"] == "table2") & (paper["dataset"] == ds)]
     mine = t2[t2["method"] == name]
     if mine.empty:
@@ -172,7 +167,7 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
     paper = load_paper_tables()
     entries: list[dict[str, Any]] = []
     for ds in data.datasets:
-        defenses = _order(data.defenses(ds))
+        defenses = data.facts.order(data.defenses(ds))
         seeds = data.seeds(ds)
         cols = {d: {c: per_seed(data, ds, d, table2_metric(col)) for c, col in COLUMNS} for d in defenses}
         re_seed = {d: {s: (None if any(cols[d][c][s] is None for c, _ in COLUMNS[:3])
@@ -202,13 +197,13 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
             subset_benign = Stat.of({s: _subset_benign_ade(data, ds, d, s) for s in seeds}.values())
             group.append({
                 # the entry's own seeds (those with a robust error), not the store's
-                "dataset": ds, "preset": data.preset, "defense": d, "name": METHOD_NAMES.get(d, d), "seeds": used,
+                "dataset": ds, "preset": data.preset, "defense": d, "name": data.facts.label(d), "seeds": used,
                 "metrics": {c: _stat_json(Stat.of(cols[d][c].values())) for c, _ in COLUMNS},
                 "benign_ade_attacked_subset": _stat_json(subset_benign),
                 "robust_error": {**_stat_json(re), "ci95": _ci(b)},
                 "added_error": {**_stat_json(Stat.of(added.values())), "ci95": _ci(add_b)},
                 "mitigation_pct": {**_stat_json(Stat.of(mit_seed[d].values())), "ci95": _ci(mit_b)},
-                "reported": _reported(paper, ds, d),
+                "reported": _reported(paper, ds, data.facts.of(d)),
                 "bootstrap": {"resamples": bootstrap, "seed": bootstrap_seed,
                               "scenarios_per_seed": {str(s): n for s, n in sorted(sizes.items())}},
                 "metric_schema": S.SCHEMA,
@@ -278,6 +273,7 @@ def _attach_audits(data: ReportData, ds: str, group: list[dict[str, Any]]) -> No
         e["audit"] = None if au is None else {
             "worst_case_robust_error": _r(au["mean"]), "per_seed": {str(k): _r(v) for k, v in au["per_seed"].items()},
             "seeds": sorted(au["per_seed"]), "flagged": au["flagged"], "members": au["members"],
+            "budget": au.get("budget"),
             # Table 2's robust error on the same seeds, for a like-for-like comparison
             "robust_error_same_seeds": _same_seeds(e, sorted(au["per_seed"]))}
 
@@ -319,7 +315,7 @@ def _added_point(data: ReportData, ds: str, defense: str, seed: int) -> float | 
 def _subset_benign_ade(data: ReportData, ds: str, defense: str, seed: int) -> float | None:
     """Benign ADE on the scenarios the ADE attack ran on (train attacks averaged)."""
     vals = []
-    for ta in (TRAIN_ATTACKS3 if _uses(defense) else ("none",)):
+    for ta in (TRAIN_ATTACKS3 if data.facts.uses_train_attack(defense) else ("none",)):
         run = data.run_for(ds, defense, ta, seed, "ade")
         if run is None:
             return None
@@ -360,8 +356,15 @@ def add_entries(new: list[dict[str, Any]], cards_dir: str | Path, figures: dict[
     board = out / "leaderboard"
     # the whole leaderboard/ folder is rewritten in a staging copy and swapped in at the end: a kill
     # part-way never leaves two rank-1 cards or a card without its picture
-    with staged_output(board, keep=lambda rel: True) as stage:
-        written = _add_into(new, out, stage, figures, replace)
+    from trajrobust.tracking.store import FileLock
+
+    lock = FileLock(out / ".leaderboard.lock")  # two --add at once: the second waits, then sees the first's
+    lock.acquire()
+    try:
+        with staged_output(board, keep=lambda rel: True) as stage:
+            written = _add_into(new, out, stage, figures, replace)
+    finally:
+        lock.release()
     return [board / p.relative_to(stage) for p in written]
 
 
@@ -394,8 +397,10 @@ def _add_into(new: list[dict[str, Any]], out: Path, stage: Path, figures: dict[s
             atomic_write_json(path, e)
             written.append(path)
         for d in mine:
+            path = folder / f"{safe_name(d, 'defense')}.png"
             if figures and d in figures:
-                path = folder / f"{safe_name(d, 'defense')}.png"
                 atomic_write_bytes(path, figures[d])
                 written.append(path)
+            elif path.exists():  # a replaced entry without a picture must not keep its predecessor's
+                path.unlink()
     return written

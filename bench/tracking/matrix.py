@@ -51,9 +51,6 @@ PAPER_DEFENSES = ("original", "train-smoothing", "test-smoothing", "heuristic-au
 HELPER_DEFENSES = ("ssat-benign",)  # "without AT" of SSAT / Unsup-SSAT (Tables 3-5)
 ALL_DEFENSES = PAPER_DEFENSES + HELPER_DEFENSES
 PAPER_TRAIN_ATTACKS = ("ade", "lateral", "longitudinal")
-# Which trained models a defense starts from, besides `original` (a defense class may say so itself
-# with a ``requires`` tuple of defense names).
-STARTS_FROM = {"ssat": ("ssat-benign",), "mixup-ssat": ("ssat-benign",), "unsup-ssat": ("ssat-benign",)}
 EXECUTORS = ("auto", "sequential", "process", "submitit")
 
 
@@ -121,15 +118,10 @@ def expand_grid(defenses: list[str], train_attacks: list[str], seeds: list[int])
 
 
 def dependencies(defense: str) -> tuple[str, ...]:
-    """The defenses whose trained models ``defense`` starts from (direct ones)."""
+    """The defenses whose trained models ``defense`` starts from (direct ones: its class's ``requires``)."""
     from trajrobust.registry import DEFENSES
 
-    if defense == "original":
-        return ()
-    declared = getattr(DEFENSES.get(defense), "requires", None)
-    if declared is not None:
-        return tuple(declared)
-    return ("original",) + STARTS_FROM.get(defense, ())
+    return tuple(DEFENSES.get(defense).requires)
 
 
 def closure(defense: str) -> list[str]:

@@ -5,10 +5,8 @@ from __future__ import annotations
 
 from trajrobust.planning import PlanningRule, horizon_label
 from trajrobust.tracking import schema as S
-from trajrobust.tracking.tables import (ATTACK_HEAD, ATTACKS3, METHOD_NAMES, MISSING, TABLE2_ROWS, ReportData, Stat,
-                                        Table, _csv_row, _uses, cell)
+from trajrobust.tracking.tables import ATTACK_HEAD, ATTACKS3, MISSING, ReportData, Stat, Table, _csv_row, cell, paper_rows
 
-ROWS = TABLE2_ROWS + ("unsup-ssat",)
 
 
 def _percent(stats: list[Stat]) -> str:
@@ -25,20 +23,20 @@ def table_planning(data: ReportData, rule: PlanningRule | None = None) -> Table:
         header += [f"{ATTACK_HEAD[a]}: invasion {span}", f"{ATTACK_HEAD[a]}: off-road {span}"]
     rows, csv_rows = [], []
     for ds in data.datasets:
-        for d in ROWS:
-            ta = "mean" if _uses(d) else "none"
-            row = [ds, METHOD_NAMES[d]]
+        for d in paper_rows(data):
+            ta = "mean" if data.facts.uses_train_attack(d) else "none"
+            row = [ds, data.facts.label(d)]
             # the benign rates of the ADE attack's subset (every attack runs on the same seeded subset)
             for column in ("benign_lane_invasion", "benign_offroad"):
                 stats = [cell(data, ds, d, S.attack_metric("ade", f"{column}_{h}")) for h in hs]
                 row.append(_percent(stats))
-                csv_rows += [_csv_row("table_planning", ds, d, ta, "none", f"{column}_{h}", "rate", st)
+                csv_rows += [_csv_row(data.facts, "table_planning", ds, d, ta, "none", f"{column}_{h}", "rate", st)
                              for h, st in zip(hs, stats)]
             for a in ATTACKS3:
                 for column in ("lane_invasion", "offroad"):
                     stats = [cell(data, ds, d, S.attack_metric(a, f"{column}_{h}")) for h in hs]
                     row.append(_percent(stats))
-                    csv_rows += [_csv_row("table_planning", ds, d, ta, a, f"{column}_{h}", "rate", st)
+                    csv_rows += [_csv_row(data.facts, "table_planning", ds, d, ta, a, f"{column}_{h}", "rate", st)
                                  for h, st in zip(hs, stats)]
             rows.append(row)
     note = (f"Percent of the attacked scenarios the rule can measure, at each horizon after the last observed frame "

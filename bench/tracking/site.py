@@ -40,6 +40,11 @@ def card_paths(folder: str | Path) -> list[Path]:
     paths = sorted(folder.glob("**/leaderboard/*/*/*.json")) or sorted(folder.glob("*/*/*.json"))
     if not paths:
         raise FileNotFoundError(f"{folder}: no leaderboard cards (leaderboard/<dataset>/<preset>/<defense>.json) here")
+    for p in paths:  # a symlinked folder on the way would publish cards from outside ``folder``
+        for parent in p.relative_to(folder).parents:
+            if parent != Path(".") and (folder / parent).is_symlink():
+                raise ValueError(f"{folder / parent}: a symlinked folder among the cards; the site reads only "
+                                 f"files inside {folder}")
     return paths
 
 
@@ -76,6 +81,14 @@ def check_groups(cards: list[dict[str, Any]]) -> None:
         if differ:
             raise ValueError(f"{c.get('_path')}: not comparable with {ref.get('_path')} ({', '.join(differ)} differ): "
                              f"cards of one leaderboard must share the threat model, seeds and audit")
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for c in cards:
+        groups.setdefault((str(c.get("dataset")), str(c.get("preset")), entry_model(c)), []).append(c)
+    for key, group in groups.items():  # a hand-edited rank: two rank 1s, or a gap
+        ranks = sorted(c.get("rank") for c in group)
+        if ranks != list(range(1, len(group) + 1)):
+            raise ValueError(f"{group[0].get('_path')}: the ranks of {'/'.join(key)} are {ranks}, not 1..{len(group)}: "
+                             "a card was edited or copied in by hand; rebuild them with bench tables or --add")
 
 
 def mlflow_base(url: str | None) -> str | None:
@@ -274,7 +287,12 @@ FIXTURE_PRESETS = ("smoke",)
 
 def publishable(cards: list[dict[str, Any]], include_fixtures: bool = False) -> list[dict[str, Any]]:
     """The cards a published site shows: every one but the CI fixtures', unless asked for."""
-    return cards if include_fixtures else [c for c in cards if str(c.get("preset")) not in FIXTURE_PRESETS]
+    return cards if include_fixtures else [c for c in cards if not is_fixture(c.get("preset"))]
+
+
+def is_fixture(preset: Any) -> bool:
+    """A CI fixture's preset, with or without ``--set`` overrides (``smoke[train.epochs=2]``)."""
+    return str(preset).split("[", 1)[0] in FIXTURE_PRESETS
 
 
 def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboard", mlflow_url: str | None = None) -> str:
@@ -287,7 +305,7 @@ def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboar
     data = []
     for i, ((ds, preset, model), group) in enumerate(sorted(groups.items())):
         group = sorted(group, key=lambda c: (c.get("rank") is None, c.get("rank") or 0, str(c.get("defense"))))
-        data.append({"id": i, "dataset": ds, "preset": preset, "model": model, "fixture": preset in FIXTURE_PRESETS,
+        data.append({"id": i, "dataset": ds, "preset": preset, "model": model, "fixture": is_fixture(preset),
                      "entries": [{"row": _row(c), "card": {k: v for k, v in c.items() if k != "_figure"},
                                   "figure": c.get("_figure"), "links": run_links(c, mlflow_url)} for c in group]})
     esc = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")

@@ -31,6 +31,8 @@ import pandas as pd
 
 from trajrobust.io import atomic_write_bytes, atomic_write_json, npz_headers
 from trajrobust.tracking import store
+from trajrobust.tracking.export_checks import (REQUIRED_FILES, check_audits, check_configs, check_export,
+                                               check_matrix_runs, check_records, check_runs, read_json)
 
 FORMAT = "trajrobust-runs/1"
 MANIFEST = "manifest.json"
@@ -116,6 +118,15 @@ class ExportSource:
         for name in list(self.manifest.get("files", {})) + list(self.manifest.get("records", {}).values()):
             if Path(name).name != name or name in ("", ".", ".."):  # one file of this folder, never a path out
                 raise ValueError(f"{mpath}: {name!r} is not a file name of this folder")
+        files = self.manifest.get("files", {})
+        absent = [f for f in REQUIRED_FILES if f not in files]
+        unhashed = sorted(set(self.manifest.get("records", {}).values()) - set(files))
+        if absent or unhashed:  # a file the manifest does not hash would be read unchecked
+            raise ValueError(f"{mpath}: 'files' does not list {', '.join(absent + unhashed)}; an export hashes "
+                             "every file it holds (write it with bench tables --export-runs)")
+        links = [p.name for p in self.folder.iterdir() if p.is_symlink()]
+        if links:
+            raise ValueError(f"{self.folder / links[0]}: a link; an export holds its own files")
         for name, digest in sorted(self.manifest.get("files", {}).items()):
             path = self.folder / name
             if path.is_symlink():
@@ -128,43 +139,84 @@ class ExportSource:
         self._configs: dict[str, Any] | None = None
         self._records: dict[str, pd.DataFrame] = {}
         self._exports: dict[str, np.ndarray] | None = None
+        self._checked_exports: set[str] = set()
+        # the small files are checked whole now: a bad one fails before any table is written
+        self._runs = self._read_runs()
+        missing = sorted(set(self._runs["run_id"]) - set(self.manifest.get("records", {})))
+        if missing:
+            raise ValueError(f"{mpath}: run {missing[0]} (and {len(missing) - 1} more) has no records file")
+        self.config(str(self._runs["run_id"].iloc[0]) if len(self._runs) else "")
+
+    def _read_runs(self) -> pd.DataFrame:
+        path = self.folder / "runs.parquet"
+        try:
+            df = pd.read_parquet(path)
+        except Exception as exc:  # not a parquet file: one line, not a traceback
+            raise ValueError(f"{path}: not a parquet table ({type(exc).__name__})") from None
+        check_runs(df, path, self.manifest)
+        return df
 
     def cells(self, datasets: list[str] | None) -> pd.DataFrame:
-        df = pd.read_parquet(self.folder / "runs.parquet")
+        df = self._runs.copy()
         return df[df["dataset"].isin(datasets)].reset_index(drop=True) if datasets else df
 
     def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        runs = json.loads((self.folder / "matrix_runs.json").read_text())
+        path = self.folder / "matrix_runs.json"
+        runs = read_json(path, list, "the matrix runs")
+        check_matrix_runs(runs, path)
         return [m for m in runs if (not datasets or m.get("dataset") in datasets) and m.get("preset") == preset]
 
     def records(self, run_id: str) -> pd.DataFrame:
         files = self.manifest.get("records", {})
         if run_id not in files:
-            raise KeyError(f"{self.folder}: no records of run {run_id}")
+            raise ValueError(f"{self.folder}: no records of run {run_id}")
         name = files[run_id]
         if name not in self._records:
-            self._records[name] = pd.read_parquet(self.folder / name)
+            try:
+                df = pd.read_parquet(self.folder / name)
+            except Exception as exc:
+                raise ValueError(f"{self.folder / name}: not a parquet table ({type(exc).__name__})") from None
+            check_records(df, self.folder / name)
+            self._records[name] = df
         df = self._records[name]
-        return df[df["run_id"] == run_id].drop(columns="run_id").reset_index(drop=True)
+        mine = df[df["run_id"] == run_id].drop(columns="run_id").reset_index(drop=True)
+        if mine.empty:  # every finished cell has records (its benign rows at least)
+            raise ValueError(f"{self.folder / name}: no records of run {run_id}, which the manifest puts there")
+        return mine
 
     def config(self, run_id: str) -> dict[str, Any]:
         if self._configs is None:
-            self._configs = json.loads((self.folder / "configs.json").read_text())
+            path = self.folder / "configs.json"
+            configs = read_json(path, dict, "the runs' configurations")
+            check_configs(configs, path, [str(r) for r in self._runs["run_id"]])
+            self._configs = configs
         return self._configs.get(run_id, {})
 
     def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
         if self._exports is None:
-            npz_headers(self.folder / "exports.npz", MAX_EXPORT_BYTES)  # headers that match their bytes
-            with np.load(self.folder / "exports.npz", allow_pickle=False) as z:
-                self._exports = {k: z[k] for k in z.files}
+            path = self.folder / "exports.npz"
+            try:
+                npz_headers(path, MAX_EXPORT_BYTES)  # headers that match their bytes
+                with np.load(path, allow_pickle=False) as z:
+                    self._exports = {k: z[k] for k in z.files}
+            except ValueError as exc:
+                raise ValueError(str(exc) if str(exc).startswith(str(path)) else f"{path}: {exc}") from None
+            except Exception as exc:  # not a zip of arrays: one line, not a traceback
+                raise ValueError(f"{path}: not the export's arrays ({type(exc).__name__}: "
+                                 f"{(str(exc).splitlines() or [''])[0][:120]})") from None
         prefix = f"{run_id}/{attack}/"
         arrays = {k[len(prefix):]: v for k, v in self._exports.items() if k.startswith(prefix)}
+        if arrays and prefix not in self._checked_exports:
+            check_export(arrays, self.folder / "exports.npz", prefix.rstrip("/"))
+            self._checked_exports.add(prefix)
         return arrays or None
 
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         if "audits.json" not in self.manifest.get("files", {}):  # an export made before audits existed
             return []
-        every = json.loads((self.folder / "audits.json").read_text())
+        path = self.folder / "audits.json"
+        every = read_json(path, list, "the audits")
+        check_audits(every, path)
         return [a for a in every if (not datasets or a["dataset"] in datasets) and a["preset"] == preset]
 
 

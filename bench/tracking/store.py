@@ -40,6 +40,7 @@ import numpy as np
 import pandas as pd
 
 from trajrobust.tracking import schema as S
+from trajrobust.tracking.facts import FACTS_COLUMN
 
 DEFAULT_URI = "sqlite:///mlflow.db"
 KIND_CELL = "cell"
@@ -234,6 +235,13 @@ def environment_tags(device: str) -> dict[str, str]:
     tags.update({S.tag("device"): str(device), S.tag("host"): socket.gethostname(), S.tag("pid"): str(os.getpid()),
                  S.tag("metric_schema"): S.SCHEMA})
     return tags
+
+
+def defense_facts_tag(defense: str) -> str:
+    """The defense's :meth:`~trajrobust.api.Defense.facts` as the JSON of the run's tag (reports read it)."""
+    from trajrobust.registry import DEFENSES
+
+    return json.dumps(DEFENSES.get(defense).facts(), sort_keys=True)
 
 
 def plugin_tags(dataset: str, defenses: list[str], attacks: list[str]) -> dict[str, str]:
@@ -445,6 +453,7 @@ def cell_tags(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, mod
     if parent_run_id:  # nested under its bench matrix run in the UI
         tags["mlflow.parentRunId"] = parent_run_id
     tags.update(plugin_tags(spec.dataset, [spec.defense], test_attacks))
+    tags[S.tag(FACTS_COLUMN)] = defense_facts_tag(spec.defense)
     tags.update({S.tag("kind"): KIND_CELL, S.tag("result_key"): result_key, S.tag("model_key"): model_key,
                  S.tag("heartbeat"): f"{time.time():.3f}"})
     if lock is not None:
@@ -803,6 +812,8 @@ def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None =
     for name in ("limits_source", "over_limits", "eval_settings"):  # the threat model (runs since they existed)
         if f"params.{name}" in runs:
             df[name] = _column(runs, f"params.{name}")
+    if f"tags.{S.tag(FACTS_COLUMN)}" in runs:  # runs since the tag existed (trajrobust.tracking.facts)
+        df[FACTS_COLUMN] = _column(runs, f"tags.{S.tag(FACTS_COLUMN)}").fillna("")
     df["start_time"], df["end_time"] = runs["start_time"], runs["end_time"]
     for k in ("git_commit", "git_dirty", "version", "torch_version", "mlflow_version", "python_version", "device"):
         df[S.tag(k)] = _column(runs, f"tags.{S.tag(k)}").fillna("")

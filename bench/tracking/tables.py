@@ -38,19 +38,11 @@ import pandas as pd
 
 from trajrobust.io import atomic_write_json, atomic_write_text, staged_output
 from trajrobust.tracking import schema as S
+from trajrobust.tracking.facts import Facts, facts_from_runs
 from trajrobust.tracking import store
 
 ATTACKS3 = ("ade", "lateral", "longitudinal")
 TRAIN_ATTACKS3 = ("ade", "lateral", "longitudinal")
-METHOD_NAMES = {"original": "Original", "train-smoothing": "Train-time Smo.", "test-smoothing": "Test-time Smo.",
-                "heuristic-aug": "Heuristic Aug.", "data-aug": "Data-driven Aug.", "standard-at": "Standard AT",
-                "ssat": "SSAT", "mixup-ssat": "Mixup-SSAT", "unsup-ssat": "Unsup-SSAT",
-                "ssat-benign": "SSAT benign model"}
-TABLE2_ROWS = ("original", "train-smoothing", "test-smoothing", "heuristic-aug", "data-aug", "standard-at", "ssat",
-               "mixup-ssat")
-AT_ROWS = ("standard-at", "ssat", "unsup-ssat")
-WITHOUT_AT = {"standard-at": "original", "ssat": "ssat-benign", "unsup-ssat": "ssat-benign",
-              "mixup-ssat": "ssat-benign"}
 AT_TABLES = {"table3": "ade", "table4": "lateral", "table5": "longitudinal"}
 ATTACK_HEAD = {"ade": "ADE attack", "lateral": "Lateral attack", "longitudinal": "Longitudinal attack"}
 METRIC_HEAD = {"ade": "ADE", "lateral": "Lateral", "longitudinal": "Longitudinal"}
@@ -122,6 +114,15 @@ class ReportData:
     # default setting's metrics are v1/<attack>/..., another's v1/<setting>.<attack>/...
     setting: str = "default"
     _records: dict[str, pd.DataFrame] = field(default_factory=dict)
+    _facts: Any = None
+
+    @property
+    def facts(self) -> Facts:
+        """Each defense's label, paper and table rows, as its runs logged them (trajrobust.tracking.facts)."""
+        if self._facts is None:
+            others = [o.runs for o in self.other_models.values()]
+            self._facts = Facts(facts_from_runs(self.runs, self.option_runs, *others))
+        return self._facts
 
     def settings(self) -> list[str]:
         """The evaluation settings the cells hold numbers for (``default`` always)."""
@@ -140,7 +141,7 @@ class ReportData:
         from dataclasses import replace as _replace
 
         others = {m: d.for_setting(setting) for m, d in self.other_models.items()}
-        return _replace(self, setting=setting, other_models=others, _records={})
+        return _replace(self, setting=setting, other_models=others, _records={}, _facts=None)
 
     def _scoped(self, metric: str) -> str:
         """``metric`` as this view's setting names it (benign, run and train scopes are shared)."""
@@ -490,9 +491,9 @@ def _tex(s: str) -> str:
     return s.replace("±", "$\\pm$").replace("→", "$\\rightarrow$").replace(MISSING, "--")
 
 
-def _csv_row(table: str, dataset: str, defense: str, train_attack: str, test_attack: str, metric: str, kind: str,
-             st: Stat) -> dict[str, Any]:
-    return {"table": table, "dataset": dataset, "method": METHOD_NAMES.get(defense, defense), "defense": defense,
+def _csv_row(facts: Facts, table: str, dataset: str, defense: str, train_attack: str, test_attack: str, metric: str,
+             kind: str, st: Stat) -> dict[str, Any]:
+    return {"table": table, "dataset": dataset, "method": facts.label(defense), "defense": defense,
             "train_attack": train_attack, "test_attack": test_attack, "metric": metric, "kind": kind,
             "n_seeds": st.n, "mean": fmt_csv(st.mean), "std": fmt_csv(st.std)}
 
@@ -515,8 +516,8 @@ def table1(data: ReportData) -> Table:
                 b = cell(d, ds, "original", S.table_benign_metric(a))
                 v = cell(d, ds, "original", S.table_value_metric(a))
                 row.append(f"{b.text()} / {v.text()}")
-                csv_rows.append({**_csv_row("table1", ds, "original", "none", a, m, "benign", b), "model": model})
-                csv_rows.append({**_csv_row("table1", ds, "original", "none", a, m, "attack", v), "model": model})
+                csv_rows.append({**_csv_row(d.facts, "table1", ds, "original", "none", a, m, "benign", b), "model": model})
+                csv_rows.append({**_csv_row(d.facts, "table1", ds, "original", "none", a, m, "attack", v), "model": model})
             rows.append(row)
     return Table("table1", "Table 1: the original model of each predictor, benign / under attack (metres)", header,
                  rows, csv_rows,
@@ -538,17 +539,18 @@ def table2(data: ReportData) -> Table:
     tex_header = " & " + " & ".join(f"\\multicolumn{{{8 if ds in reported else 4}}}{{c}}{{{_tex(ds)}}}"
                                      for ds in data.datasets) + " \\\\"
     rows, csv_rows = [], []
-    for d in TABLE2_ROWS:
-        row = [METHOD_NAMES[d]]
+    facts = data.facts
+    for d in table2_rows(data):
+        row = [facts.label(d)]
         for ds in data.datasets:
             for c, _ in cols:
                 st = cell(data, ds, d, table2_metric(c))
                 row.append(st.text())
                 metric = "ade" if c == "benign" else S.TABLE_METRIC[c]
-                csv_rows.append(_csv_row("table2", ds, d, "mean" if _uses(d) else "none",
+                csv_rows.append(_csv_row(facts, "table2", ds, d, "mean" if facts.uses_train_attack(d) else "none",
                                          "none" if c == "benign" else c, metric, "value", st))
             if ds in reported:
-                mine = paper_t2[(paper_t2["dataset"] == ds) & (paper_t2["method"] == METHOD_NAMES[d])]
+                mine = paper_t2[(paper_t2["dataset"] == ds) & (paper_t2["method"] == facts.label(d))]
                 for c, _ in cols:
                     v = mine[mine["test_attack"] == ("none" if c == "benign" else c)]["value"]
                     row.append(f"{float(v.iloc[0]):.2f}" if len(v) else "not reported")
@@ -566,16 +568,17 @@ def table_at(data: ReportData, name: str) -> Table:
     ta = AT_TABLES[name]
     header = ["Dataset", "Method"] + [ATTACK_HEAD[a] for a in ATTACKS3]
     rows, csv_rows = [], []
+    facts = data.facts
     for ds in data.datasets:
-        for d in AT_ROWS:
-            row = [ds, METHOD_NAMES[d]]
+        for d in facts.at_rows(paper_rows(data)):
+            row = [ds, facts.label(d)]
             for a in ATTACKS3:
                 metric = S.table_value_metric(a)
-                before = cell(data, ds, WITHOUT_AT[d], metric)
+                before = cell(data, ds, facts.without_at(d), metric)
                 after = cell(data, ds, d, metric, train_attack=ta)
                 row.append(f"{before.text()} → {after.text()}")
-                csv_rows.append(_csv_row(name, ds, d, ta, a, S.TABLE_METRIC[a], "without_at", before))
-                csv_rows.append(_csv_row(name, ds, d, ta, a, S.TABLE_METRIC[a], "with_at", after))
+                csv_rows.append(_csv_row(facts, name, ds, d, ta, a, S.TABLE_METRIC[a], "without_at", before))
+                csv_rows.append(_csv_row(facts, name, ds, d, ta, a, S.TABLE_METRIC[a], "with_at", after))
             rows.append(row)
     n = int(name[-1])
     return Table(name, f"Table {n}: adversarial training under the {ta} attack, without AT → with AT (metres)",
@@ -584,10 +587,18 @@ def table_at(data: ReportData, name: str) -> Table:
                        f"AAE model `ssat-benign` for SSAT and Unsup-SSAT). {MISSING} = not in the store."))
 
 
-def _uses(defense: str) -> bool:
+def paper_rows(data: ReportData) -> list[str]:
+    """The defenses a table has rows for: the paper's (shown even when not in the store, as —) and
+    every other defense in the store, in :meth:`Facts.order`."""
     from trajrobust.registry import DEFENSES
 
-    return defense in DEFENSES and bool(DEFENSES.get(defense).uses_train_attack)
+    builtin = [n for n in DEFENSES.names() if DEFENSES.get(n).paper_order is not None]
+    present = [d for ds in data.datasets for d in data.defenses(ds)]
+    return data.facts.order(builtin + present)
+
+
+def table2_rows(data: ReportData) -> list[str]:
+    return [d for d in paper_rows(data) if data.facts.of(d)["in_table2"]]
 
 
 def _span(values: list[float]) -> str:
@@ -810,7 +821,7 @@ def _write_outputs(data: ReportData, out: Path, prov: dict[str, Any], line: str,
     for setting in data.settings()[1:]:  # the other evaluation settings: their tables and claims
         written += write_setting(data.for_setting(setting), out / setting, line, bootstrap)
     if export_runs:
-        shown = {ds: leaderboard._order(data.defenses(ds)) for ds in data.datasets}
+        shown = {ds: data.facts.order(data.defenses(ds)) for ds in data.datasets}
         pairs = figures.fig2_runs(data) + worst_scenario.worst_runs(data, shown)
         # the other settings' arrays of the same runs and attacks, so an export shows both settings
         from trajrobust.settings import scoped

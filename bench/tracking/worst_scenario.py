@@ -16,13 +16,13 @@ from typing import Any
 import numpy as np
 
 from trajrobust.tracking.cards import entry_dir, entry_model, safe_name
-from trajrobust.tracking.tables import ATTACKS3, METHOD_NAMES, ReportData, _uses
+from trajrobust.tracking.tables import ATTACKS3, ReportData
 
 TRAIN_ATTACK = "ade"  # the model shown for defenses trained under an attack
 
 
-def _train_attack(defense: str) -> str:
-    return TRAIN_ATTACK if _uses(defense) else "none"
+def _train_attack(data: ReportData, defense: str) -> str:
+    return TRAIN_ATTACK if data.facts.uses_train_attack(defense) else "none"
 
 
 def worst_runs(data: ReportData, defenses: dict[str, list[str]]) -> list[tuple[str, str]]:
@@ -32,7 +32,7 @@ def worst_runs(data: ReportData, defenses: dict[str, list[str]]) -> list[tuple[s
         seeds = data.seeds(ds)
         for d in names:
             for a in ATTACKS3:
-                run = data.run_for(ds, d, _train_attack(d), seeds[0], a) if seeds else None
+                run = data.run_for(ds, d, _train_attack(data, d), seeds[0], a) if seeds else None
                 if run is not None:
                     out.append((run, a))
     return out
@@ -53,7 +53,7 @@ def worst_scenario(data: ReportData, ds: str, defense: str) -> dict[str, Any] | 
     best: tuple[float, str, str] | None = None
     found: dict[str, Any] | None = None
     for a in ATTACKS3:
-        run = data.run_for(ds, defense, _train_attack(defense), seeds[0], a)
+        run = data.run_for(ds, defense, _train_attack(data, defense), seeds[0], a)
         arrays = data.source.export(run, a) if run is not None else None
         if not arrays or len(arrays.get("scenario_id", [])) == 0:
             continue
@@ -63,7 +63,7 @@ def worst_scenario(data: ReportData, ds: str, defense: str) -> dict[str, Any] | 
             if best is None or key < best:
                 best = key
                 dev = np.linalg.norm(arrays["adv_hist"][k] - arrays["hist"][k], axis=-1)
-                found = {"attack": a, "train_attack": _train_attack(defense), "seed": int(seeds[0]), "run_id": str(run),
+                found = {"attack": a, "train_attack": _train_attack(data, defense), "seed": int(seeds[0]), "run_id": str(run),
                          "scenario_id": str(arrays["scenario_id"][k]), "added_ade_m": round(float(gain[k]), 6),
                          "deviation_mean_m": round(float(dev.mean()), 6), "among": int(len(gain))}
     return found
@@ -88,7 +88,7 @@ def write_worst_figures(data: ReportData, entries: list[dict[str, Any]], out: st
         fig, (top, bottom) = plt.subplots(2, 1, figsize=(5.2, 8.2))
         draw_attack(top, bottom, arrays, k)
         trained = f", trained under the {w['train_attack']} attack" if w["train_attack"] != "none" else ""
-        top.set_title(f"{METHOD_NAMES.get(e['defense'], e['defense'])}{trained}: {w['attack']} attack, history",
+        top.set_title(f"{data.facts.label(e['defense'])}{trained}: {w['attack']} attack, history",
                       fontsize=9)
         bottom.set_title(f"predictions: the attack adds {w['added_ade_m']:.2f} m of ADE (worst of {w['among']} "
                          f"exported, seed {w['seed']})", fontsize=9)

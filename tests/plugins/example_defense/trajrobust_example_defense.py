@@ -20,6 +20,9 @@ class GaussSmoothing(Defense):
 
     name = "gauss-smoothing"
     requires = ("original",)
+    # what the tables and cards show (logged with each run: a report needs no plugin installed)
+    label = "Gaussian Smo. (example)"
+    paper = {"title": "An example defense plugin for trajrobust", "url": "https://example.org/gauss-smoothing"}
 
     def __init__(self, sigma_frames: float = 1.0):
         self.sigma = float(sigma_frames)
