@@ -24,6 +24,8 @@ def test_every_docstring_citation_names_an_existing_section():
     have = {name: sections(ROOT / "docs" / name) for name in ("METHOD.md", "DATASETS.md")}
     cited, broken = 0, []
     for path in python_files():
+        if path.name == "test_docs.py":  # this file names the docs to check them
+            continue
         text = path.read_text()
         assert not re.search(r"(?<![/\w])(METHOD|DATASETS)\.md", text), f"{path}: cites a spec file outside docs/"
         for m in re.finditer(r"docs/(METHOD|DATASETS)\.md §(\d+(?:\.\d+)?)(?: and §(\d+(?:\.\d+)?))?", text):

@@ -266,7 +266,7 @@ def _export(tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda m: [], "a manifest is a JSON object, not list"),  # each was a traceback
+    (lambda m: [], "a manifest must be a JSON object, not list"),  # each was a traceback
     (lambda m: {**m, "files": list(m["files"])}, "'files' must map names to strings"),
     (lambda m: {**m, "records": {"r": 3}}, "'records' must map names to strings"),
     (lambda m: {**m, "files": {**m["files"], "../../etc/passwd": "0" * 64}}, "is not a file name of this folder"),

@@ -22,7 +22,9 @@ RECORD_COLUMNS = ("run_id", "scenario_id", "attack")
 def read_json(path: Path, kind: type, what: str) -> Any:
     """``path``'s JSON, which must be a ``kind`` (dict or list); one line naming the file otherwise."""
     try:
-        obj = json.loads(path.read_text())
+        obj = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not UTF-8 text") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
     except RecursionError:
@@ -86,7 +88,7 @@ def check_matrix_runs(runs: list[Any], path: Path) -> None:
     for i, m in enumerate(runs):
         if not isinstance(m, dict):
             raise ValueError(f"{path}: entry {i} must be an object, not {type(m).__name__}")
-        for key in ("wall_seconds", "cells_wall_seconds"):
+        for key in ["wall_seconds", "cells_wall_seconds"] + sorted(k for k in m if str(k).startswith("v1/")):
             v = m.get(key)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v)):
                 raise ValueError(f"{path}: entry {i}: {key} must be a finite number, got {v!r:.60}")

@@ -103,12 +103,7 @@ class ExportSource:
         mpath = self.folder / MANIFEST
         if not mpath.is_file():
             raise FileNotFoundError(f"{mpath}: no run export here (write one with bench tables --export-runs)")
-        try:
-            self.manifest = json.loads(mpath.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{mpath}: not JSON ({exc.msg} at line {exc.lineno})") from None
-        if not isinstance(self.manifest, dict):
-            raise ValueError(f"{mpath}: a manifest is a JSON object, not {type(self.manifest).__name__}")
+        self.manifest = read_json(mpath, dict, "a manifest")
         if self.manifest.get("format") != FORMAT:
             raise ValueError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
         for key in ("files", "records"):
