@@ -209,7 +209,7 @@ def test_add_replace_without_a_picture_removes_the_old_one_and_two_adds_at_once_
     import json
     import threading
 
-    from trajrobust.tracking.leaderboard import add_entries
+    from trajrobust.tracking.admission import add_entries
     from trajrobust.tracking.site import card_paths
 
     folder = _smoke_cards(tmp_path)

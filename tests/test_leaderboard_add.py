@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from trajrobust.tracking.leaderboard import add_entries
+from trajrobust.tracking.admission import add_entries
 from trajrobust.tracking.site import card_paths
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -173,7 +173,7 @@ def _add(args: argparse.Namespace, data: Any, entries: list[dict[str, Any]]) -> 
     """``bench leaderboard --add``: the named defenses' cards (and pictures) into ``--cards``."""
     import tempfile
 
-    from trajrobust.tracking.leaderboard import add_entries
+    from trajrobust.tracking.admission import add_entries
     from trajrobust.tracking.worst_scenario import figure_path, write_worst_figures
 
     if args.cards is None:
