@@ -77,7 +77,8 @@ class FileDataset(Dataset):
 
     def fingerprint(self, split: str, opts: DatasetOptions) -> dict[str, Any]:
         root = self.root_of(opts)
-        fp: dict[str, Any] = {"adapter": self.name, "version": self.version, "root": str(root.resolve()),
+        # no root path: the same files in another folder (a user's download, a copy) are the same data
+        fp: dict[str, Any] = {"adapter": self.name, "version": self.version,
                               split: fingerprint_files(self.split_files(root, split), root)}
         if split != self.train_split:  # the limits come from the training split
             fp[self.train_split] = fingerprint_files(self.split_files(root, self.train_split), root)

@@ -186,3 +186,25 @@ def test_skip_mode_and_stride_option(tmp_path):
     assert [Path(x["file"]).name for x in s.report["skipped_files"]] == [bad.name]
     with pytest.raises(ValueError, match="window_stride"):
         load_split("apolloscape", "train", opts(root, tmp_path, extra={"window_stride": 0}))
+
+
+def test_a_copy_elsewhere_with_new_times_has_the_same_dataset_key(tmp_path, monkeypatch):
+    """Issue 28: the adapter's fingerprint once held the root's path (and before that the files'
+    mtimes), so a user's download, or the release provisioned again, got other run keys."""
+    import os
+
+    from trajrobust.datasets.cache import split_cache_key
+
+    monkeypatch.setenv("TRAJROBUST_HASH_CACHE", str(tmp_path / "memo"))
+    a = tmp_path / "download" / "apollo"
+    for split in ("train", "val", "test"):
+        fx.write_apollo_txt(a / "prediction_train" / name_in(split), fx.apollo_rows(np.random.default_rng(3)))
+    b = tmp_path / "elsewhere" / "copy"
+    shutil.copytree(a, b, copy_function=shutil.copy)
+    for p in (b / "prediction_train").iterdir():
+        os.utime(p, ns=(10**18, 10**18))  # other modification times
+    keys = lambda root: {s: split_cache_key("apolloscape", s, opts(root, tmp_path)) for s in ("train", "val", "test")}  # noqa: E731
+    assert keys(b) == keys(a)
+    (b / "prediction_train" / name_in("val")).write_bytes(b"0 1 1 0.0 0.0 0 4 2 1.5 0.0\r\n")
+    changed = keys(b)
+    assert changed["val"] != keys(a)["val"] and changed["train"] == keys(a)["train"]
