@@ -151,7 +151,7 @@ class Defense(ABC):
 
     @classmethod
     def facts(cls) -> dict[str, Any]:
-        """The facts above as the JSON a run logs (``trajrobust.tracking.facts`` reads them back)."""
+        """The facts above as the JSON a run logs (``trajrobust.store.facts`` reads them back)."""
         return {"label": cls.label or cls.name, "paper": dict(cls.paper) if cls.paper else None,
                 "uses_labels": bool(cls.uses_labels), "uses_train_attack": bool(cls.uses_train_attack),
                 "starts_from": list(cls.requires), "paper_order": cls.paper_order, "in_table2": bool(cls.in_table2),

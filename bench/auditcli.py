@@ -25,7 +25,7 @@ def cmd_audit(args: argparse.Namespace) -> int:
     from trajrobust.cli import run_config_from_args
     from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
     from trajrobust.runner import Runner
-    from trajrobust.tracking import matrix as M
+    from trajrobust import matrix as M
 
     DATASETS.entry(args.dataset)
     defenses = M.parse_list(args.defense, M.PAPER_DEFENSES, "defense", DEFENSES.names())
@@ -88,7 +88,7 @@ def _audit_one(runner: Any, args: argparse.Namespace, settings: Any, defense_nam
         print(f"wrote {path}")
     print(render_markdown(result, label))
     if not args.no_track:
-        from trajrobust.tracking import store
+        from trajrobust import store
 
         params = {"dataset": args.dataset, "preset": store.preset_label(args.preset, list(args.overrides)),
                   "seed": str(cfg.seed), "defense": defense_name, "train_attack": train_attack, "model": cfg.model,

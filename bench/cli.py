@@ -106,7 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     store = None
     if not args.no_track:
         try:
-            from trajrobust.tracking import store
+            from trajrobust import store
         except ImportError:  # mlflow not installed: the run is only printed
             store = None
     # the run is created before the work, so MLflow shows its real start time and duration
@@ -170,7 +170,7 @@ def format_replay(replayed: dict[str, dict[str, float]], result: Any) -> str:
     """The transfer table: per replayed attack its own metric benign / replayed, beside this model's
     own white-box attack where the run tested it."""
     from trajrobust.settings import split_scoped
-    from trajrobust.tracking.schema import TABLE_METRIC
+    from trajrobust.store.schema import TABLE_METRIC
 
     rows = []
     for name, a in replayed.items():
@@ -274,7 +274,7 @@ def _add_optional(sub, perf) -> None:
         datacli.add_data_parser(sub)
         datacli.add_perf_data_parser(perf)
     try:
-        from trajrobust.tracking import cli as tracking_cli
+        from trajrobust import resultscli as tracking_cli
     except ImportError:
         tracking_cli = None
     if tracking_cli is not None:

@@ -18,11 +18,18 @@ from typing import Any, Callable, ClassVar
 import numpy as np
 
 from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet
+from trajrobust.datasets.fingerprint import fingerprint_files
 from trajrobust.datasets.limits import PhysicalLimits, limits_from_tracks
-from trajrobust.datasets.raw import (FileResult, ParseOutcome, fingerprint_files, limits_cached, parse_files,
-                                     print_summary, report_of, require_root)
-from trajrobust.datasets.sampling import (SAMPLING_RULE, files_covered, keyed_order, sampling_key,
-                                          stratified_indices)
+from trajrobust.datasets.raw import (
+    FileResult,
+    ParseOutcome,
+    limits_cached,
+    parse_files,
+    print_summary,
+    report_of,
+    require_root,
+)
+from trajrobust.datasets.sampling import SAMPLING_RULE, files_covered, keyed_order, sampling_key, stratified_indices
 from trajrobust.datasets.scenario import cv_ade_of
 
 

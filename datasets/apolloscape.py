@@ -35,10 +35,10 @@ import numpy as np
 
 from trajrobust.datasets.adapter import FileDataset
 from trajrobust.datasets.base import DatasetOptions, register_dataset
+from trajrobust.datasets.checks import first_duplicate, plausible_or_error, text_or_error
 from trajrobust.datasets.labels import headway_label, lateral_label
 from trajrobust.datasets.limits import PhysicalLimits
-from trajrobust.datasets.raw import (DatasetFormatError, FileResult, first_duplicate, list_files, parse_number,
-                                     plausible_or_error, row_to_line, text_or_error)
+from trajrobust.datasets.raw import DatasetFormatError, FileResult, list_files, parse_number, row_to_line
 from trajrobust.datasets.scenario import Scenario
 
 DT_S = 0.5

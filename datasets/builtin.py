@@ -1,4 +1,8 @@
 """Imports the built-in datasets so their decorators register them."""
 
-from trajrobust.datasets import synthetic  # noqa: F401
-from trajrobust.datasets import argoverse1, argoverse2, apolloscape  # noqa: F401
+from trajrobust.datasets import (  # noqa: F401
+    apolloscape,
+    argoverse1,
+    argoverse2,
+    synthetic,  # noqa: F401
+)

@@ -15,7 +15,6 @@ Nothing here imports torch, so the worker processes stay light.
 from __future__ import annotations
 
 import gc
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -24,7 +23,7 @@ from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -73,67 +72,6 @@ def list_files(folder: Path, pattern: str) -> list[Path]:
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.glob(pattern) if p.is_file())
-
-
-#: the version of the fingerprint's rule (part of every digest: a new rule never matches an old key)
-FINGERPRINT_RULE = "content-sha256/1"
-
-
-def hash_cache_dir() -> Path | None:
-    """Where :func:`file_sha256` remembers a file's content hash by (path, size, mtime, inode):
-    ``$TRAJROBUST_HASH_CACHE``, else ``$XDG_CACHE_HOME/trajrobust/sha256`` (``~/.cache``); ``off``
-    turns the memo off (every fingerprint reads every file)."""
-    env = os.environ.get("TRAJROBUST_HASH_CACHE")
-    if env == "off":
-        return None
-    if env:
-        return Path(env)
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "trajrobust" / "sha256"
-
-
-def file_sha256(path: Path, st: os.stat_result) -> str:
-    """SHA-256 of the file's bytes, remembered under its (absolute path, size, mtime, inode): a rerun
-    reads no file it has hashed, and any change to a file's size or time hashes it again."""
-    memo_dir = hash_cache_dir()
-    stamp = f"{path.resolve()}\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ino}".encode()
-    memo = memo_dir / hashlib.sha256(stamp).hexdigest() if memo_dir is not None else None
-    if memo is not None:
-        try:
-            known = memo.read_text().strip()
-            if len(known) == 64 and all(c in "0123456789abcdef" for c in known):
-                return known
-        except OSError:
-            pass
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    digest = h.hexdigest()
-    if memo is not None:
-        try:
-            memo_dir.mkdir(parents=True, exist_ok=True)
-            tmp = memo.with_name(f".{memo.name}.{os.getpid()}.tmp")
-            tmp.write_text(digest)
-            os.replace(tmp, memo)  # a memo is whole or absent; a lost one is only hashed again
-        except OSError:
-            pass  # a read-only home: fingerprints still work, they read the files again
-    return digest
-
-
-def fingerprint_files(files: Iterable[Path], base: Path) -> dict[str, Any]:
-    """Digest of (relative name, size, content SHA-256) of each file: the same files give the same
-    digest in any folder, on any machine and after a copy that changes their times, and any change
-    to a file's bytes changes it (content hashes are remembered: :func:`file_sha256`)."""
-    h = hashlib.sha256(f"{FINGERPRINT_RULE}\n".encode())
-    n = 0
-    for p in files:
-        try:
-            st = p.stat()
-            h.update(f"{p.relative_to(base).as_posix()}\0{st.st_size}\0{file_sha256(p, st)}\n".encode())
-        except FileNotFoundError:  # e.g. a scenario folder without its parquet: parse reports it
-            h.update(f"{p.relative_to(base).as_posix()}\0missing\n".encode())
-        n += 1
-    return {"files": n, "sha256": h.hexdigest()}
 
 
 def row_to_line(path: Path, row_index: int, header_lines: int = 0) -> int:
@@ -382,78 +320,3 @@ def limits_cached(cache_dir: Path, dataset: str, key: dict[str, Any], compute: C
     limits = compute()
     atomic_write_json(path, limits.to_json())
     return limits
-
-
-def finite_or_error(values: np.ndarray, path: Path, column: str, row_of: Callable[[int], int | None],
-                    row_kind: str = "line") -> None:
-    """Raise a DatasetFormatError at the first NaN or inf in ``values``."""
-    bad = ~np.isfinite(values)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise DatasetFormatError(path, row_of(i),
-                                 f"column {column} is {float(values[i])!r} (NaN or inf is not allowed)",
-                                 kind="NaN or inf", row_kind=row_kind)
-
-
-def text_or_error(path: Path, data: bytes, what: str) -> None:
-    """Raise a DatasetFormatError for an empty file or one that is not text (a NUL byte or invalid
-    UTF-8 in its first 64 KiB), saying so instead of quoting its bytes as a header."""
-    if not data:
-        raise DatasetFormatError(path, None, f"empty file (0 bytes), expected {what}", kind="empty file")
-    head = data[:65536]
-    nul = head.find(b"\x00")
-    try:
-        head.decode("utf-8-sig")
-        bad = nul
-    except UnicodeDecodeError as exc:
-        bad = exc.start if nul < 0 else min(nul, exc.start)
-        if len(head) == 65536 and exc.start >= len(head) - 3:  # a character cut by the 64 KiB window
-            bad = nul
-    if bad >= 0:
-        raise DatasetFormatError(path, None, f"binary content at byte {bad}: not {what}", kind="not text")
-
-
-#: plausibility bounds of raw positions (ours): beyond them a value is corrupt, not a vehicle. City
-#: frames and UTM stay well inside 1e7 m; 1000 m/s between consecutive samples of one track is far
-#: above any tracker glitch (an identity swap jumps tens of metres) and below a corrupt jump of km.
-MAX_COORD_M = 1e7
-MAX_SPEED_MPS = 1000.0
-
-
-def plausible_or_error(xy: np.ndarray, track: np.ndarray, time_s: np.ndarray, path: Path,
-                       row_of: Callable[[int], int | None], row_kind: str = "line") -> None:
-    """Raise a DatasetFormatError at the first position beyond :data:`MAX_COORD_M` or the first
-    sample that moves its track faster than :data:`MAX_SPEED_MPS` from its previous sample (rows
-    in any order; ``time_s`` the sample times). Such values would make the physical limits, and so
-    the attack's budget, absurd or infinite."""
-    if not len(xy):
-        return
-    far = np.abs(xy).max(axis=1) > MAX_COORD_M
-    if far.any():
-        i = int(np.argmax(far))
-        raise DatasetFormatError(path, row_of(i), f"position ({xy[i, 0]:.6g}, {xy[i, 1]:.6g}) is implausible "
-                                 f"(|x|, |y| at most {MAX_COORD_M:g} m)", kind="implausible value", row_kind=row_kind)
-    order = np.lexsort((time_s, track))
-    same = track[order][1:] == track[order][:-1]
-    dt = np.diff(time_s[order])
-    dist = np.linalg.norm(np.diff(xy[order], axis=0), axis=1)
-    fast = same & (dt > 0) & (dist > MAX_SPEED_MPS * dt)
-    if fast.any():
-        k = int(np.argmax(fast))
-        i, prev = int(order[k + 1]), int(order[k])
-        raise DatasetFormatError(path, row_of(i), f"the track moves {dist[k]:.4g} m in {dt[k]:.3g} s from "
-                                 f"{row_kind} {row_of(prev)} (over {MAX_SPEED_MPS:g} m/s: corrupt data)",
-                                 kind="implausible value", row_kind=row_kind)
-
-
-def first_duplicate(keys: np.ndarray) -> tuple[int, int] | None:
-    """Indices (first, second) of the first repeated key in ``keys`` (by position of the repeat)."""
-    order = np.argsort(keys, kind="stable")
-    sk = keys[order]
-    dup = np.nonzero(sk[1:] == sk[:-1])[0]
-    if dup.size == 0:
-        return None
-    # among all repeats, report the one whose second occurrence comes first in the file
-    seconds = order[dup + 1]
-    j = int(np.argmin(seconds))
-    return int(order[dup[j]]), int(seconds[j])

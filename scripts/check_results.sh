@@ -23,7 +23,7 @@ if [ ! -f "results/$name/runs/manifest.json" ]; then
   exit 1
 fi
 bench tables --from "results/$name/runs" --out "$tmp/rebuilt" --preset "$preset" > /dev/null
-python3 -m trajrobust.tracking.compare "results/$name" "$tmp/rebuilt" --exact
+python3 -m trajrobust.report.compare "results/$name" "$tmp/rebuilt" --exact
 if [ "$regenerate" = "--regenerate" ]; then
   export TRAJROBUST_CACHE="$tmp/cache" MLFLOW_TRACKING_URI="sqlite:///$tmp/mlflow.db"
   if [ "$dataset" != synthetic ]; then
@@ -33,5 +33,5 @@ if [ "$regenerate" = "--regenerate" ]; then
   bench matrix --dataset synthetic --preset "$preset" --quiet
   # the cells of a working tree with uncommitted changes are allowed here: only numbers are compared
   bench tables --out "$tmp/out" --dataset synthetic --preset "$preset" --allow-dirty > /dev/null
-  python3 -m trajrobust.tracking.compare "results/$name" "$tmp/out" --tol 1e-3
+  python3 -m trajrobust.report.compare "results/$name" "$tmp/out" --tol 1e-3
 fi

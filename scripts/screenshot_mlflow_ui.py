@@ -21,8 +21,8 @@ import time
 import urllib.request
 from pathlib import Path
 
-from trajrobust.tracking import schema as S
-from trajrobust.tracking import store
+from trajrobust.store import schema as S
+from trajrobust import store
 
 
 def _free_port() -> int:

@@ -30,7 +30,7 @@ from trajrobust.evaluate import evaluate_attack
 from trajrobust.io import atomic_write_bytes, atomic_write_text
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.runner import Runner, RunConfig
-from trajrobust.tracking.schema import TABLE_METRIC
+from trajrobust.store.schema import TABLE_METRIC
 
 ATTACKS = ("ade", "lateral", "longitudinal")
 

@@ -24,8 +24,8 @@ from trajrobust.predictor import DefendedPredictor
 from trajrobust.registry import ATTACKS
 from trajrobust.replay import replay_attack
 from trajrobust.runner import PAPER_ATTACKS, RunConfig, Runner
-from trajrobust.tracking.schema import TABLE_METRIC
-from trajrobust.tracking.tables import MODEL_NAMES
+from trajrobust.store.schema import TABLE_METRIC
+from trajrobust.report.data import MODEL_NAMES
 
 
 def main() -> None:

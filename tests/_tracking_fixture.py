@@ -79,7 +79,7 @@ def fresh_store(directory) -> str:
     import tempfile
     from pathlib import Path
 
-    from trajrobust.tracking import store
+    from trajrobust import store
 
     if not _TEMPLATE:
         tmpl = Path(tempfile.mkdtemp(prefix="trajrobust-mlflow-template-")) / "mlflow.db"

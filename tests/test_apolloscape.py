@@ -16,7 +16,7 @@ import fixtures_real as fx  # noqa: E402
 from trajrobust.api import DatasetOptions  # noqa: E402
 from trajrobust.datasets import apolloscape as ap  # noqa: E402
 from trajrobust.datasets.cache import load_split  # noqa: E402
-from trajrobust.datasets.raw import DatasetFormatError  # noqa: E402
+from trajrobust.datasets.raw import DatasetFormatError
 
 SAMPLE = Path("/work/shared/samples/apolloscape_result_9049_4_frame.txt")
 if not SAMPLE.exists():

@@ -17,8 +17,9 @@ import fixtures_real as fx  # noqa: E402
 
 from trajrobust.api import DatasetOptions  # noqa: E402
 from trajrobust.datasets import argoverse1 as a1  # noqa: E402
+from trajrobust.datasets import argoverse1_map as a1map  # noqa: E402
 from trajrobust.datasets.cache import load_split  # noqa: E402
-from trajrobust.datasets.raw import DatasetFormatError  # noqa: E402
+from trajrobust.datasets.raw import DatasetFormatError
 
 SAMPLE = Path("/work/shared/samples/argoverse1_34586.csv")
 if not SAMPLE.exists():  # the samples folder beside the repository
@@ -240,7 +241,7 @@ def test_bad_vector_map_names_file_and_line(tmp_path):
     lines = xml.read_text().splitlines()
     lines[3] = '  <node id="2" x="1.0" y= />'  # line 4: an attribute without a value
     xml.write_text("\n".join(lines))
-    a1._MAPS.clear()
+    a1map._MAPS.clear()
     with pytest.raises(DatasetFormatError) as ei:
         load_split("argoverse1", "train", opts(root, tmp_path))
     assert xml.name in str(ei.value) and "not valid XML" in str(ei.value) and ei.value.row == 4

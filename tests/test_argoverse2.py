@@ -16,9 +16,10 @@ import fixtures_real as fx  # noqa: E402
 
 from trajrobust.api import DatasetOptions  # noqa: E402
 from trajrobust.datasets import argoverse2 as a2  # noqa: E402
+from trajrobust.datasets import argoverse2_map as a2map  # noqa: E402
 from trajrobust.datasets.cache import load_split  # noqa: E402
 from trajrobust.datasets.lanegraph import TIE_M2, _side_edges, build_lane_graph, midline, midlines  # noqa: E402
-from trajrobust.datasets.raw import DatasetFormatError  # noqa: E402
+from trajrobust.datasets.raw import DatasetFormatError
 from trajrobust.datasets.scenario import dilate_edges  # noqa: E402
 
 SMALL = dict(num_tracks=16, num_roads=2, segments=3, points=(6, 9))
@@ -72,7 +73,7 @@ def test_lane_graph_centerline_midline_links(tmp_path):
     sc = fx.write_av2_scenario(tmp_path / "av2" / "train", rng, centerline=set(), **SMALL)  # lanes listed below
     with_cl = {ln.lane_id for ln in sc.lanes[::2]}
     fx.write_av2_map(sc.map_json, sc.lanes, centerline=with_cl)
-    graph, info = a2.read_map(sc.map_json, num_scales=3)
+    graph, info = a2map.read_map(sc.map_json, num_scales=3)
     assert info == {"lanes": len(sc.lanes), "lanes_with_centerline": len(with_cl)}
     nodes = lane_nodes(sc.lanes)
     assert graph.num_nodes == sum(len(v) for v in nodes.values()) and graph.num_scales == 3
@@ -187,7 +188,7 @@ def test_turn_from_curvature_and_intersection(tmp_path):
     lanes[2].is_intersection = True
     path = tmp_path / "map.json"
     fx.write_av2_map(path, lanes)
-    g, _ = a2.read_map(path, 1)
+    g, _ = a2map.read_map(path, 1)
     per_lane = np.repeat(np.arange(3), [len(ln.centerline) - 1 for ln in lanes])
     np.testing.assert_array_equal(g.turn[per_lane == 0], [[1, 0]] * 11)
     np.testing.assert_array_equal(g.turn[per_lane == 1], [[0, 1]] * 11)
@@ -291,7 +292,7 @@ def test_bad_map_json_and_missing_files(tmp_path):
             a2.parse_checked(sc.parquet, a2.Context(root, True, True, 2))
         assert problem in str(ei.value) and sc.scenario_id in str(ei.value)
     with pytest.raises(DatasetFormatError) as ei:
-        a2.read_map(a.map_json, 2)
+        a2map.read_map(a.map_json, 2)
     assert ei.value.row == 2  # the JSON error's line
 
 
@@ -310,7 +311,7 @@ def test_bad_lane_segment_names_map_lane_and_problem(tmp_path, centerline, edit,
     edit(seg)
     sc.map_json.write_text(json.dumps(doc))
     with pytest.raises(DatasetFormatError) as ei:
-        a2.read_map(sc.map_json, 2)
+        a2map.read_map(sc.map_json, 2)
     msg = str(ei.value)
     assert sc.map_json.name in msg and f"lane segment {lane_id}" in msg and problem in msg, msg
 
@@ -395,7 +396,7 @@ def test_a_map_without_lanes_is_an_error_not_a_map(tmp_path):
     (sc,) = fx.write_av2_root(root, "train", 1, seed=12, **SMALL)
     sc.map_json.write_text('{"lane_segments": {}, "drivable_areas": {}, "pedestrian_crossings": {}}')
     with pytest.raises(DatasetFormatError, match="the map has no lane segments"):
-        a2.read_map(sc.map_json, 2)
+        a2map.read_map(sc.map_json, 2)
 
 
 def test_a_scenario_folder_without_its_parquet_is_skipped_and_reported_under_skip(tmp_path):

@@ -160,7 +160,7 @@ def smoke_store(tmp_path_factory):
 
 
 def test_bench_audit_smoke_writes_its_files_and_an_mlflow_run(smoke_store):
-    from trajrobust.tracking.store import load_audits
+    from trajrobust.store import load_audits
 
     tmp, uri = smoke_store
     doc = json.loads((tmp / "audit" / "audit.json").read_text())
@@ -175,14 +175,14 @@ def test_bench_audit_smoke_writes_its_files_and_an_mlflow_run(smoke_store):
 
 
 def test_tables_rank_by_the_audit_and_its_pgd_member_is_the_matrix_attack(smoke_store, tmp_path):
-    from trajrobust.tracking import schema as S
-    from trajrobust.tracking import tables as T
-    from trajrobust.tracking.source import ExportSource
-    from trajrobust.tracking.store import load_cells
+    from trajrobust.store import schema as S
+    from trajrobust.report import data as RD, load as RL, paper as RP, tables as T, writers as RW  # noqa: F401
+    from trajrobust.store.source import ExportSource
+    from trajrobust.store import load_cells
 
     _, uri = smoke_store
     out = tmp_path / "tables"
-    T.write_all(out, tracking_uri=uri, preset="smoke", bootstrap=50, allow_dirty=True, export_runs=True)
+    RW.write_all(out, tracking_uri=uri, preset="smoke", bootstrap=50, allow_dirty=True, export_runs=True)
     card = json.loads((out / "leaderboard" / "synthetic" / "smoke" / "original.json").read_text())
     assert card["ranked_by"].startswith("audit worst case") and card["rank"] == 1
     assert card["audit"]["worst_case_robust_error"] >= card["robust_error"]["mean"] - 1e-6  # never below one member
@@ -195,7 +195,7 @@ def test_tables_rank_by_the_audit_and_its_pgd_member_is_the_matrix_attack(smoke_
     assert pgd["attacked"] == pytest.approx(float(cell[S.attack_metric("lateral", "lateral")]), abs=1e-9)
     # the committed export carries the audits: tables rebuilt from it are the same
     again = tmp_path / "again"
-    T.write_all(again, source=ExportSource(out / "runs"), preset="smoke", bootstrap=50, allow_dirty=True)
+    RW.write_all(again, source=ExportSource(out / "runs"), preset="smoke", bootstrap=50, allow_dirty=True)
     stamp = re.compile(r"generated \S+")  # the provenance line's time stamp
     assert stamp.sub("", (again / "table_audit.md").read_text()) == stamp.sub("", table)
 

@@ -107,7 +107,7 @@ def test_a_same_size_bit_flip_is_caught_by_the_recorded_sha256(tmp_path):
 def test_a_run_with_non_finite_benign_results_is_failed_not_finished(tmp_path, monkeypatch, capsys):
     from trajrobust import runner as R
     from trajrobust.cli import main
-    from trajrobust.tracking import store
+    from trajrobust import store
 
     real = R.evaluate_benign
 

@@ -19,7 +19,7 @@ import fixtures_real as fx  # noqa: E402
 from trajrobust.api import DatasetOptions  # noqa: E402
 from trajrobust.datasets import raw  # noqa: E402
 from trajrobust.datasets.cache import load_split  # noqa: E402
-from trajrobust.datasets.raw import DatasetFormatError, FileResult, parse_files  # noqa: E402
+from trajrobust.datasets.raw import DatasetFormatError, FileResult, parse_files
 
 SMALL = dict(num_tracks=12, num_roads=2, segments=2, points=(5, 7))
 
@@ -196,7 +196,7 @@ def test_the_fingerprint_reads_contents_not_times_or_folders(tmp_path, monkeypat
     download never matched a card and a re-provisioned dataset retrained every model."""
     import shutil
 
-    from trajrobust.datasets import raw
+    from trajrobust.datasets import fingerprint
 
     monkeypatch.setenv("TRAJROBUST_HASH_CACHE", str(tmp_path / "memo"))
     a = tmp_path / "a"
@@ -204,17 +204,17 @@ def test_the_fingerprint_reads_contents_not_times_or_folders(tmp_path, monkeypat
     for i in range(3):
         (a / "d" / f"{i}.txt").write_text(f"row {i}\n")
     files = lambda root: sorted((root / "d").glob("*.txt"))  # noqa: E731
-    first = raw.fingerprint_files(files(a), a)
+    first = fingerprint.fingerprint_files(files(a), a)
     b = tmp_path / "b"
     shutil.copytree(a, b, copy_function=shutil.copy)  # new times, new folder
-    assert raw.fingerprint_files(files(b), b) == first
+    assert fingerprint.fingerprint_files(files(b), b) == first
     # a rerun reads no file: the memo answers (made unreadable: a read would fail)
     reads = []
     real_open = open
     monkeypatch.setattr("builtins.open", lambda *x, **k: reads.append(x[0]) or real_open(*x, **k))
-    assert raw.fingerprint_files(files(b), b) == first and not [r for r in reads if str(r).endswith(".txt")]
+    assert fingerprint.fingerprint_files(files(b), b) == first and not [r for r in reads if str(r).endswith(".txt")]
     monkeypatch.setattr("builtins.open", real_open)
     (b / "d" / "1.txt").write_text("row X\n")  # same size, other bytes
-    assert raw.fingerprint_files(files(b), b) != first
+    assert fingerprint.fingerprint_files(files(b), b) != first
     monkeypatch.setenv("TRAJROBUST_HASH_CACHE", "off")
-    assert raw.fingerprint_files(files(a), a) == first
+    assert fingerprint.fingerprint_files(files(a), a) == first

@@ -45,3 +45,23 @@ def test_the_readme_lists_every_option_of_our_choices():
     assert len(options) >= 10
     missing = sorted(o for o in options if o + "=" not in deviations and o not in deviations)
     assert not missing, f"README's deviations lack: {missing}"
+
+
+def test_the_folder_map_in_method_md_matches_the_installed_packages():
+    """docs/METHOD.md's table of folders and import names is the map of the pipeline; every package
+    pyproject installs is in it, and nothing in it is gone (issue 27)."""
+    import re
+    import tomllib
+
+    packages = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    method = (ROOT / "docs" / "METHOD.md").read_text()
+    rows = re.findall(r"^\| `([^`]+)/` \(`(trajrobust[a-z_.]*)`\) \|", method, flags=re.M)
+    documented = {name for _, name in rows}
+    # subpackages of a documented folder (trajrobust.datasets.synthetic) are part of its row
+    missing = {p for p in packages if p not in documented and not any(p.startswith(d + ".") and d != "trajrobust"
+                                                                      for d in documented)}
+    assert not missing, f"packages missing from docs/METHOD.md's folder table: {sorted(missing)}"
+    gone = documented - packages
+    assert not gone, f"docs/METHOD.md's folder table names packages that are not installed: {sorted(gone)}"
+    for folder, _ in rows:
+        assert (ROOT / folder).is_dir(), f"docs/METHOD.md's folder table: {folder}/ does not exist"

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from trajrobust.registry import DEFENSES
-from trajrobust.tracking.facts import FACTS_COLUMN, Facts, facts_from_runs
+from trajrobust.store.facts import FACTS_COLUMN, Facts, facts_from_runs
 
 
 def runs(*rows: tuple[str, str, int]) -> pd.DataFrame:

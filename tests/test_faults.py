@@ -21,7 +21,7 @@ import fixtures_real as fx  # noqa: E402
 from trajrobust.datasets import apolloscape as ap  # noqa: E402
 from trajrobust.datasets import argoverse1 as a1  # noqa: E402
 from trajrobust.datasets import argoverse2 as a2  # noqa: E402
-from trajrobust.datasets.raw import DatasetFormatError  # noqa: E402
+from trajrobust.datasets.raw import DatasetFormatError
 
 EXAMPLES = int(os.environ.get("TRAJROBUST_FUZZ_EXAMPLES", "60"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,

@@ -18,8 +18,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_faults import EDITS, FUZZ, corrupt  # noqa: E402
 
 from trajrobust.replay import load_replay  # noqa: E402
-from trajrobust.tracking.cards import read_card  # noqa: E402
-from trajrobust.tracking.source import ExportSource  # noqa: E402
+from trajrobust.report.cards import read_card  # noqa: E402
+from trajrobust.store.source import ExportSource  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "results" / "smoke"

@@ -66,7 +66,7 @@ import os  # noqa: E402
 import shutil  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from trajrobust.tracking.site import load_cards  # noqa: E402
+from trajrobust.report.site import load_cards  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -256,7 +256,7 @@ def test_a_bad_replay_folder_fails_before_any_training(tmp_path, monkeypatch, ca
 
 # -- a run export's manifest and arrays are checked on open ---------------------------------------
 
-from trajrobust.tracking.source import ExportSource  # noqa: E402
+from trajrobust.store.source import ExportSource  # noqa: E402
 
 
 def _export(tmp_path: Path) -> Path:
@@ -577,7 +577,7 @@ def test_an_exports_arrays_of_the_wrong_shape_or_a_planted_link_are_refused(tmp_
 
 
 def test_a_card_nested_two_hundred_thousand_deep_is_one_line(tmp_path):
-    from trajrobust.tracking.cards import read_card
+    from trajrobust.report.cards import read_card
 
     path = tmp_path / "deep.json"
     path.write_text("[" * 200_000 + "]" * 200_000)

@@ -171,7 +171,7 @@ def _smoke_cards(tmp_path: Path) -> Path:
 
 @pytest.mark.skipif(not (SMOKE / "leaderboard").is_dir(), reason="needs the committed smoke cards")
 def test_the_site_reads_no_card_through_a_symlinked_folder(tmp_path):
-    from trajrobust.tracking.site import card_paths
+    from trajrobust.report.site import card_paths
 
     outside = _smoke_cards(tmp_path / "elsewhere")
     cards = tmp_path / "cards"
@@ -185,7 +185,7 @@ def test_the_site_reads_no_card_through_a_symlinked_folder(tmp_path):
 def test_the_site_refuses_hand_edited_ranks_and_labels_overridden_fixtures(tmp_path):
     import json
 
-    from trajrobust.tracking.site import card_paths, check_groups, is_fixture, load_cards, publishable
+    from trajrobust.report.site import card_paths, check_groups, is_fixture, load_cards, publishable
 
     folder = _smoke_cards(tmp_path)
     paths = card_paths(folder)
@@ -209,8 +209,8 @@ def test_add_replace_without_a_picture_removes_the_old_one_and_two_adds_at_once_
     import json
     import threading
 
-    from trajrobust.tracking.admission import add_entries
-    from trajrobust.tracking.site import card_paths
+    from trajrobust.report.admission import add_entries
+    from trajrobust.report.site import card_paths
 
     folder = _smoke_cards(tmp_path)
     cards = {p.stem: json.loads(p.read_text()) for p in card_paths(folder)}

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from trajrobust.tracking.admission import add_entries
-from trajrobust.tracking.site import card_paths
+from trajrobust.report.admission import add_entries
+from trajrobust.report.site import card_paths
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -91,7 +91,7 @@ def test_admission_names_what_differs(tmp_path, change, field):
 
 
 def test_audits_with_other_members_are_refused():
-    from trajrobust.tracking.leaderboard import incomparable
+    from trajrobust.report.cards import incomparable
 
     base = {"card": {"threat_model": {"eps_m": 1.0}}, "seeds": [0]}
     a = {**base, "audit": {"members": ["pgd", "sign", "spsa"]}}
@@ -161,7 +161,7 @@ def test_adding_a_defense_that_has_a_card_needs_replace(tmp_path):
 
 def test_another_dataset_version_split_size_predictor_code_or_audit_budget_is_not_comparable():
     """Round 3's red team admitted entries that differed in each of these (the cards did not say)."""
-    from trajrobust.tracking.cards import incomparable
+    from trajrobust.report.cards import incomparable
 
     base = {"card": {"threat_model": {"eps_m": 1.0},
                      "training": {"dataset": "synthetic", "dataset_version": {"test": "a"}, "train_scenarios": 2400},

@@ -18,8 +18,9 @@ import pytest
 import torch
 
 import _tracking_fixture
-from trajrobust.tracking import matrix as M
-from trajrobust.tracking import store
+from trajrobust import matrix as M
+from trajrobust import store
+from trajrobust.store import queries as store_queries
 
 TESTS = Path(__file__).resolve().parent
 DS = "tiny-tracking"
@@ -41,7 +42,7 @@ def cell_runs(uri: str) -> list:
     exps = store.experiments(uri)
     if DS not in exps:
         return []
-    return [r for r in store._search(uri, [exps[DS]], "tags.`trajrobust.kind` = 'cell'")]
+    return [r for r in store_queries._search(uri, [exps[DS]], "tags.`trajrobust.kind` = 'cell'")]
 
 
 def numbers(uri: str) -> dict[str, dict[str, float]]:
@@ -121,7 +122,7 @@ def test_rerun_reuses_and_a_failed_cell_runs_again(seq, capsys):
 
 HOLDER = """
 import sys, time
-from trajrobust.tracking.store import FileLock
+from trajrobust.store import FileLock
 lock = FileLock(sys.argv[1]); assert lock.acquire()
 print("held", flush=True)
 time.sleep(120)
@@ -265,7 +266,7 @@ def test_sigkill_mid_matrix_then_rerun_completes_without_duplicates(tmp_path):
     dead = c.get_run(killed_while)
     assert dead.info.status == "KILLED" and "trajrobust.dead" in dead.data.tags
     # the killed invocation is recorded as such; the rerun as finished, with its counts
-    mruns = store._search(store.resolve_uri(uri), [store.experiments(uri)[DS]], "tags.`trajrobust.kind` = 'matrix'")
+    mruns = store_queries._search(store.resolve_uri(uri), [store.experiments(uri)[DS]], "tags.`trajrobust.kind` = 'matrix'")
     assert sorted(r.info.status for r in mruns) == ["FINISHED", "KILLED"]
     fin = next(r for r in mruns if r.info.status == "FINISHED")
     assert fin.data.metrics["v1/run/cells_reused"] == len(before)
@@ -292,7 +293,7 @@ def test_the_mlflow_ui_sees_model_training_nested_cells_and_their_source(seq):
 
 
 def test_auto_executor_is_one_worker_per_threads_cores_on_a_cpu(monkeypatch):
-    from trajrobust.tracking.matrix import MatrixConfig, resolve_executor
+    from trajrobust.matrix import MatrixConfig, resolve_executor
 
     monkeypatch.setattr("os.cpu_count", lambda: 4)
     r = resolve_executor(MatrixConfig(), threads=1, n_tasks=10)
@@ -315,7 +316,7 @@ def test_two_smoke_matrices_started_together_on_a_fresh_store_and_cache_run_ever
     outs = [p.communicate(timeout=900)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], "\n---\n".join(o[-3000:] for o in outs)
     exp = store.experiments(store.resolve_uri(uri))["synthetic"]
-    runs = store._search(store.resolve_uri(uri), [exp], "tags.`trajrobust.kind` = 'cell'")
+    runs = store_queries._search(store.resolve_uri(uri), [exp], "tags.`trajrobust.kind` = 'cell'")
     finished = [r.data.tags["trajrobust.result_key"] for r in runs if r.info.status == "FINISHED"]
     mc = M.MatrixConfig(dataset="synthetic", defenses=list(M.ALL_DEFENSES), train_attacks=list(M.PAPER_TRAIN_ATTACKS),
                         test_attacks=["ade", "lateral", "longitudinal"], preset="smoke", seeds=[0],

@@ -137,8 +137,8 @@ def test_the_smoke_matrix_with_both_predictors_and_their_tables(tmp_path):
 
 def test_an_audit_counts_only_for_the_model_it_audited():
     """A Trajectron++ audit of a defense must never stand in for LaneGCN's entry of that defense."""
-    from trajrobust.tracking.source import ExportSource
-    from trajrobust.tracking.tables import load_report_data
+    from trajrobust.store.source import ExportSource
+    from trajrobust.report.load import load_report_data
 
     root = Path(__file__).resolve().parents[1] / "results" / "quick" / "runs"
 

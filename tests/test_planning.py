@@ -100,7 +100,7 @@ def test_the_default_rule_stays_out_of_run_keys_and_a_changed_rule_is_keyed_and_
 def test_a_run_records_and_logs_the_rates(tmp_path):
     from trajrobust.runner import RunConfig, Runner
     from trajrobust.runkey import run_key
-    from trajrobust.tracking import schema as S
+    from trajrobust.store import schema as S
 
     cfg = RunConfig(preset="smoke", defense="original", test_attacks=["lateral"], cache_dir=tmp_path, progress=False)
     runner = Runner(cfg)

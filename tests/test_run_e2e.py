@@ -100,7 +100,7 @@ def test_interrupted_training_resumes_from_its_last_epoch(tmp_path):
 
 
 def test_a_tracked_run_lasts_as_long_as_its_work(tmp_path, capsys):
-    from trajrobust.tracking import store
+    from trajrobust import store
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     rc = main(["run", "--preset", "smoke", "--test-attack", "ade", "--cache-dir", str(tmp_path / "c"), "--quiet",

@@ -11,10 +11,10 @@ import pytest
 import _tracking_fixture
 from test_tables import CELLS, fake_result
 from trajrobust.cli import main
-from trajrobust.tracking import store
-from trajrobust.tracking import tables as T
-from trajrobust.tracking.compare import compare_exact
-from trajrobust.tracking.source import ExportSource
+from trajrobust import store
+from trajrobust.report import data as RD, load as RL, paper as RP, tables as T, writers as RW  # noqa: F401
+from trajrobust.report.compare import compare_exact
+from trajrobust.store.source import ExportSource
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,7 @@ def smoke_store(tmp_path_factory):
 @pytest.fixture(scope="module")
 def published(smoke_store, tmp_path_factory):
     out = tmp_path_factory.mktemp("published")
-    T.write_all(out, tracking_uri=smoke_store, preset="smoke", bootstrap=100, allow_dirty=True, allow_mixed=True,
+    RW.write_all(out, tracking_uri=smoke_store, preset="smoke", bootstrap=100, allow_dirty=True, allow_mixed=True,
                 export_runs=True)
     return out
 
@@ -78,31 +78,31 @@ def test_two_configurations_of_one_cell_are_an_error_naming_the_difference(tmp_p
     b = replace(b, result_key="r-other", model_key="m-other", spec=replace(b.spec, label_fraction=0.5))
     run_a = store.log_run(a, tracking_uri=uri)
     store.log_run(b, tracking_uri=uri)
-    with pytest.raises(T.MixedConfigurationError, match=r"original/none/0: 2 configurations.*label_fraction"):
-        T.load_report_data(uri, preset="smoke")
-    data = T.load_report_data(uri, preset="smoke", where={"result_key": a.result_key})
+    with pytest.raises(RL.MixedConfigurationError, match=r"original/none/0: 2 configurations.*label_fraction"):
+        RL.load_report_data(uri, preset="smoke")
+    data = RL.load_report_data(uri, preset="smoke", where={"result_key": a.result_key})
     assert list(data.cells["run_id"]) == [run_a]
     # the same configuration tested on fewer attacks (another result key) merges, it is no conflict
     c = fake_result("original", "none", 0)
     store.log_run(replace(c, result_key="r-fewer-attacks"), tracking_uri=uri)
-    data = T.load_report_data(uri, preset="smoke", where={"model_key": a.model_key})
+    data = RL.load_report_data(uri, preset="smoke", where={"model_key": a.model_key})
     assert len(data.cells) == 1
     with pytest.raises(ValueError, match="no such logged parameter"):
-        T.load_report_data(uri, preset="smoke", where={"colour": "red"})
+        RL.load_report_data(uri, preset="smoke", where={"colour": "red"})
 
 
 def test_dirty_or_mixed_cells_are_refused_unless_allowed():
     prov = {"git_dirty": True, "commits": ["a" * 40], "tables_code": {"git_dirty": "false"}}
-    with pytest.raises(T.ProvenanceError, match="uncommitted code.*--allow-dirty"):
-        T.check_provenance(prov, allow_dirty=False, allow_mixed=False)
-    T.check_provenance(prov, allow_dirty=True, allow_mixed=False)
+    with pytest.raises(RW.ProvenanceError, match="uncommitted code.*--allow-dirty"):
+        RW.check_provenance(prov, allow_dirty=False, allow_mixed=False)
+    RW.check_provenance(prov, allow_dirty=True, allow_mixed=False)
     prov = {"git_dirty": False, "commits": ["a" * 40, "b" * 40], "tables_code": {"git_dirty": "false"}}
-    with pytest.raises(T.ProvenanceError, match="2 commits.*--allow-mixed"):
-        T.check_provenance(prov, allow_dirty=False, allow_mixed=False)
-    T.check_provenance(prov, allow_dirty=False, allow_mixed=True)
+    with pytest.raises(RW.ProvenanceError, match="2 commits.*--allow-mixed"):
+        RW.check_provenance(prov, allow_dirty=False, allow_mixed=False)
+    RW.check_provenance(prov, allow_dirty=False, allow_mixed=True)
     prov = {"git_dirty": False, "commits": ["a" * 40], "tables_code": {"git_dirty": "true"}}
-    with pytest.raises(T.ProvenanceError, match="the tables code"):
-        T.check_provenance(prov, allow_dirty=False, allow_mixed=False)
+    with pytest.raises(RW.ProvenanceError, match="the tables code"):
+        RW.check_provenance(prov, allow_dirty=False, allow_mixed=False)
 
 
 def test_allowed_dirty_cells_say_so_in_every_provenance_line(published):
@@ -116,7 +116,7 @@ def test_allowed_dirty_cells_say_so_in_every_provenance_line(published):
 def test_the_numeric_comparison_covers_the_leaderboard_entries(published, tmp_path):
     import shutil
 
-    from trajrobust.tracking.compare import compare_leaderboard
+    from trajrobust.report.compare import compare_leaderboard
 
     copy = tmp_path / "copy"
     shutil.copytree(published, copy)
@@ -130,7 +130,7 @@ def test_the_numeric_comparison_covers_the_leaderboard_entries(published, tmp_pa
 
 
 def test_option_runs_stay_out_of_the_tables_and_draw_the_mixup_sweep(tmp_path):
-    from trajrobust.tracking import figures
+    from trajrobust.report import figures
 
     uri = _tracking_fixture.fresh_store(tmp_path)
     for d, ta in (("original", "none"), ("standard-at", "ade"), ("ssat", "ade")):
@@ -141,7 +141,7 @@ def test_option_runs_stay_out_of_the_tables_and_draw_the_mixup_sweep(tmp_path):
                     config=replace(r.config, defense_options=opts),
                     spec=replace(r.spec, defense_config={"mixup_ratio": ratio}))
         store.log_run(r, tracking_uri=uri)
-    data = T.load_report_data(uri, preset="smoke")  # no conflict: the option runs are set aside
+    data = RL.load_report_data(uri, preset="smoke")  # no conflict: the option runs are set aside
     mix = data.cells[data.cells["defense"] == "mixup-ssat"]
     assert len(mix) == 1 and mix.iloc[0]["result_key"] == "r-mix-2.0"
     assert sorted(data.option_runs["result_key"]) == ["r-mix-0.5", "r-mix-4.0"]

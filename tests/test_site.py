@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from trajrobust.tracking.cards import safe_name, validate_entry
-from trajrobust.tracking.site import load_cards, mlflow_base, render_site, run_links, write_site
+from trajrobust.report.cards import safe_name, validate_entry
+from trajrobust.report.site import load_cards, mlflow_base, render_site, run_links, write_site
 
 ROOT = Path(__file__).resolve().parents[1]
 EVIL = '<script>window.__pwned = 1</script><img src=x onerror="window.__pwned = 2">'

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-SCRIPT = "import sys\nfrom trajrobust.tracking import store\nprint(store.ensure_experiment(sys.argv[1], 'synthetic'))\n"
+SCRIPT = "import sys\nfrom trajrobust import store\nprint(store.ensure_experiment(sys.argv[1], 'synthetic'))\n"
 
 
 def test_concurrent_creation_of_a_fresh_store_succeeds_everywhere(tmp_path):
@@ -20,7 +20,7 @@ def test_concurrent_creation_of_a_fresh_store_succeeds_everywhere(tmp_path):
 
 
 def test_a_store_that_cannot_be_opened_says_so_and_what_to_do(tmp_path):
-    from trajrobust.tracking import store
+    from trajrobust import store
 
     bad = tmp_path / "bad.db"
     bad.write_bytes(b"not a database at all")

@@ -19,10 +19,10 @@ import _tracking_fixture  # noqa: F401  (registers the tiny-tracking dataset)
 from trajrobust.evaluate import summarise_attack, summarise_benign
 from trajrobust.runkey import RunSpec
 from trajrobust.runner import RunConfig, RunResult
-from trajrobust.tracking import leaderboard as L
-from trajrobust.tracking import store
-from trajrobust.tracking import schema as S
-from trajrobust.tracking import tables as T
+from trajrobust.report import leaderboard as L, stats as RS
+from trajrobust import store
+from trajrobust.store import schema as S
+from trajrobust.report import data as RD, load as RL, paper as RP, tables as T, writers as RW  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 DS = "tiny-tracking"
@@ -107,7 +107,7 @@ def read_csv(path: Path) -> pd.DataFrame:
 @pytest.fixture(scope="module")
 def out(fake_store, tmp_path_factory):
     d = tmp_path_factory.mktemp("tables")
-    T.write_all(d, tracking_uri=fake_store, preset="smoke", bootstrap=200, allow_dirty=True, allow_mixed=True)
+    RW.write_all(d, tracking_uri=fake_store, preset="smoke", bootstrap=200, allow_dirty=True, allow_mixed=True)
     return d
 
 
@@ -115,7 +115,7 @@ def test_paper_tables_copy_matches_the_spec():
     shared = ROOT.parent / "shared" / "spec" / "paper_tables.csv"
     if not shared.exists():
         pytest.skip(f"{shared} is not there (no shared/ beside the repository)")
-    assert T.paper_tables_path().read_bytes() == shared.read_bytes()
+    assert RP.paper_tables_path().read_bytes() == shared.read_bytes()
 
 
 def test_every_file_is_written(out):
@@ -193,7 +193,7 @@ def test_at_tables_use_each_defenses_own_benign_model(out):
 
 
 def test_csvs_are_deterministic_and_free_of_provenance(fake_store, out, tmp_path):
-    T.write_all(tmp_path, tracking_uri=fake_store, preset="smoke", bootstrap=200, allow_dirty=True, allow_mixed=True)
+    RW.write_all(tmp_path, tracking_uri=fake_store, preset="smoke", bootstrap=200, allow_dirty=True, allow_mixed=True)
     meta = json.loads((out / "meta.json").read_text())
     for name in [f"table{n}.csv" for n in range(1, 6)] + ["fig2.csv", "fig3.csv"]:
         text = (out / name).read_text()
@@ -231,7 +231,7 @@ def test_figures_csvs_hold_the_numbers_drawn(out):
 
 
 def test_leaderboard_ranks_by_robust_error_with_paired_cis(fake_store, out):
-    data = T.load_report_data(fake_store, preset="smoke")
+    data = RL.load_report_data(fake_store, preset="smoke")
     entries = L.build_entries(data, bootstrap=300)
     assert [e["defense"] for e in entries if e["rank"]] == sorted(
         [e["defense"] for e in entries if e["rank"]], key=lambda d: next(e["robust_error"]["mean"] for e in entries
@@ -266,7 +266,7 @@ def test_leaderboard_ranks_by_robust_error_with_paired_cis(fake_store, out):
     # a card's seeds are the entry's own: Mixup-SSAT lacks a train attack at seed 1 (issue: an entry
     # with fewer seeds joined a board listing the store's)
     assert by["original"]["seeds"] == [0, 1] and by["mixup-ssat"]["seeds"] == [0]
-    from trajrobust.tracking.cards import OPTIMIZER_FIELDS
+    from trajrobust.report.cards import OPTIMIZER_FIELDS
 
     assert set(by["ssat"]["card"]["threat_model"]["optimizer_settings"]) == set(OPTIMIZER_FIELDS)
     assert by["ssat"]["bootstrap"]["scenarios_per_seed"] == {"0": N, "1": N}
@@ -278,8 +278,8 @@ def test_leaderboard_ranks_by_robust_error_with_paired_cis(fake_store, out):
 
 
 def test_reported_values_are_the_papers_for_the_same_dataset():
-    paper = T.load_paper_tables()
-    from trajrobust.tracking.facts import registry_facts
+    paper = RP.load_paper_tables()
+    from trajrobust.store.facts import registry_facts
 
     rep = L._reported(paper, "argoverse1", registry_facts("ssat"))
     assert rep["ade_attack"] == 3.51 and rep["lateral_attack"] == 0.61 and rep["benign_ade"] == 1.75
@@ -299,17 +299,17 @@ def test_cli_leaderboard_prints_the_ranking(fake_store, capsys):
 
 def test_several_presets_need_a_choice(fake_store, tmp_path):
     with pytest.raises(ValueError, match="several presets"):
-        T.load_report_data(fake_store)
-    data = T.load_report_data(fake_store, preset="quick")
+        RL.load_report_data(fake_store)
+    data = RL.load_report_data(fake_store, preset="quick")
     assert list(data.cells["defense"]) == ["original"] and set(data.cells["preset"]) == {"quick"}
     with pytest.raises(ValueError, match="no finished runs of preset 'paper'"):
-        T.load_report_data(fake_store, preset="paper")
+        RL.load_report_data(fake_store, preset="paper")
     with pytest.raises(FileNotFoundError, match="no MLflow store"):
-        T.load_report_data(f"sqlite:///{tmp_path}/absent.db")
+        RL.load_report_data(f"sqlite:///{tmp_path}/absent.db")
 
 
 def test_figure2_shows_the_median_shift_scenario():
-    from trajrobust.tracking.figures import pick_scenario
+    from trajrobust.report.figures import pick_scenario
 
     base = np.zeros((3, 5, 2))
     shifted = base.copy()
@@ -324,18 +324,18 @@ def test_leaderboard_interval_covers_seed_variance():
     """Seeds, then scenarios: two seeds whose scenario resamples are constant but differ (1 and 3)
     give an interval that spans them; without the seed draw it would collapse to their mean."""
     per_seed = {0: np.full(400, 1.0), 1: np.full(400, 3.0)}
-    draws = L.seed_draws(2, 400, 0)
-    samples = L._over_seeds(per_seed, [0, 1], draws)
-    lo, hi = L._ci(samples)
+    draws = RS.seed_draws(2, 400, 0)
+    samples = RS.over_seeds(per_seed, [0, 1], draws)
+    lo, hi = RS.ci95(samples)
     assert lo == pytest.approx(1.0) and hi == pytest.approx(3.0)
-    assert np.allclose(L._over_seeds(per_seed, [0, 1]), 2.0)
-    assert np.allclose(L._over_seeds({0: np.arange(5.0)}, [0], L.seed_draws(1, 5, 0)), np.arange(5.0))
+    assert np.allclose(RS.over_seeds(per_seed, [0, 1]), 2.0)
+    assert np.allclose(RS.over_seeds({0: np.arange(5.0)}, [0], RS.seed_draws(1, 5, 0)), np.arange(5.0))
 
 
 def test_claims_are_paired_differences_with_verdicts(fake_store, out):
-    from trajrobust.tracking import claims as C
+    from trajrobust.report import claims as C
 
-    data = T.load_report_data(fake_store, preset="smoke")
+    data = RL.load_report_data(fake_store, preset="smoke")
     rows = {r["claim"]: r for r in C.build_claims(data, resamples=200)}
     r = rows["Standard AT trained on ade < Original under the ade attack"]
     want = np.mean([adv_mean("standard-at", "ade", s, "ade") - adv_mean("original", "none", s, "ade") for s in (0, 1)])
@@ -355,18 +355,18 @@ def test_tables_refuse_a_non_empty_folder_that_is_not_an_earlier_output(fake_sto
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
     with pytest.raises(ValueError, match="not empty and not an earlier bench tables output .* --force"):
-        T.write_all(mine, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
-    T.write_all(mine, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True,
+        RW.write_all(mine, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
+    RW.write_all(mine, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True,
                 force=True)
     assert (mine / "notes.txt").read_text() == "keep me" and (mine / "meta.json").exists()
     # an earlier output is rewritten without --force
-    T.write_all(mine, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
+    RW.write_all(mine, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
 
 
 def test_table2_puts_the_papers_numbers_beside_ours_for_a_dataset_it_reports(monkeypatch):
     """ApolloScape is in the paper's Table 2: its numbers appear in labelled reference columns, never in
     our CSV; a dataset the paper does not report (tiny-tracking, the synthetic world) gets none."""
-    from trajrobust.tracking.facts import Facts
+    from trajrobust.store.facts import Facts
 
     class Data:
         datasets = ["apolloscape"]
@@ -375,7 +375,7 @@ def test_table2_puts_the_papers_numbers_beside_ours_for_a_dataset_it_reports(mon
         def defenses(self, ds):
             return []
 
-    monkeypatch.setattr(T, "cell", lambda data, ds, d, metric, **kw: T.Stat.of([1.0, 1.5]))
+    monkeypatch.setattr(T, "cell", lambda data, ds, d, metric, **kw: RD.Stat.of([1.0, 1.5]))
     t = T.table2(Data())
     assert t.header[5:] == ["Paper, ADE attack", "Paper, Lat. attack", "Paper, Lon. attack", "Paper, Benign"]
     ssat = next(r for r in t.rows if r[0] == "SSAT")
@@ -391,12 +391,12 @@ def test_table2_puts_the_papers_numbers_beside_ours_for_a_dataset_it_reports(mon
 def test_a_rewrite_removes_what_it_no_longer_writes_and_keeps_the_rest(fake_store, tmp_path):
     """Case 15: rerunning with a narrower --where into the same folder left a stale card at rank 1."""
     folder = tmp_path / "t"
-    T.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
+    RW.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
     cards = lambda: sorted(p.stem for p in (folder / "leaderboard").rglob("*.json"))  # noqa: E731
     assert "unsup-ssat" in cards()
     (folder / "README.md").write_text("the folder's own notes")
     narrower = {"defense": "original"}  # one defense left: every other card is stale
-    T.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True,
+    RW.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True,
                 where=narrower)
     assert cards() == ["original"]
     assert (folder / "README.md").read_text() == "the folder's own notes"
@@ -406,10 +406,10 @@ def test_a_rewrite_removes_what_it_no_longer_writes_and_keeps_the_rest(fake_stor
 def test_a_failure_part_way_leaves_the_previous_output_untouched(fake_store, tmp_path, monkeypatch):
     """Case 15: an error after the first files (an export with a '../' defense) left the tables and
     7 of 9 cards written, with no meta.json."""
-    from trajrobust.tracking import claims
+    from trajrobust.report import claims
 
     folder = tmp_path / "t"
-    T.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
+    RW.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=20, allow_dirty=True, allow_mixed=True)
     before = {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
     def broken(*a, **k):
@@ -417,6 +417,6 @@ def test_a_failure_part_way_leaves_the_previous_output_untouched(fake_store, tmp
 
     monkeypatch.setattr(claims, "build_claims", broken)  # runs after the tables, figures and cards
     with pytest.raises(ValueError, match="not one path component"):
-        T.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=30, allow_dirty=True, allow_mixed=True)
+        RW.write_all(folder, tracking_uri=fake_store, preset="smoke", bootstrap=30, allow_dirty=True, allow_mixed=True)
     assert {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()} == before
     assert not [p for p in tmp_path.iterdir() if p.name != "t"]

@@ -17,8 +17,9 @@ import pytest
 import torch
 
 import _tracking_fixture
-from trajrobust.tracking import schema as S
-from trajrobust.tracking import store
+from trajrobust.store import schema as S
+from trajrobust import store
+from trajrobust.store import connection as store_connection
 
 
 # ---------------------------------------------------------------------------------------------
@@ -195,7 +196,7 @@ def test_default_store_is_sqlite_in_the_working_directory(monkeypatch, tmp_path)
 
 HOLDER = """
 import sys, time
-from trajrobust.tracking.store import FileLock
+from trajrobust.store import FileLock
 lock = FileLock(sys.argv[1]); assert lock.acquire()
 print("held", flush=True)
 time.sleep(120)
@@ -248,7 +249,7 @@ def test_heartbeat_refreshes_the_tag(tmp_path):
 
 def test_model_lock_serialises_two_processes(tmp_path):
     """The per-model-key lock: a second process waits until the first releases it."""
-    code = ("import sys, time\nfrom trajrobust.tracking.store import model_lock\n"
+    code = ("import sys, time\nfrom trajrobust.store import model_lock\n"
             "with model_lock(sys.argv[1], 'k'):\n    print(time.time(), flush=True)\n    time.sleep(1.0)\n"
             "    print(time.time(), flush=True)\n")
     procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
@@ -273,10 +274,10 @@ def test_a_split_logged_by_two_workers_at_once_is_retried_not_failed():
                                "datasets.name, datasets.digest")
         return "ok"
 
-    assert store._retry(log_inputs, races=store.INSERT_RACES) == "ok" and len(calls) == 2
+    assert store_connection._retry(log_inputs, races=store.INSERT_RACES) == "ok" and len(calls) == 2
     calls.clear()
     with pytest.raises(RuntimeError, match="UNIQUE"):  # elsewhere a unique-index error is a real error
-        store._retry(log_inputs)
+        store_connection._retry(log_inputs)
 
 
 def test_training_epochs_reach_the_run_while_it_trains_and_once(logged):

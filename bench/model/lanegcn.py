@@ -25,7 +25,7 @@ from trajrobust.presets import ModelConfig
 
 MODEL_CODE_VERSION = "lanegcn-2"  # bump when a change alters results: it is part of the run key (2: A2A for the target alone, gradients differ in the last bits)
 #: code versions whose numbers agree (lanegcn-2's forward pass is bit-identical to lanegcn-1's, its
-#: input gradients within 3e-7 relative): cards of either are ranked together (trajrobust.tracking.cards)
+#: input gradients within 3e-7 relative): cards of either are ranked together (trajrobust.report.cards)
 SAME_NUMBERS = (("lanegcn-1", "lanegcn-2"),)
 FRAME_MIN_DISP_M = 0.5
 

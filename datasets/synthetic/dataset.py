@@ -21,8 +21,7 @@ from tqdm import tqdm
 from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet, progress_off, register_dataset
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import LAT_NAMES
-from trajrobust.datasets.synthetic.generator import (GEN_VERSION, ROAD_MIX, WARMUP, generate, limits_of,
-                                                     track_sample)
+from trajrobust.datasets.synthetic.generator import GEN_VERSION, ROAD_MIX, WARMUP, generate, limits_of, track_sample
 from trajrobust.datasets.synthetic.scenes import MIX, ExtractOptions
 
 DEFAULT_SIZES = {"train": 2400, "val": 200, "test": 300}

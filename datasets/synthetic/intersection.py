@@ -14,8 +14,18 @@ from __future__ import annotations
 import numpy as np
 
 from trajrobust.datasets.synthetic.geometry import hermite, left_normal, unit
-from trajrobust.datasets.synthetic.roads import (GRID_M, MOVE_LEFT, MOVE_RIGHT, MOVE_STRAIGHT, TURN_LEFT, TURN_NONE,
-                                                 TURN_RIGHT, Lane, RoadMap, free_lane)
+from trajrobust.datasets.synthetic.roads import (
+    GRID_M,
+    MOVE_LEFT,
+    MOVE_RIGHT,
+    MOVE_STRAIGHT,
+    TURN_LEFT,
+    TURN_NONE,
+    TURN_RIGHT,
+    Lane,
+    RoadMap,
+    free_lane,
+)
 
 ARM_LENGTH_M = 140.0
 TURN_OF_MOVE = {MOVE_STRAIGHT: TURN_NONE, MOVE_LEFT: TURN_LEFT, MOVE_RIGHT: TURN_RIGHT}

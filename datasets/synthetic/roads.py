@@ -19,8 +19,16 @@ from functools import cached_property
 
 import numpy as np
 
-from trajrobust.datasets.synthetic.geometry import (arc_length, curvature, hermite, integrate_curvature, left_normal,
-                                                    resample, self_clearance_ok, tangents)
+from trajrobust.datasets.synthetic.geometry import (
+    arc_length,
+    curvature,
+    hermite,
+    integrate_curvature,
+    left_normal,
+    resample,
+    self_clearance_ok,
+    tangents,
+)
 
 # Movements at a branch, the column order of Lane.next_move / Lane.need.
 MOVE_STRAIGHT, MOVE_LEFT, MOVE_RIGHT = 0, 1, 2

@@ -1,0 +1,137 @@
+"""Loading a report from the store or an export: one configuration per table cell, filters, predictors."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pandas as pd
+
+from trajrobust.report.data import DEFAULT_MODEL, ReportData
+from trajrobust.store.source import StoreSource
+
+CELL_KEYS = ["dataset", "defense", "train_attack", "seed"]
+
+
+class MixedConfigurationError(ValueError):
+    """Runs of one table cell under different configurations (result keys)."""
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def differing_fields(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Dotted names of the fields in which two logged run specs differ."""
+    fa, fb = _flat(a), _flat(b)
+    return sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+
+
+def _check_one_configuration(runs: pd.DataFrame, source: Any) -> None:
+    """Every (dataset, defense, train attack, seed) must come from one configuration (one logged
+    spec: model, evaluation budget, threshold; the attacks tested may differ); otherwise name the
+    fields that differ and how to pick one."""
+    problems = []
+    for key, grp in runs.groupby(CELL_KEYS, sort=True, dropna=False):
+        if len(grp) < 2:
+            continue
+        specs: dict[str, tuple[str, dict[str, Any]]] = {}  # canonical spec -> (first run id, spec)
+        for r in grp.sort_values("run_id").itertuples():
+            spec = (source.config(str(r.run_id)) if source is not None else {}).get("spec") or {"model_key": r.model_key}
+            specs.setdefault(json.dumps(spec, sort_keys=True, default=str), (str(r.run_id), spec))
+        if len(specs) < 2:
+            continue
+        (first_id, first), *others = specs.values()
+        fields = sorted({f for _, spec in others for f in differing_fields(first, spec)})
+        ids = ", ".join([first_id, *(rid for rid, _ in others)])
+        problems.append(f"{'/'.join(str(v) for v in key)}: {len(specs)} configurations (runs {ids}); "
+                        f"they differ in {', '.join(fields)}")
+    if problems:
+        raise MixedConfigurationError(
+            "the store holds several configurations of the same table cell (tables would mix them):\n  "
+            + "\n  ".join(problems) + "\npick one with --where PARAM=VALUE (a logged parameter, e.g. "
+            "--where model_key=KEY or --where label_fraction=0.5), or report each from its own store")
+
+
+def _select(runs: pd.DataFrame, source: Any = None) -> pd.DataFrame:
+    """Per (dataset, defense, train attack, seed): its one configuration's latest run, metrics
+    completed by older runs of it (e.g. a ``bench run`` that tested one more attack)."""
+    if runs.empty:
+        return runs
+    _check_one_configuration(runs, source)
+    keys = CELL_KEYS
+    runs = runs.sort_values(["end_time", "run_id"], ascending=False, kind="mergesort")
+    chosen = runs.drop_duplicates(keys, keep="first")[keys + ["model_key"]]
+    same = runs.merge(chosen, on=keys + ["model_key"], how="inner")
+    merged = same.groupby(keys, sort=True, dropna=False).first().reset_index()  # first non-null per column
+    return merged.sort_values(keys, kind="mergesort").reset_index(drop=True)
+
+
+def apply_filters(runs: pd.DataFrame, where: dict[str, str] | None) -> pd.DataFrame:
+    """Keep the runs whose logged parameter (or column) ``name`` equals ``value`` for every pair."""
+    for name, value in (where or {}).items():
+        if name not in runs.columns:
+            raise ValueError(f"--where {name}=...: no such logged parameter (have: {', '.join(sorted(map(str, runs.columns))[:40])})")
+        runs = runs[runs[name].astype(str) == str(value)]
+    return runs.reset_index(drop=True)
+
+
+def models_in(runs: pd.DataFrame) -> list[str]:
+    """The predictors of a cells frame (runs from before predictors were plugins are LaneGCN's)."""
+    return sorted(_model_column(runs).unique()) if len(runs) else []
+
+
+def _model_column(runs: pd.DataFrame) -> pd.Series:
+    return runs["model"].fillna(DEFAULT_MODEL) if "model" in runs else pd.Series([DEFAULT_MODEL] * len(runs), index=runs.index)
+
+
+def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None,
+                     preset: str | None = None, *, source: Any = None,
+                     where: dict[str, str] | None = None, model: str = "lanegcn") -> ReportData:
+    """Read the finished cells of ``preset`` (default: the only preset present) and predictor
+    ``model`` from the store at ``tracking_uri``, or from ``source`` (a
+    :mod:`trajrobust.store.source` run source, e.g. a committed export); ``where`` keeps the
+    runs with those logged parameters."""
+
+    source = StoreSource(tracking_uri) if source is None else source
+    where_txt = getattr(source, "folder", None) or source.uri
+    runs = source.cells(datasets)
+    if len(runs):
+        have = models_in(runs)
+        if model not in have:
+            raise ValueError(f"{where_txt} has no finished runs of model {model!r} (it has: {', '.join(have)})")
+        runs = runs.assign(model=_model_column(runs))
+        runs = runs[runs["model"] == model].reset_index(drop=True)
+    if datasets:
+        unknown = sorted(set(datasets) - set(runs["dataset"].unique() if len(runs) else []))
+        if unknown:
+            raise ValueError(f"{where_txt} has no finished runs of dataset(s) {', '.join(unknown)}")
+    presets = sorted(runs["preset"].dropna().unique()) if len(runs) else []
+    if preset is None:
+        if len(presets) > 1:
+            raise ValueError(f"{where_txt} holds several presets ({', '.join(presets)}); choose one with --preset")
+        if not presets:
+            raise ValueError(f"{where_txt} holds no finished runs")
+        preset = presets[0]
+    elif preset not in presets:
+        raise ValueError(f"{where_txt} has no finished runs of preset {preset!r} "
+                         f"(it has: {', '.join(presets) or 'none'})")
+    runs = apply_filters(runs[runs["preset"] == preset].reset_index(drop=True), where)
+    option_runs = runs.iloc[0:0]
+    if "defense_options" in runs.columns and "defense_options" not in (where or {}):
+        default = runs["defense_options"].fillna("{}").isin(["{}", ""])
+        runs, option_runs = runs[default].reset_index(drop=True), runs[~default].reset_index(drop=True)
+    cells = _select(runs, source)
+    audits = source.audits(datasets, preset) if hasattr(source, "audits") else []
+    # an audit counts for an entry only if it audited that entry's model (its model key): never
+    # another predictor's audit of the same defense
+    keys = set(cells["model_key"].astype(str)) if len(cells) else set()
+    audits = [a for a in audits if str(a.get("model_key")) in keys]
+    return ReportData(uri=source.uri, preset=preset, cells=cells, runs=runs,
+                      matrix_runs=source.matrix_runs(datasets, preset), source=source, option_runs=option_runs,
+                      audits=audits, model=model)

@@ -1,0 +1,290 @@
+"""Where ``bench tables`` reads its runs from: an MLflow store, or a committed export of one.
+
+An export (``results/<preset>/runs/``) holds exactly what the tables, figures, claims and
+leaderboard read from a store, in plain files (no pickle), so that a reader can rebuild
+``results/<preset>/`` from a clone with ``bench tables --from results/<preset>/runs``:
+
+- ``manifest.json``: format, the store it came from, preset, datasets, run count, the records file
+  of each run and a SHA-256 of every file;
+- ``runs.parquet``: one row per finished cell run of the preset (run info, params, provenance tags,
+  every summary metric), as :func:`trajrobust.store.queries.load_cells` returns them;
+- ``configs.json``: each run's logged ``config.json`` (run configuration, full spec with the
+  resolved preset and budgets, keys, physical limits);
+- ``records-<n>.parquet``: the per-scenario records of every run, with a ``run_id`` column (one
+  file per column layout, so no column is padded with nulls and every dtype survives);
+- ``exports.npz``: the example trajectories the figures draw (``<run>/<attack>/<array>``);
+- ``matrix_runs.json``: the ``bench matrix`` invocations (wall times, executors);
+- ``audits.json`` (when the store has ``bench audit`` runs of the preset): each audit's params and
+  its ``audit.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+
+from trajrobust.io import atomic_write_bytes, atomic_write_json, npz_headers
+from trajrobust.store.connection import resolve_uri, sqlite_path
+from trajrobust.store.export_checks import (
+    REQUIRED_FILES,
+    check_audits,
+    check_configs,
+    check_export,
+    check_matrix_runs,
+    check_records,
+    check_runs,
+    read_json,
+)
+from trajrobust.store.queries import (
+    download_config,
+    download_export,
+    download_records,
+    load_audit_documents,
+    load_cells,
+    load_matrix_runs,
+)
+
+FORMAT = "trajrobust-runs/1"
+MANIFEST = "manifest.json"
+MAX_EXPORT_BYTES = 4_000_000_000  # an array header claiming more is refused before it is read
+
+
+class RunSource(Protocol):
+    """What the report reads: finished cell runs, their records, configs and exports."""
+
+    uri: str  # the store the runs were logged to (an export keeps its origin's)
+
+    def cells(self, datasets: list[str] | None) -> pd.DataFrame: ...
+
+    def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
+
+    def records(self, run_id: str) -> pd.DataFrame: ...
+
+    def config(self, run_id: str) -> dict[str, Any]: ...
+
+    def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None: ...
+
+    def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
+
+
+class StoreSource:
+    """An MLflow tracking store (``sqlite:///mlflow.db``, a server URL, ...)."""
+
+    def __init__(self, uri: str | None):
+        self.uri = resolve_uri(uri)
+        path = sqlite_path(self.uri)
+        if path is not None and not path.exists():
+            raise FileNotFoundError(f"no MLflow store at {path} (run bench matrix first, or pass --tracking-uri)")
+        self._configs: dict[str, dict[str, Any]] = {}
+        self._cells: dict[tuple[str, ...], pd.DataFrame] = {}
+        self._exports: dict[tuple[str, str], dict[str, np.ndarray] | None] = {}
+
+    def cells(self, datasets: list[str] | None) -> pd.DataFrame:
+        key = tuple(datasets or ())
+        if key not in self._cells:  # one store query per report, whichever part asks (tables, Table 1's predictors)
+            self._cells[key] = load_cells(self.uri, datasets, None)
+        return self._cells[key].copy()
+
+    def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        return load_matrix_runs(self.uri, datasets, preset)
+
+    def records(self, run_id: str) -> pd.DataFrame:
+        return download_records(self.uri, run_id)
+
+    def config(self, run_id: str) -> dict[str, Any]:
+        if run_id not in self._configs:  # read per cell by the checks, provenance and export
+            self._configs[run_id] = download_config(self.uri, run_id)
+        return self._configs[run_id]
+
+    def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
+        if (run_id, attack) not in self._exports:  # figures, pictures and the export read the same arrays
+            self._exports[run_id, attack] = download_export(self.uri, run_id, attack)
+        return self._exports[run_id, attack]
+
+    def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        return load_audit_documents(self.uri, datasets, preset)
+
+
+class ExportSource:
+    """A folder written by :func:`write_export` (checked against its manifest on open)."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        mpath = self.folder / MANIFEST
+        if not mpath.is_file():
+            raise FileNotFoundError(f"{mpath}: no run export here (write one with bench tables --export-runs)")
+        self.manifest = read_json(mpath, dict, "a manifest")
+        if self.manifest.get("format") != FORMAT:
+            raise ValueError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
+        for key in ("files", "records"):
+            table = self.manifest.get(key, {})
+            if not isinstance(table, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in table.items()):
+                raise ValueError(f"{mpath}: {key!r} must map names to strings")
+        for name in list(self.manifest.get("files", {})) + list(self.manifest.get("records", {}).values()):
+            if Path(name).name != name or name in ("", ".", ".."):  # one file of this folder, never a path out
+                raise ValueError(f"{mpath}: {name!r} is not a file name of this folder")
+        files = self.manifest.get("files", {})
+        absent = [f for f in REQUIRED_FILES if f not in files]
+        unhashed = sorted(set(self.manifest.get("records", {}).values()) - set(files))
+        if absent or unhashed:  # a file the manifest does not hash would be read unchecked
+            raise ValueError(f"{mpath}: 'files' does not list {', '.join(absent + unhashed)}; an export hashes "
+                             "every file it holds (write it with bench tables --export-runs)")
+        links = [p.name for p in self.folder.iterdir() if p.is_symlink()]
+        if links:
+            raise ValueError(f"{self.folder / links[0]}: a link; an export holds its own files")
+        for name, digest in sorted(self.manifest.get("files", {}).items()):
+            path = self.folder / name
+            if path.is_symlink():
+                raise ValueError(f"{path}: a link; an export holds its own files")
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: listed in {mpath} but missing")
+            if _sha256(path.read_bytes()) != digest:
+                raise ValueError(f"{path}: its SHA-256 differs from {mpath} (the export was changed or truncated)")
+        self.uri = str(self.manifest.get("tracking_uri", ""))
+        self._configs: dict[str, Any] | None = None
+        self._records: dict[str, pd.DataFrame] = {}
+        self._exports: dict[str, np.ndarray] | None = None
+        self._checked_exports: set[str] = set()
+        # the small files are checked whole now: a bad one fails before any table is written
+        self._runs = self._read_runs()
+        missing = sorted(set(self._runs["run_id"]) - set(self.manifest.get("records", {})))
+        if missing:
+            raise ValueError(f"{mpath}: run {missing[0]} (and {len(missing) - 1} more) has no records file")
+        self.config(str(self._runs["run_id"].iloc[0]) if len(self._runs) else "")
+
+    def _read_runs(self) -> pd.DataFrame:
+        path = self.folder / "runs.parquet"
+        try:
+            df = pd.read_parquet(path)
+        except Exception as exc:  # not a parquet file: one line, not a traceback
+            raise ValueError(f"{path}: not a parquet table ({type(exc).__name__})") from None
+        check_runs(df, path, self.manifest)
+        return df
+
+    def cells(self, datasets: list[str] | None) -> pd.DataFrame:
+        df = self._runs.copy()
+        return df[df["dataset"].isin(datasets)].reset_index(drop=True) if datasets else df
+
+    def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        path = self.folder / "matrix_runs.json"
+        runs = read_json(path, list, "the matrix runs")
+        check_matrix_runs(runs, path)
+        return [m for m in runs if (not datasets or m.get("dataset") in datasets) and m.get("preset") == preset]
+
+    def records(self, run_id: str) -> pd.DataFrame:
+        files = self.manifest.get("records", {})
+        if run_id not in files:
+            raise ValueError(f"{self.folder}: no records of run {run_id}")
+        name = files[run_id]
+        if name not in self._records:
+            try:
+                df = pd.read_parquet(self.folder / name)
+            except Exception as exc:
+                raise ValueError(f"{self.folder / name}: not a parquet table ({type(exc).__name__})") from None
+            check_records(df, self.folder / name)
+            self._records[name] = df
+        df = self._records[name]
+        mine = df[df["run_id"] == run_id].drop(columns="run_id").reset_index(drop=True)
+        if mine.empty:  # every finished cell has records (its benign rows at least)
+            raise ValueError(f"{self.folder / name}: no records of run {run_id}, which the manifest puts there")
+        return mine
+
+    def config(self, run_id: str) -> dict[str, Any]:
+        if self._configs is None:
+            path = self.folder / "configs.json"
+            configs = read_json(path, dict, "the runs' configurations")
+            check_configs(configs, path, [str(r) for r in self._runs["run_id"]])
+            self._configs = configs
+        return self._configs.get(run_id, {})
+
+    def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
+        if self._exports is None:
+            path = self.folder / "exports.npz"
+            try:
+                npz_headers(path, MAX_EXPORT_BYTES)  # headers that match their bytes
+                with np.load(path, allow_pickle=False) as z:
+                    self._exports = {k: z[k] for k in z.files}
+            except ValueError as exc:
+                raise ValueError(str(exc) if str(exc).startswith(str(path)) else f"{path}: {exc}") from None
+            except Exception as exc:  # not a zip of arrays: one line, not a traceback
+                raise ValueError(f"{path}: not the export's arrays ({type(exc).__name__}: "
+                                 f"{(str(exc).splitlines() or [''])[0][:120]})") from None
+        prefix = f"{run_id}/{attack}/"
+        arrays = {k[len(prefix):]: v for k, v in self._exports.items() if k.startswith(prefix)}
+        if arrays and prefix not in self._checked_exports:
+            check_export(arrays, self.folder / "exports.npz", prefix.rstrip("/"))
+            self._checked_exports.add(prefix)
+        return arrays or None
+
+    def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        if "audits.json" not in self.manifest.get("files", {}):  # an export made before audits existed
+            return []
+        path = self.folder / "audits.json"
+        every = read_json(path, list, "the audits")
+        check_audits(every, path)
+        return [a for a in every if (not datasets or a["dataset"] in datasets) and a["preset"] == preset]
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _parquet_bytes(df: pd.DataFrame) -> bytes:
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False, compression="zstd")
+    return buf.getvalue()
+
+
+def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) -> list[Path]:
+    """Write the runs behind ``data`` (a :class:`trajrobust.report.data.ReportData`) to
+    ``folder``; ``exports`` are the (run id, attack) pairs whose example arrays the figures draw."""
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob("records-*.parquet"):  # a re-export may have fewer layouts
+        stale.unlink()
+    # the other predictors' runs too: Table 1 has a row for each (trajrobust.report.writers.write_all)
+    parts = [data.runs, data.option_runs, *(o.runs for o in getattr(data, "other_models", {}).values())]
+    every = pd.concat([p for p in parts if len(p)], ignore_index=True)
+    runs = every.sort_values("run_id", kind="mergesort").reset_index(drop=True)
+    blobs: dict[str, bytes] = {"runs.parquet": _parquet_bytes(every)}
+    layouts: dict[tuple[str, ...], list[tuple[str, pd.DataFrame]]] = {}
+    for run_id in map(str, runs["run_id"]):
+        rec = data.source.records(run_id)  # every setting's rows, not the view's
+        layout = tuple(f"{c}:{rec[c].dtype}" for c in rec.columns)
+        layouts.setdefault(layout, []).append((run_id, rec.assign(run_id=run_id)))
+    record_files: dict[str, str] = {}
+    for n, (_, frames) in enumerate(sorted(layouts.items())):
+        name = f"records-{n}.parquet"
+        blobs[name] = _parquet_bytes(pd.concat([f for _, f in frames], ignore_index=True))
+        record_files.update({run_id: name for run_id, _ in frames})
+    configs = {str(r): data.source.config(str(r)) for r in runs["run_id"]}
+    blobs["configs.json"] = (json.dumps(configs, indent=1, sort_keys=True, default=str) + "\n").encode()
+    arrays = {}
+    for run_id, attack in sorted(set(exports)):
+        for k, v in (data.source.export(run_id, attack) or {}).items():
+            arrays[f"{run_id}/{attack}/{k}"] = v
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    blobs["exports.npz"] = buf.getvalue()
+    matrix = [{**m, "preset": m.get("preset", data.preset)} for m in data.matrix_runs]
+    blobs["matrix_runs.json"] = (json.dumps(matrix, indent=1, sort_keys=True, default=str) + "\n").encode()
+    stale = out / "audits.json"
+    if data.audits:
+        blobs["audits.json"] = (json.dumps(data.audits, indent=1, sort_keys=True, default=str) + "\n").encode()
+    elif stale.exists():
+        stale.unlink()
+    written = []
+    for name, blob in blobs.items():
+        atomic_write_bytes(out / name, blob)
+        written.append(out / name)
+    manifest = {"format": FORMAT, "tracking_uri": data.uri, "preset": data.preset, "datasets": data.datasets,
+                "runs": int(len(runs)), "records": dict(sorted(record_files.items())),
+                "files": {name: _sha256(blob) for name, blob in sorted(blobs.items())}}
+    atomic_write_json(out / MANIFEST, manifest)
+    return [*written, out / MANIFEST]

@@ -1,1 +1,0 @@
-"""MLflow tracking, the matrix, tables and the leaderboard."""

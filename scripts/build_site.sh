@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# CI step: the leaderboard site from every committed card (results/*/leaderboard/...), one
+# self-contained DIR/index.html, ready to publish with GitHub Pages. Usage: build_site.sh [DIR]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:-site}
+bench leaderboard --site "$out" --cards results
+test -s "$out/index.html"
