@@ -20,7 +20,7 @@ from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet, regis
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import LaneGraph, Scenario
 from trajrobust.metrics import Truth
-from trajrobust.registry import ATTACKS, DEFENSES, MODELS, registration_decorator
+from trajrobust.registry import ATTACKS, DEFAULT_PREDICTOR, DEFENSES, MODELS, REFERENCE_DEFENSE, registration_decorator  # noqa: F401
 
 __all__ = [
     "Batch", "collate", "Scenario", "LaneGraph", "PhysicalLimits", "Truth",
@@ -76,6 +76,7 @@ class Model(torch.nn.Module):
     """
 
     name: ClassVar[str]
+    label: ClassVar[str] = ""  # display name in tables and cards (default: ``name``)
     code_version: ClassVar[str] = "1"
     uses_map: ClassVar[bool] = False
     feature_dim: int | None = None
@@ -132,7 +133,9 @@ class Defense(ABC):
 
     name: ClassVar[str]
     uses_train_attack: ClassVar[bool] = False
-    model_kind: ClassVar[str] = "lanegcn"  # "lanegcn" or "ssat" (LaneGCN features + AAE head)
+    # names the network build_network makes; a fresh network's initial weights are drawn from
+    # (seed, model_kind), so two defenses with one kind start from the same weights
+    model_kind: ClassVar[str] = DEFAULT_PREDICTOR
     requires: ClassVar[tuple[str, ...]] = ()  # defenses whose trained models fit() starts from
     # the inference path draws random numbers (the audit then adds an expectation-over-transformation
     # attack); such a defense must draw them from a generator it seeds, so that results repeat
@@ -163,6 +166,12 @@ class Defense(ABC):
 
     def preprocess(self, hist: torch.Tensor) -> torch.Tensor:
         return hist
+
+    def build_network(self, predictor: torch.nn.Module, cfg: Any, t_hist: int, t_fut: int) -> torch.nn.Module:
+        """The network this defense trains, made around a fresh ``predictor`` (the run's registered
+        model, built from ``cfg``); the predictor itself unless a defense adds to it (SSAT's family
+        puts its autoencoder head on the predictor's features)."""
+        return predictor
 
     @abstractmethod
     def fit(self, ctx: Any) -> torch.nn.Module:

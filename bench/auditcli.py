@@ -21,11 +21,11 @@ from trajrobust.argtypes import non_negative_metres
 
 
 def cmd_audit(args: argparse.Namespace) -> int:
+    from trajrobust import matrix as M
     from trajrobust.audit import AuditSettings
     from trajrobust.cli import run_config_from_args
     from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
     from trajrobust.runner import Runner
-    from trajrobust import matrix as M
 
     DATASETS.entry(args.dataset)
     defenses = M.parse_list(args.defense, M.PAPER_DEFENSES, "defense", DEFENSES.names())

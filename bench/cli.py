@@ -23,6 +23,7 @@ from typing import Any
 from tabulate import tabulate
 
 from trajrobust.argtypes import fraction, positive_metres, seed_number, thread_count
+from trajrobust.registry import DEFAULT_PREDICTOR
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -36,7 +37,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _run_args(p: argparse.ArgumentParser, test_attack: bool = True) -> None:
     p.add_argument("--dataset", default="synthetic", help="a registered dataset (bench list datasets)")
     p.add_argument("--root", type=Path, default=None, help="the dataset's folder (real datasets)")
-    p.add_argument("--model", default="lanegcn", help="a registered predictor (bench list models; default lanegcn)")
+    p.add_argument("--model", default=DEFAULT_PREDICTOR, help="a registered predictor (bench list models; default %(default)s)")
     p.add_argument("--defense", default="original", help="a registered defense (bench list defenses)")
     p.add_argument("--train-attack", default="ade",
                    help="attack to train under (defenses that train under one); others are keyed 'none'")

@@ -11,12 +11,14 @@ from __future__ import annotations
 import argparse
 import json
 
+from trajrobust.registry import DEFAULT_PREDICTOR
+
 
 def _model_args(p: argparse.ArgumentParser, common) -> None:
     """What both benchmarks need to find the trained model: preset, dataset, seed; and --json."""
     p.add_argument("--preset", default="quick", choices=["smoke", "quick", "real", "paper"])
     p.add_argument("--dataset", default="synthetic")
-    p.add_argument("--model", default="lanegcn", help="the predictor (bench list models)")
+    p.add_argument("--model", default=DEFAULT_PREDICTOR, help="the predictor (bench list models)")
     p.add_argument("--root", default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")

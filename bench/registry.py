@@ -20,6 +20,10 @@ from typing import Any, Callable, Generic, TypeVar
 T = TypeVar("T")
 
 BUILTIN = "built-in"
+#: the registered predictor a run uses unless ``--model`` names another (its registered name)
+DEFAULT_PREDICTOR = "lanegcn"
+#: the defense every mitigation is measured against, and the benign model defenses start from
+REFERENCE_DEFENSE = "original"
 NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,63}$")
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from trajrobust.argtypes import fraction, positive_metres, resample_count, thread_count
+from trajrobust.registry import DEFAULT_PREDICTOR
 
 
 def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -24,7 +25,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                        description="Run every cell of the grid that the store does not hold yet (docs/TRACKING.md).")
     p.add_argument("--dataset", default="synthetic", help="a registered dataset (bench list datasets)")
     p.add_argument("--root", type=Path, default=None, help="the dataset's folder (real datasets)")
-    p.add_argument("--models", default="lanegcn",
+    p.add_argument("--models", default=DEFAULT_PREDICTOR,
                    help="predictor(s), NAME[,NAME...] (bench list models): one grid each, in order; default lanegcn")
     p.add_argument("--defenses", default="all",
                    help="NAME[,NAME...] | all (the paper's nine and ssat-benign, the SSAT family's 'without AT')")
@@ -76,7 +77,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="do not log the written files to the store as a 'tables' run (never done with --from)")
     p.add_argument("--force", action="store_true",
                    help="write into a non-empty --out that is not an earlier bench tables output")
-    p.add_argument("--model", default="lanegcn",
+    p.add_argument("--model", default=DEFAULT_PREDICTOR,
                    help="the predictor whose tables, claims and leaderboard to write (Table 1 shows every predictor "
                         "in the store; default lanegcn)")
     common(p)
@@ -147,7 +148,7 @@ def cmd_matrix(args: argparse.Namespace) -> int:
     from trajrobust.presets import apply_overrides, get_preset
 
     preset = apply_overrides(get_preset(mc.preset), mc.overrides)  # unknown names and fields fail here, before any work
-    models = M.parse_list(args.models, ("lanegcn",), "model", MODELS.names())
+    models = M.parse_list(args.models, (DEFAULT_PREDICTOR,), "model", MODELS.names())
     _check_models_fit(models, mc.defenses, preset)
     if len(models) > 1:
         failed = 0
@@ -210,16 +211,19 @@ def _print_plan(mc: Any) -> None:
 def _check_models_fit(models: list[str], defenses: list[str], preset: Any) -> None:
     """Before any work: a defense that needs the predictor's feature tensor (SSAT and its variants)
     on a model that declares none is an error naming both."""
-    from trajrobust.model.factory import build_model
+    from trajrobust.model.factory import build_predictor
     from trajrobust.registry import DEFENSES
 
-    needs = [d for d in defenses if DEFENSES.get(d).model_kind == "ssat"]
     for m in models:
-        if needs:
+        refused = {}
+        for d in defenses:  # each defense makes its network around the predictor, or says why not
             try:
-                build_model("ssat", preset.model, 20, 30, m)
+                DEFENSES.get(d)().build_network(build_predictor(preset.model, 20, 30, m), preset.model, 20, 30)
             except ValueError as exc:
-                raise ValueError(f"{exc} (asked for: {', '.join(needs)}; pass --defenses without them)") from None
+                refused[d] = str(exc)
+        if refused:
+            first = next(iter(refused.values()))
+            raise ValueError(f"{first} (asked for: {', '.join(refused)}; pass --defenses without them)")
 
 
 def cmd_tables(args: argparse.Namespace) -> int:

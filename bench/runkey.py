@@ -15,8 +15,19 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from trajrobust.hashing import stable_hash
+from trajrobust.registry import DEFAULT_PREDICTOR
 
-KEY_SCHEMA = 1
+KEY_SCHEMA = 2  # 2: the limits enter rounded (key_limits)
+
+#: significant digits of a physical limit in a key. The limits are computed from the data, and two
+#: CPUs (AVX2 against AVX-512 reductions) differ in the last bits (62.10671322821562 against
+#: ...534 m/s^2 measured), so the unrounded values gave one configuration two keys.
+LIMIT_DIGITS = 6
+
+
+def key_limits(limits: dict[str, float]) -> dict[str, float]:
+    """The limits as a key holds them: each rounded to :data:`LIMIT_DIGITS` significant digits."""
+    return {k: float(f"{float(v):.{LIMIT_DIGITS}g}") for k, v in sorted(limits.items())}
 
 
 @dataclass(frozen=True)
@@ -38,7 +49,7 @@ class RunSpec:
     # where the weights were computed: "cpu-1t" (CPU, torch threads), "cuda". Float reductions split
     # across threads add in another order, so two thread counts train two different models.
     compute: str | None = None
-    model: str = "lanegcn"  # the registered predictor (its code version is model_code_version)
+    model: str = DEFAULT_PREDICTOR  # the registered predictor (its code version is model_code_version)
     # where the limits come from (PhysicalLimits.source); reported, not keyed (the values are)
     limits_source: str = ""
 
@@ -52,9 +63,9 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
         "seed": spec.seed, "model_code_version": spec.model_code_version, "defense": spec.defense,
         "defense_config": spec.defense_config, "train_attack": spec.train_attack,
         "train_budget": spec.train_budget if spec.train_attack != "none" else None,
-        "limits": spec.limits, "label_fraction": spec.label_fraction,
+        "limits": key_limits(spec.limits), "label_fraction": spec.label_fraction,
     }
-    if spec.model != "lanegcn":  # keeps every LaneGCN key as it was
+    if spec.model != DEFAULT_PREDICTOR:  # keeps every LaneGCN key as it was
         model_part["model"] = spec.model
     if spec.precision != "fp32":  # keeps every fp32 key as it was
         model_part["precision"] = spec.precision

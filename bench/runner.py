@@ -19,20 +19,20 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
-from trajrobust.api import DatasetOptions, ScenarioSet
+from trajrobust.api import DatasetOptions, Defense, ScenarioSet
 from trajrobust.checkpoint import load_or_discard, save_weights
 from trajrobust.datasets.cache import load_split
 from trajrobust.datasets.limits import parse_limits_rule
-from trajrobust.settings import for_dataset, scoped, setting_budget
-from trajrobust.hashing import stable_hash
 from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_attack, summarise_benign
+from trajrobust.hashing import stable_hash
 from trajrobust.model.contract import runtime_check
-from trajrobust.model.factory import DEFAULT_MODEL, build_model
+from trajrobust.model.factory import build_predictor
 from trajrobust.model.lanegcn import init_seed_everything, num_parameters
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.presets import Preset, get_preset
-from trajrobust.registry import ATTACKS, DATASETS, DEFENSES, MODELS
+from trajrobust.registry import ATTACKS, DATASETS, DEFAULT_PREDICTOR, DEFENSES, MODELS, REFERENCE_DEFENSE
 from trajrobust.runkey import RunSpec, run_key
+from trajrobust.settings import for_dataset, scoped, setting_budget
 from trajrobust.train import FitContext, read_epoch_logs
 
 PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
@@ -63,8 +63,8 @@ def parse_test_attacks(value: str | list[str]) -> list[str]:
 class RunConfig:
     dataset: str = "synthetic"
     root: Path | None = None
-    model: str = "lanegcn"  # the predictor (bench list models)
-    defense: str = "original"
+    model: str = DEFAULT_PREDICTOR  # the predictor (bench list models)
+    defense: str = REFERENCE_DEFENSE
     train_attack: str = "ade"
     test_attacks: list[str] = field(default_factory=lambda: list(PAPER_ATTACKS))
     preset: str = "quick"
@@ -214,23 +214,17 @@ class Runner:
         d = self.defense(defense, options)
         work = self.cache_dir / "models" / key
         final = work / "model.safetensors"
-        model = build_model(d.model_kind, self.preset.model, self.split("train").t_hist,
-                            self.split("train").t_fut, self.cfg.model).to(self.device)
+        model = self._network(d)  # filled from the cache, or with the trained weights below
         if not load_or_discard(model, final, self.device, warn=tqdm.write):
             init_seed_everything(self.cfg.seed)
             ctx = FitContext(
                 preset=self.preset, train_set=self.split("train"), val_set=self.split("val"), device=self.device,
-                seed=self.cfg.seed, work_dir=work, build_model=self._fresh_model,
-                benign_model=lambda: self._copy("original", {}), trained=self._copy,
+                seed=self.cfg.seed, work_dir=work, build_model=lambda: self._fresh_network(d),
+                benign_model=lambda: self._copy(REFERENCE_DEFENSE, {}), trained=self._copy,
                 train_attack=ATTACKS.get(spec.train_attack)() if spec.train_attack != "none" else None,
                 train_budget=self.preset.train_attack, options=d.config(),
                 progress=self.cfg.progress, log=self._log, amp=self.cfg.amp)
-            if defense == "original":
-                from trajrobust.defenses.original import train_benign
-
-                trained = train_benign(d, ctx)
-            else:
-                trained = d.fit(ctx)
+            trained = d.fit(ctx)
             model.load_state_dict(trained.state_dict())
             save_weights(model, final, {"model_key": key, "defense": defense, "train_attack": spec.train_attack,
                                         "spec": spec.__dict__})
@@ -239,20 +233,26 @@ class Runner:
         self._models[key] = model
         return model
 
-    def _fresh_model(self, kind: str) -> torch.nn.Module:
-        """A new model whose initial weights depend only on (seed, kind), never on what was trained
-        before it in this process (a dependency trained on demand draws random numbers too)."""
+    def _fresh_network(self, defense: Defense) -> torch.nn.Module:
+        """A new network of ``defense`` whose initial weights depend only on (seed, its model_kind),
+        never on what was trained before it in this process (a dependency trained on demand draws
+        random numbers too)."""
         t = self.split("train")
-        key = {"init": self.cfg.seed, "kind": kind}
-        if self.cfg.model != DEFAULT_MODEL:  # the default model's draws stay those of every earlier run
+        key = {"init": self.cfg.seed, "kind": defense.model_kind}
+        if self.cfg.model != DEFAULT_PREDICTOR:  # the default predictor's draws stay those of every earlier run
             key["model"] = self.cfg.model
         init_seed_everything(int(stable_hash(key), 16) % (2**31))
-        return build_model(kind, self.preset.model, t.t_hist, t.t_fut, self.cfg.model).to(self.device)
+        return self._network(defense)
+
+    def _network(self, defense: Defense) -> torch.nn.Module:
+        t = self.split("train")
+        predictor = build_predictor(self.preset.model, t.t_hist, t.t_fut, self.cfg.model)
+        return defense.build_network(predictor, self.preset.model, t.t_hist, t.t_fut).to(self.device)
 
     def _copy(self, defense: str, options: dict[str, Any]) -> torch.nn.Module:
         """A fresh copy of another defense's trained model (callers fine-tune it)."""
         src = self.model(defense, "none", options)
-        m = self._fresh_model(self.defense(defense, options).model_kind)
+        m = self._fresh_network(self.defense(defense, options))
         m.load_state_dict(src.state_dict())
         return m
 

@@ -41,7 +41,7 @@ class FitContext:
     device: torch.device
     seed: int
     work_dir: Path  # this model's checkpoint folder (keyed by the model key)
-    build_model: Callable[[str], torch.nn.Module]  # model_kind -> fresh model on device
+    build_model: Callable[[], torch.nn.Module]  # a fresh network of this defense, on the device
     benign_model: Callable[[], torch.nn.Module]  # a copy of the cached `original` model (trained on demand)
     # a copy of another defense's trained model (keyed with train attack `none`), e.g. the shared
     # benign AAE model of the SSAT family: trained(name, options)

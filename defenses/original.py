@@ -22,11 +22,10 @@ def benign_step(model: torch.nn.Module, batch: Any, epoch: int) -> dict[str, tor
     return model_loss(model, model(batch), batch.fut, batch.has_fut)
 
 
-def train_benign(defense: Defense, ctx: FitContext, model_kind: str = "lanegcn", stage: str = "benign",
-                 step=benign_step) -> torch.nn.Module:
+def train_benign(defense: Defense, ctx: FitContext, stage: str = "benign", step=benign_step) -> torch.nn.Module:
     """Benign training with the preset's schedule (shared by the defenses that train from scratch)."""
     tc = ctx.preset.train
-    model = ctx.build_model(model_kind)
+    model = ctx.build_model()
     return fit_stage(ctx, model, stage, step, epochs=tc.epochs, lr=tc.lr, lr_steps=tc.lr_steps,
                      eval_fn=val_metrics_fn(ctx, lambda m: DefendedPredictor(m, defense)))
 
@@ -41,4 +40,4 @@ class Original(Defense):
     paper_order = 0
 
     def fit(self, ctx: FitContext) -> torch.nn.Module:
-        return ctx.benign_model()
+        return train_benign(self, ctx)

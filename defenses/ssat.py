@@ -18,12 +18,13 @@ import torch
 
 from trajrobust.api import Defense, register_defense
 from trajrobust.defenses import papers as PAPERS
+from trajrobust.defenses.ssat_network import SSATNetwork
 from trajrobust.defenses.ssat_training import SSATOptions, fit_adversarial_ssat
 from trajrobust.train import FitContext
 
 
 @register_defense
-class SSAT(Defense):
+class SSAT(SSATNetwork, Defense):
     """SSAT (the paper's method). ``bench run --defense ssat --train-attack ade``."""
 
     name = "ssat"
@@ -35,7 +36,6 @@ class SSAT(Defense):
     in_at_tables = True
     requires = ("original", "ssat-benign")  # defenses whose trained models this one starts from
     uses_train_attack = True
-    model_kind = "ssat"
     semi = True
     mixup = "none"
 

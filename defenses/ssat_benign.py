@@ -14,12 +14,13 @@ import torch
 
 from trajrobust.api import Defense, register_defense
 from trajrobust.defenses import papers as PAPERS
+from trajrobust.defenses.ssat_network import SSATNetwork
 from trajrobust.defenses.ssat_training import SSATOptions, fit_benign_aae
 from trajrobust.train import FitContext
 
 
 @register_defense
-class SSATBenign(Defense):
+class SSATBenign(SSATNetwork, Defense):
     """SSAT's AAE model after its benign stage (no adversarial training)."""
 
     name = "ssat-benign"
@@ -30,7 +31,6 @@ class SSATBenign(Defense):
     in_table2 = False
     helper = True
     requires = ("original",)  # defenses whose trained models this one starts from
-    model_kind = "ssat"
 
     def __init__(self, label_free: bool = False, lon_prior: str = "refit", lambda_g: float = 0.1,
                  lambda_semi: float = 1.0, decoder_rate: str = "new"):

@@ -107,7 +107,7 @@ def latent_val_fn(ctx: FitContext, defense: Defense):
 def fit_benign_aae(ctx: FitContext, defense: Defense, opts: SSATOptions) -> SSATModel:
     """SSAT's benign stage: the AAE head on the trained LaneGCN extractor, fine-tuned on benign
     data with all four losses (L_semi dropped when ``opts.semi`` is False)."""
-    model: SSATModel = ctx.build_model("ssat")
+    model: SSATModel = ctx.build_model()  # the defense's network: SSAT's head on the predictor
     model.load_pretrained(ctx.benign_model())
     fit_priors(model, ctx.train_set, opts.lon_prior)
     tc = ctx.preset.train

@@ -33,7 +33,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     from trajrobust.model import lanegcn
-    from trajrobust.model.factory import build_model
+    from trajrobust.model.factory import build_predictor
     from trajrobust.runner import RunConfig, Runner
     from trajrobust.train import batches
 
@@ -41,7 +41,7 @@ def main() -> None:
                               progress=False, cache_dir=Path(args.cache_dir), overrides=[f"sizes.test={args.scenarios}"]))
     test = runner.split("test")
     torch.manual_seed(0)
-    model = build_model("lanegcn", runner.preset.model, test.t_hist, test.t_fut)
+    model = build_predictor(runner.preset.model, test.t_hist, test.t_fut)
     all_batches = [b for _, b in batches(test, args.batch, runner.preset.model.num_scales)]
     times = []
     for _ in range(args.reps):

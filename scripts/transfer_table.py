@@ -25,7 +25,7 @@ from trajrobust.registry import ATTACKS
 from trajrobust.replay import replay_attack
 from trajrobust.runner import PAPER_ATTACKS, RunConfig, Runner
 from trajrobust.store.schema import TABLE_METRIC
-from trajrobust.report.data import MODEL_NAMES
+from trajrobust.report.data import predictor_label
 
 
 def main() -> None:
@@ -56,7 +56,7 @@ def main() -> None:
             if src == dst:
                 continue
             r = runners[dst]
-            cells = [MODEL_NAMES.get(src, src), MODEL_NAMES.get(dst, dst)]
+            cells = [predictor_label(src), predictor_label(dst)]
             for a in PAPER_ATTACKS:
                 metric = TABLE_METRIC[a]
                 arrays, own_src = found[src, a]
@@ -66,7 +66,7 @@ def main() -> None:
                 got = summarise_attack(rep.records, a, rep.seconds)
                 own_dst = found[dst, a][1]
                 cells.append(f"{got[metric + '_benign']:.2f} → {got[metric + '_adv']:.2f} "
-                             f"(white-box {own_dst[metric + '_adv']:.2f}; on {MODEL_NAMES.get(src, src)} "
+                             f"(white-box {own_dst[metric + '_adv']:.2f}; on {predictor_label(src)} "
                              f"{own_src[metric + '_adv']:.2f})")
             rows.append(cells)
     head = ["Perturbations found on", "Replayed on"] + [f"{a} attack: {TABLE_METRIC[a]} (m)" for a in PAPER_ATTACKS]

@@ -68,7 +68,7 @@ def test_a_non_finite_loss_stops_training_naming_stage_and_epoch(tmp_path):
     data = ScenarioSet(dataset="contract", split="train", scenarios=contract_scenarios(8), limits=CONTRACT_LIMITS,
                        dt_s=0.1, t_hist=20, t_fut=30, has_map=True)
     ctx = FitContext(preset=SMOKE, train_set=data, val_set=data, device=torch.device("cpu"), seed=0,
-                     work_dir=tmp_path, build_model=lambda kind: _model(), benign_model=_model, progress=False)
+                     work_dir=tmp_path, build_model=_model, benign_model=_model, progress=False)
     model = _model()
 
     def step(m, batch, epoch):

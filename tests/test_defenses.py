@@ -18,7 +18,8 @@ from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.defenses import adversarial, ssat_training
 from trajrobust.defenses.ssat_training import SSATOptions, fit_priors, ssat_update
 from trajrobust.defenses.transforms import feasible_perturbation, smooth3, smooth_random_curves
-from trajrobust.model.factory import build_model
+from trajrobust.defenses.ssat_network import ssat_network
+from trajrobust.model.factory import build_predictor
 from trajrobust.model.ssat import SSATModel, semi_supervised_loss
 from trajrobust.presets import SMOKE
 from trajrobust.registry import ATTACKS, DEFENSES
@@ -39,9 +40,10 @@ def _ctx(tmp_path: Path, train_attack: str | None = None, train=None) -> FitCont
     preset = replace(SMOKE, train=replace(SMOKE.train, batch_size=4, adv_epochs=1, aae_benign_epochs=1))
     models = {}
 
-    def build(kind):
+    def build(kind="lanegcn"):  # ctx.build_model() is the plain predictor's network here
         torch.manual_seed(0)
-        return build_model(kind, preset.model, 20, 30)
+        predictor = build_predictor(preset.model, 20, 30)
+        return ssat_network(predictor, preset.model, 20, 30) if kind == "ssat" else predictor
 
     def trained(name, options):
         if name not in models:

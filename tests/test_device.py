@@ -14,7 +14,8 @@ from trajrobust.attacks.pgd import run_attack
 from trajrobust.batch import collate
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.evaluate import evaluate_benign
-from trajrobust.model.factory import build_model
+from trajrobust.defenses.ssat_network import ssat_network
+from trajrobust.model.factory import build_predictor
 from trajrobust.model.lanegcn import trajectory_loss
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.presets import SMOKE
@@ -28,7 +29,8 @@ torch.set_num_threads(1)
 def test_train_attack_and_evaluate_on_one_device():
     scen = [straight_scenario(i) for i in range(6)]
     for kind in ("lanegcn", "ssat"):
-        model = build_model(kind, SMOKE.model, 20, 30).to(DEVICE)
+        model = build_predictor(SMOKE.model, 20, 30)
+        model = (ssat_network(model, SMOKE.model, 20, 30) if kind == "ssat" else model).to(DEVICE)
         batch = collate(scen, num_scales=SMOKE.model.num_scales).to(DEVICE)
         assert batch.hist.device.type == DEVICE.type and batch.edges["suc0"].device.type == DEVICE.type
         opt = torch.optim.Adam(model.parameters(), lr=1e-3)

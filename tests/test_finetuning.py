@@ -8,7 +8,8 @@ import json
 import pytest
 import torch
 
-from trajrobust.model.factory import build_model
+from trajrobust.defenses.ssat_network import ssat_network
+from trajrobust.model.factory import build_predictor
 from trajrobust.presets import PRESETS, SMOKE, TrainConfig
 from trajrobust.train import EPOCH_LOG, ParamGroup, fit_stage, lr_factor, read_epoch_logs
 
@@ -41,7 +42,7 @@ def test_cosine_decays_within_the_stage_and_step_keeps_lanegcn_steps():
 
 def test_frozen_group_does_not_move_during_warmup_then_trains(tmp_path):
     ctx = _ctx(tmp_path)
-    model = ctx.build_model("lanegcn")
+    model = ctx.build_model()
     head = list(model.head.parameters())
     rest = [p for n, p in model.named_parameters() if not n.startswith("head.")]
     before = [p.detach().clone() for p in rest]
@@ -54,12 +55,12 @@ def test_frozen_group_does_not_move_during_warmup_then_trains(tmp_path):
     fit_stage(ctx, model, "warm", step, epochs=1, lr=1e-3,
               groups=[ParamGroup(head, 1e-3), ParamGroup(rest, 1e-3, frozen_epochs=1)], schedule="cosine")
     assert all(torch.equal(a, b) for a, b in zip(before, rest))  # frozen for its one epoch
-    model2 = ctx.build_model("lanegcn")
+    model2 = ctx.build_model()
     rest2 = [p for n, p in model2.named_parameters() if not n.startswith("head.")]
     fit_stage(ctx, model2, "joint", step, epochs=2, lr=1e-3,
               groups=[ParamGroup(list(model2.head.parameters()), 1e-3), ParamGroup(rest2, 1e-3, frozen_epochs=1)],
               schedule="cosine")
-    start = build_model("lanegcn", ctx.preset.model, 20, 30)
+    start = build_predictor(ctx.preset.model, 20, 30)
     assert any(not torch.equal(a, b) for a, b in zip(rest2, [p for n, p in start.named_parameters()
                                                             if not n.startswith("head.")]))
     rows = read_epoch_logs(tmp_path)
@@ -80,8 +81,8 @@ def test_epoch_log_counts_an_epoch_once_after_a_resume(tmp_path):
 def test_ssat_decoder_starts_from_the_trained_head():
     cfg = SMOKE.model
     torch.manual_seed(1)
-    lanegcn = build_model("lanegcn", cfg, 20, 30)
-    ssat = build_model("ssat", cfg, 20, 30)
+    lanegcn = build_predictor(cfg, 20, 30)
+    ssat = ssat_network(build_predictor(cfg, 20, 30), cfg, 20, 30)
     ssat.load_pretrained(lanegcn)
     for (n, a), (_, b) in zip(ssat.decoder.state_dict().items(), lanegcn.head.state_dict().items()):
         assert torch.equal(a, b), n

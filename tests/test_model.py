@@ -6,7 +6,7 @@ import torch
 
 from scenario_factory import straight_scenario
 from trajrobust.batch import collate
-from trajrobust.model.factory import build_model
+from trajrobust.model.factory import build_predictor
 from trajrobust.model.lanegcn import LaneGCN, num_parameters, trajectory_loss
 from trajrobust.presets import PAPER, SMOKE
 
@@ -62,7 +62,7 @@ def test_loss_decreases_on_a_fixed_batch():
 
 
 def test_paper_widths_match_lanegcn_size():
-    n = num_parameters(build_model("lanegcn", PAPER.model, 20, 30))
+    n = num_parameters(build_predictor(PAPER.model, 20, 30))
     assert 3.3e6 < n < 4.1e6  # LaneGCN: about 3.7 M parameters
 
 

@@ -14,7 +14,8 @@ import torch
 
 from trajrobust.api import Model, Prediction
 from trajrobust.model.contract import check_model
-from trajrobust.model.factory import build_model
+from trajrobust.defenses.ssat_network import ssat_network
+from trajrobust.model.factory import build_predictor
 from trajrobust.presets import ModelConfig
 from trajrobust.registry import MODELS
 
@@ -50,8 +51,8 @@ def test_the_contract_catches_a_model_that_ignores_hist():
 def test_ssat_refuses_a_model_without_a_feature_tensor_naming_it():
     MODELS.add("constant-test-model", _Constant)
     with pytest.raises(ValueError, match="'constant-test-model'.*declares no feature tensor"):
-        build_model("ssat", ModelConfig(), 20, 30, "constant-test-model")
-    assert isinstance(build_model("lanegcn", ModelConfig(), 20, 30, "constant-test-model"), _Constant)
+        ssat_network(build_predictor(ModelConfig(), 20, 30, "constant-test-model"), ModelConfig(), 20, 30)
+    assert isinstance(build_predictor(ModelConfig(), 20, 30, "constant-test-model"), _Constant)
 
 
 def test_trajectron_runs_every_kind_of_defense_and_keys_its_models_apart(tmp_path):

@@ -33,3 +33,62 @@ def test_no_train_attack_ignores_its_budget():
     a = _spec(train_attack="none", train_budget={"iterations": 5})
     b = _spec(train_attack="none", train_budget={"iterations": 9})
     assert run_key(a, "model") == run_key(b, "model")
+
+
+def test_limits_computed_on_another_cpu_give_the_same_key():
+    """Issue 28: a second machine (AVX2, no AVX-512) computed the quick split's lateral-acceleration
+    limit as 62.10671322821562 against 62.10671322821534 here, and every key differed."""
+    from trajrobust.runkey import key_limits
+
+    a = _spec(limits={"lat_acc": 62.10671322821562, "speed": 23.6})
+    b = _spec(limits={"speed": 23.6, "lat_acc": 62.10671322821534})
+    assert run_key(a, "model") == run_key(b, "model") and run_key(a) == run_key(b)
+    assert key_limits(a.limits) == {"lat_acc": 62.1067, "speed": 23.6}
+    # a limit that really differs still changes the key
+    assert run_key(_spec(limits={"lat_acc": 62.2, "speed": 23.6}), "model") != run_key(a, "model")
+
+
+PROBE = """
+import json, sys
+import numpy, torch
+from trajrobust.runner import RunConfig, Runner
+from trajrobust.runkey import run_key
+r = Runner(RunConfig(dataset="synthetic", preset="smoke", seed=0, defense="original", cache_dir=sys.argv[1],
+                     progress=False))
+spec = r.spec("original", "none")
+print(json.dumps({"key": run_key(spec, "model"), "torch_cpu": torch.backends.cpu.get_cpu_capability()}))
+"""
+#: other CPUs, emulated: torch's kernels without AVX2 / AVX-512, numpy without its AVX2-level
+#: dispatch, OpenBLAS's kernels of an older core (README, "Determinism")
+EMULATED = {
+    "this machine": {},
+    "no AVX2 (torch default kernels, numpy baseline, OpenBLAS Sandybridge)":
+        {"ATEN_CPU_CAPABILITY": "default", "NPY_DISABLE_CPU_FEATURES": "X86_V3,X86_V4",
+         "OPENBLAS_CORETYPE": "Sandybridge"},
+    "AVX2 (torch avx2 kernels, OpenBLAS Haswell)": {"ATEN_CPU_CAPABILITY": "avx2", "OPENBLAS_CORETYPE": "Haswell"},
+}
+
+
+def test_one_configuration_has_one_key_under_every_emulated_cpu(tmp_path):
+    """Each emulated CPU computes the smoke split's limits afresh (its own cache) and the model key
+    from them: the key is the same. (The limits themselves agree here; key_limits absorbs the
+    last-bit differences a real AVX-512 machine showed.)"""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    procs = {}
+    for i, (name, env) in enumerate(EMULATED.items()):
+        full = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "NPY_DISABLE_CPU_FEATURES",
+                                                                   "OPENBLAS_CORETYPE")}
+        procs[name] = subprocess.Popen([sys.executable, "-c", PROBE, str(tmp_path / f"cache{i}")], env={**full, **env},
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out = {}
+    for name, p in procs.items():
+        stdout, stderr = p.communicate(timeout=600)
+        assert p.returncode == 0, f"{name}: {stderr[-2000:]}"
+        out[name] = json.loads(stdout.strip().splitlines()[-1])
+    assert out["no AVX2 (torch default kernels, numpy baseline, OpenBLAS Sandybridge)"]["torch_cpu"] == "DEFAULT"
+    keys = {name: o["key"] for name, o in out.items()}
+    assert len(set(keys.values())) == 1, keys

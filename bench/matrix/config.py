@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from trajrobust.matrix.grid import ALL_DEFENSES, PAPER_TRAIN_ATTACKS
-from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
+from trajrobust.registry import ATTACKS, DATASETS, DEFAULT_PREDICTOR, DEFENSES
 
 # ---------------------------------------------------------------------------------------------
 # Configuration and tasks
@@ -17,7 +17,7 @@ from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
 class MatrixConfig:
     dataset: str = "synthetic"
     root: Path | None = None
-    model: str = "lanegcn"  # the predictor every cell trains (bench matrix --models runs one grid each)
+    model: str = DEFAULT_PREDICTOR  # the predictor every cell trains (bench matrix --models runs one grid each)
     defenses: list[str] = field(default_factory=lambda: list(ALL_DEFENSES))
     train_attacks: list[str] = field(default_factory=lambda: list(PAPER_TRAIN_ATTACKS))
     test_attacks: list[str] = field(default_factory=lambda: list(PAPER_TRAIN_ATTACKS))

@@ -1,6 +1,6 @@
-"""Model kinds a defense can ask for: ``lanegcn`` (the run's predictor, any registered model; the
-name is historical) or ``ssat`` (the predictor's declared features + the semi-supervised adversarial
-autoencoder head), and the training loss of whichever model a defense trains."""
+"""A fresh predictor (any registered model), and the training loss of whichever network a defense
+trains. The factory knows no defense: a defense makes its network around the predictor
+(:meth:`trajrobust.api.Defense.build_network`)."""
 
 from __future__ import annotations
 
@@ -10,27 +10,12 @@ import torch
 from torch import nn
 
 from trajrobust.presets import ModelConfig
+from trajrobust.registry import DEFAULT_PREDICTOR, MODELS
 
-DEFAULT_MODEL = "lanegcn"
 
-
-def build_model(kind: str, cfg: ModelConfig, t_hist: int, t_fut: int, model: str = DEFAULT_MODEL) -> nn.Module:
-    """A fresh network of ``kind`` on the registered predictor ``model``."""
-    from trajrobust.registry import MODELS
-
-    cls = MODELS.get(model)
-    if kind == "lanegcn":
-        return cls(cfg, t_hist, t_fut)
-    if kind == "ssat":
-        from trajrobust.model.ssat import SSATModel
-
-        extractor = cls(cfg, t_hist, t_fut)
-        if getattr(extractor, "feature_dim", None) is None:
-            raise ValueError(f"model {model!r} ({MODELS.source(model)}) declares no feature tensor (feature_dim is "
-                             f"None): SSAT and its variants put their autoencoder head on it; use a defense that is "
-                             f"predictor-agnostic (original, smoothing, augmentation, standard-at)")
-        return SSATModel(cfg, t_hist, t_fut, extractor=extractor)
-    raise ValueError(f"unknown model kind {kind!r}; valid: lanegcn, ssat")
+def build_predictor(cfg: ModelConfig, t_hist: int, t_fut: int, model: str = DEFAULT_PREDICTOR) -> nn.Module:
+    """A fresh network of the registered predictor ``model``."""
+    return MODELS.get(model)(cfg, t_hist, t_fut)
 
 
 def model_loss(model: nn.Module, pred: Any, fut: torch.Tensor, has_fut: torch.Tensor | None = None,

@@ -14,7 +14,6 @@ Only the target's future is predicted (it is the only track with a labelled futu
 
 from __future__ import annotations
 
-
 import torch
 from torch import nn
 
@@ -161,6 +160,7 @@ class LaneGCN(Model):
     """The default predictor (``--model lanegcn``)."""
 
     name = "lanegcn"
+    label = "LaneGCN"
     code_version = MODEL_CODE_VERSION
     uses_map = True
 

@@ -71,6 +71,7 @@ class Trajectron(Model):
     """Trajectron++-style CVAE with unicycle dynamics (``--model trajectron``)."""
 
     name = "trajectron"
+    label = "Trajectron++"
     code_version = "trajectron-1"
     uses_map = True
 

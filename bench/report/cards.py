@@ -17,8 +17,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from trajrobust.registry import DEFENSES, MODELS
-from trajrobust.report.data import MODEL_NAMES
+from trajrobust.registry import DEFAULT_PREDICTOR, DEFENSES, MODELS
+from trajrobust.report.data import predictor_label
 from trajrobust.store import schema as S
 
 CARD_FORMAT = "trajrobust-card/1"
@@ -44,15 +44,15 @@ def preset_dir(label: str) -> str:
     return safe_name(re.sub(r"[^A-Za-z0-9._-]", "_", str(label)), "preset")
 
 
-def entry_dir(out: Path, dataset: str, preset: str, model: str = "lanegcn") -> Path:
+def entry_dir(out: Path, dataset: str, preset: str, model: str = DEFAULT_PREDICTOR) -> Path:
     """``out/leaderboard/<dataset>/<preset>/``, ``<preset>-<model>`` for a predictor other than
     LaneGCN (whose folders keep their names), so entries of two predictors never share a file."""
-    folder = preset_dir(preset) if model == "lanegcn" else preset_dir(f"{preset}-{safe_name(model, 'model')}")
+    folder = preset_dir(preset) if model == DEFAULT_PREDICTOR else preset_dir(f"{preset}-{safe_name(model, 'model')}")
     return Path(out) / "leaderboard" / safe_name(dataset, "dataset") / folder
 
 
 def entry_model(entry: dict[str, Any]) -> str:
-    return str(((entry.get("card") or {}).get("predictor") or {}).get("name") or "lanegcn")
+    return str(((entry.get("card") or {}).get("predictor") or {}).get("name") or DEFAULT_PREDICTOR)
 
 
 def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
@@ -65,7 +65,7 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
     params = S.run_metric("num_parameters")
     n_params = cells[params].dropna() if params in cells else []
     kind = DEFENSES.get(defense).model_kind if defense in DEFENSES else None
-    model = getattr(data, "model", "lanegcn")
+    model = getattr(data, "model", DEFAULT_PREDICTOR)
     label_fraction = spec.get("label_fraction")
     facts = data.facts.of(defense)
     return {
@@ -74,7 +74,7 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
         "paper": facts["paper"],
         "numbers": "re-run by trajrobust (the paper's own numbers, where it has this dataset, are under 'reported')",
         "predictor": {"name": model,
-                      "head": f"ssat ({MODEL_NAMES.get(model, model)} features + AAE head)" if kind == "ssat" else model,
+                      "head": f"ssat ({predictor_label(model)} features + AAE head)" if kind == "ssat" else model,
                       "source": MODELS.source(model) if model in MODELS else "not installed where the tables were made",
                       "num_parameters": int(n_params.iloc[0]) if len(n_params) else None,
                       # the predictor's code (part of its model key): another version is another model

@@ -30,8 +30,10 @@ METRIC_HEAD = {"ade": "ADE", "lateral": "Lateral", "longitudinal": "Longitudinal
 MISSING = "—"
 CSV_FIELDS = ("table", "dataset", "method", "defense", "train_attack", "test_attack", "metric", "kind", "n_seeds",
               "mean", "std", "model")
-DEFAULT_MODEL = "lanegcn"
-MODEL_NAMES = {"lanegcn": "LaneGCN", "trajectron": "Trajectron++"}
+def predictor_label(name: str) -> str:
+    """A predictor's display name: its class's ``label`` where it is registered, else its name."""
+    cls = MODELS.get(name) if name in MODELS else None
+    return getattr(cls, "label", "") or name
 
 
 # ---------------------------------------------------------------------------------------------
@@ -88,7 +90,7 @@ class ReportData:
     # ``bench audit`` runs of the preset (latest per defense, train attack and seed; see
     # trajrobust.report.audit_report)
     audits: list[dict[str, Any]] = field(default_factory=list)
-    model: str = "lanegcn"  # the predictor whose cells these are
+    model: str = DEFAULT_PREDICTOR  # the predictor whose cells these are
     # Table 1's other predictors: model -> its ReportData (the same preset and source)
     other_models: dict[str, "ReportData"] = field(default_factory=dict)
     # the evaluation setting whose attacked numbers this view reads (trajrobust.settings): the

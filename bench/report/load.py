@@ -7,7 +7,7 @@ from typing import Any
 
 import pandas as pd
 
-from trajrobust.report.data import DEFAULT_MODEL, ReportData
+from trajrobust.report.data import DEFAULT_PREDICTOR, ReportData
 from trajrobust.store.source import StoreSource
 
 CELL_KEYS = ["dataset", "defense", "train_attack", "seed"]
@@ -87,12 +87,12 @@ def models_in(runs: pd.DataFrame) -> list[str]:
 
 
 def _model_column(runs: pd.DataFrame) -> pd.Series:
-    return runs["model"].fillna(DEFAULT_MODEL) if "model" in runs else pd.Series([DEFAULT_MODEL] * len(runs), index=runs.index)
+    return runs["model"].fillna(DEFAULT_PREDICTOR) if "model" in runs else pd.Series([DEFAULT_PREDICTOR] * len(runs), index=runs.index)
 
 
 def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None,
                      preset: str | None = None, *, source: Any = None,
-                     where: dict[str, str] | None = None, model: str = "lanegcn") -> ReportData:
+                     where: dict[str, str] | None = None, model: str = DEFAULT_PREDICTOR) -> ReportData:
     """Read the finished cells of ``preset`` (default: the only preset present) and predictor
     ``model`` from the store at ``tracking_uri``, or from ``source`` (a
     :mod:`trajrobust.store.source` run source, e.g. a committed export); ``where`` keeps the

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from trajrobust.io import atomic_write_text, staged_output
+from trajrobust.registry import DEFAULT_PREDICTOR
 from trajrobust.report.cards import MAX_PICTURE_BYTES, entry_model, incomparable, read_card, read_regular
 
 COLUMNS = [  # (key in the row object, header, numeric)
@@ -300,7 +301,7 @@ def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboar
     with its worst-scenario picture (``_figure``) and links to its runs on ``mlflow_url``."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for c in cards:  # one table per dataset, preset and predictor
-        model = str(((c.get("card") or {}).get("predictor") or {}).get("name") or "lanegcn")
+        model = str(((c.get("card") or {}).get("predictor") or {}).get("name") or DEFAULT_PREDICTOR)
         groups.setdefault((str(c.get("dataset")), str(c.get("preset")), model), []).append(c)
     data = []
     for i, ((ds, preset, model), group) in enumerate(sorted(groups.items())):

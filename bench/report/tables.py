@@ -29,14 +29,14 @@ from trajrobust.report.data import (
     ATTACK_HEAD,
     ATTACKS3,
     CSV_FIELDS,
-    DEFAULT_MODEL,
+    DEFAULT_PREDICTOR,
     METRIC_HEAD,
     MISSING,
-    MODEL_NAMES,
     ReportData,
     Stat,
     cell,
     fmt_csv,
+    predictor_label,
 )
 from trajrobust.report.paper import load_paper_tables
 from trajrobust.store import schema as S
@@ -59,7 +59,7 @@ class Table:
     csv_rows: list[dict[str, Any]]
     tex_header: str | None = None  # a multi-column header line for TeX
     note: str = ""
-    model: str = DEFAULT_MODEL  # the predictor of rows that do not name one (CSV column ``model``)
+    model: str = DEFAULT_PREDICTOR  # the predictor of rows that do not name one (CSV column ``model``)
 
     def markdown(self, provenance: str) -> str:
         out = [f"# {self.title}", ""]
@@ -118,10 +118,10 @@ def table1(data: ReportData) -> Table:
     header = ["Dataset", "Predictor"] + [f"{METRIC_HEAD[a]} (benign / attack)" for a in ATTACKS3]
     rows, csv_rows = [], []
     per_model = {data.model: data, **data.other_models}
-    for model in sorted(per_model, key=lambda m: (m != DEFAULT_MODEL, m)):
+    for model in sorted(per_model, key=lambda m: (m != DEFAULT_PREDICTOR, m)):
         d = per_model[model]
         for ds in d.datasets:
-            row = [ds, MODEL_NAMES.get(model, model)]
+            row = [ds, predictor_label(model)]
             for a in ATTACKS3:
                 m = S.TABLE_METRIC[a]
                 b = cell(d, ds, "original", S.table_benign_metric(a))

@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 from trajrobust.io import atomic_write_json, atomic_write_text, staged_output
 from trajrobust.report import audit_report, claims, figures, leaderboard, worst_scenario
-from trajrobust.report.data import AT_TABLES, DEFAULT_MODEL, ReportData
+from trajrobust.report.data import AT_TABLES, DEFAULT_PREDICTOR, ReportData
 from trajrobust.report.load import load_report_data, models_in
 from trajrobust.report.paper import paper_reference_markdown
 from trajrobust.report.planning_table import table_planning
@@ -117,7 +117,7 @@ def write_setting(data: ReportData, out: Path, line: str, bootstrap: int) -> lis
 def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets: list[str] | None = None,
               preset: str | None = None, bootstrap: int = 1000, source: Any = None,
               where: dict[str, str] | None = None, allow_dirty: bool = False, allow_mixed: bool = False,
-              export_runs: bool = False, force: bool = False, model: str = DEFAULT_MODEL) -> list[Path]:
+              export_runs: bool = False, force: bool = False, model: str = DEFAULT_PREDICTOR) -> list[Path]:
     """Write the tables, figures, leaderboard, claims, reference tables and meta.json; returns the
     paths. ``source`` (default: the store at ``tracking_uri``) may be a committed run export;
     ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.store.source`). The folder

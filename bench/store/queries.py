@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from trajrobust.registry import DEFAULT_PREDICTOR
 from trajrobust.store import schema as S
 from trajrobust.store.connection import (
     KIND_AUDIT,
@@ -32,7 +33,7 @@ def load_audits(uri: str, datasets: list[str] | None = None, preset: str | None 
         return df
     df = df.rename(columns=lambda c: c[len("params."):] if c.startswith("params.") else
                    c[len("metrics."):] if c.startswith("metrics.") else c)
-    df["model"] = _column(df, "model").fillna("lanegcn")  # audits from before predictors were plugins
+    df["model"] = _column(df, "model").fillna(DEFAULT_PREDICTOR)  # audits from before predictors were plugins
     df = df.sort_values(["end_time", "run_id"]).drop_duplicates(
         ["dataset", "preset", "model", "defense", "train_attack", "seed"], keep="last")
     return df.sort_values(["dataset", "preset", "model", "defense", "train_attack", "seed"]).reset_index(drop=True)
@@ -139,7 +140,7 @@ def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None =
     for name in ("dataset", "preset", "seed", "defense", "train_attack", "test_attacks", "result_key", "model_key"):
         df[name] = _column(runs, f"params.{name}")
     df["seed"] = df["seed"].fillna(0).astype(int)
-    df["model"] = _column(runs, "params.model").fillna("lanegcn")  # runs from before predictors were plugins
+    df["model"] = _column(runs, "params.model").fillna(DEFAULT_PREDICTOR)  # runs from before predictors were plugins
     df["defense_options"] = _column(runs, "params.defense_options").fillna("{}")
     for name in ("limits_source", "over_limits", "eval_settings"):  # the threat model (runs since they existed)
         if f"params.{name}" in runs:
@@ -202,7 +203,7 @@ def load_audit_documents(uri: str, datasets: list[str] | None = None, preset: st
             doc = json.loads(Path(path).read_text())
         out.append({"run_id": r["run_id"], "dataset": r["dataset"], "preset": r["preset"], "seed": int(r["seed"]),
                     "defense": r["defense"], "train_attack": r["train_attack"], "model_key": r.get("model_key"),
-                    **({"model": r["model"]} if r.get("model", "lanegcn") != "lanegcn" else {}), "doc": doc})
+                    **({"model": r["model"]} if r.get("model", DEFAULT_PREDICTOR) != DEFAULT_PREDICTOR else {}), "doc": doc})
     return out
 
 

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from trajrobust.registry import DEFAULT_PREDICTOR
 from trajrobust.runkey import run_key
 from trajrobust.store import schema as S
 from trajrobust.store.connection import (
@@ -43,7 +44,7 @@ def run_params(spec: Any, cfg: Any, test_attacks: list[str], result_key: str, mo
     label = preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or []))
     return {"dataset": spec.dataset, "preset": label, "seed": str(spec.seed), "defense": spec.defense,
             "train_attack": spec.train_attack, "test_attacks": ",".join(test_attacks) or "none",
-            "model": getattr(spec, "model", "lanegcn"), "result_key": result_key, "model_key": model_key, "label_fraction": str(spec.label_fraction),
+            "model": getattr(spec, "model", DEFAULT_PREDICTOR), "result_key": result_key, "model_key": model_key, "label_fraction": str(spec.label_fraction),
             "success_tau_m": str(spec.success_tau_m), "device": str(cfg.device),
             "limits_source": str(getattr(spec, "limits_source", "") or "unknown"),
             "over_limits": str((spec.eval_budget or {}).get("over_limits", "raise")),
@@ -59,7 +60,7 @@ def cell_note(spec: Any, cfg: Any, test_attacks: list[str]) -> str:
     b = spec.eval_budget or {}
     budget = (f"{b.get('iterations')} iterations x {b.get('restarts')} restarts on {b.get('subset')} test scenarios, "
               f"eps {b.get('eps_m')} m, {b.get('optimizer')} optimiser, {b.get('feasibility')} feasibility") if b else "no budget"
-    model = getattr(spec, "model", "lanegcn")
+    model = getattr(spec, "model", DEFAULT_PREDICTOR)
     return (f"**{spec.defense}** ({model}) on {spec.dataset}, preset `{label}`, seed {spec.seed}, {trained}; "
             f"tested with {', '.join(test_attacks) or 'no attack'} ({budget}). "
             f"Label fraction {spec.label_fraction}, success threshold {spec.success_tau_m} m.")
@@ -269,8 +270,8 @@ def run_name_of(defense: str, train_attack: str, seed: int, preset: str | None =
 
 
 def spec_run_name(spec: Any, cfg: Any) -> str:
-    model = getattr(spec, "model", "lanegcn")
-    return run_name_of(spec.defense if model == "lanegcn" else f"{model}:{spec.defense}", spec.train_attack, spec.seed,
+    model = getattr(spec, "model", DEFAULT_PREDICTOR)
+    return run_name_of(spec.defense if model == DEFAULT_PREDICTOR else f"{model}:{spec.defense}", spec.train_attack, spec.seed,
                        preset_label(cfg.preset, list(getattr(cfg, "overrides", None) or [])), spec.eval_budget)
 
 
