@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from trajrobust import store
-from trajrobust.registry import DEFENSES
+from trajrobust.registry import DEFAULT_PREDICTOR, DEFENSES, MODELS
 from trajrobust.store import schema as S
 from trajrobust.store.facts import Facts, facts_from_runs
 from trajrobust.store.source import StoreSource
