@@ -78,25 +78,33 @@ def _audit_one(runner: Any, args: argparse.Namespace, settings: Any, defense_nam
     cfg, p = runner.cfg, runner.preset
     defense = runner.defense(defense_name)
     spec = runner.spec(defense_name, train_attack)
-    predictor = DefendedPredictor(runner.model(defense_name, train_attack), defense)
-    result = run_audit(predictor, defense, runner.split("test"), p.eval_attack, seed=cfg.seed,
-                       batch_size=p.eval_batch_size, num_scales=p.model.num_scales, device=runner.device,
-                       tau_m=cfg.success_tau_m, settings=settings, progress=cfg.progress)
     label = f"{defense_name} ({train_attack}), {args.dataset}/{args.preset}, seed {cfg.seed}"
     out = args.out or default_out(args, defense_name, train_attack)
-    for path in write_audit(result, out, label):
-        print(f"wrote {path}")
-    print(render_markdown(result, label))
-    if not args.no_track:
-        from trajrobust import store
 
-        params = {"dataset": args.dataset, "preset": store.preset_label(args.preset, list(args.overrides)),
-                  "seed": str(cfg.seed), "defense": defense_name, "train_attack": train_attack, "model": cfg.model,
-                  "model_key": run_key(spec, "model"), "members": ",".join(result.settings["members"]),
-                  "objectives": ",".join(settings.objectives), "device": str(cfg.device),
-                  "eval_budget": str(p.eval_attack.to_json())}
-        run_id = store.log_audit_run(args.tracking_uri, params, result, Path(out))
-        print(f"tracked in {args.tracking_uri} (run {run_id})")
+    def work() -> Any:
+        predictor = DefendedPredictor(runner.model(defense_name, train_attack), defense)
+        result = run_audit(predictor, defense, runner.split("test"), p.eval_attack, seed=cfg.seed,
+                           batch_size=p.eval_batch_size, num_scales=p.model.num_scales, device=runner.device,
+                           tau_m=cfg.success_tau_m, settings=settings, progress=cfg.progress)
+        for path in write_audit(result, out, label):
+            print(f"wrote {path}")
+        print(render_markdown(result, label))
+        return result
+
+    if args.no_track:
+        work()
+        return
+    from trajrobust import store
+
+    uri = store.resolve_uri(args.tracking_uri)
+    params = {"dataset": args.dataset, "preset": store.preset_label(args.preset, list(args.overrides)),
+              "seed": str(cfg.seed), "defense": defense_name, "train_attack": train_attack, "model": cfg.model,
+              "model_key": run_key(spec, "model"), "objectives": ",".join(settings.objectives),
+              "device": str(cfg.device), "eval_budget": str(p.eval_attack.to_json())}
+    run_id = store.start_audit_run(uri, params)  # before the work: the UI shows its real start and duration
+    store.tracked(uri, run_id, work, lambda result, _: store.finish_audit_run(
+        uri, run_id, {**params, "members": ",".join(result.settings["members"])}, result, Path(out)))
+    print(f"tracked in {args.tracking_uri} (run {run_id})")
 
 
 def add_audit_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None],

@@ -24,11 +24,12 @@ from tabulate import tabulate
 
 from trajrobust.argtypes import fraction, positive_metres, seed_number, thread_count
 from trajrobust.registry import DEFAULT_PREDICTOR
+from trajrobust import cachepaths
 
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
-    p.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("TRAJROBUST_CACHE", ".trajrobust_cache")),
+    p.add_argument("--cache-dir", type=Path, default=cachepaths.default_cache_dir(),
                    help="datasets and trained models (env TRAJROBUST_CACHE; default .trajrobust_cache)")
     p.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"),
                    help="MLflow store (env MLFLOW_TRACKING_URI; default sqlite:///mlflow.db)")
@@ -112,18 +113,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             store = None
     # the run is created before the work, so MLflow shows its real start time and duration
     run_id = store.begin_run(runner, args.tracking_uri, list(cfg.test_attacks)) if store is not None else None
-    try:
-        if run_id is None:
-            result = runner.run()
-        else:
-            uri = store.resolve_uri(args.tracking_uri)
-            with store.Heartbeat(uri, run_id), store.LiveMetrics(uri, run_id, runner) as live:  # alive to a matrix
-                result = runner.run()
-            store.finish_run(uri, run_id, result, runner.epoch_log, steps_logged=live.logged)
-    except BaseException as exc:
-        if run_id is not None:
-            store.fail_run(args.tracking_uri, run_id, exc)
-        raise
+    if run_id is None:
+        result = runner.run()
+    else:  # alive to a matrix while it works; FINISHED with its result or FAILED with the error
+        result = store.track_cell(store.resolve_uri(args.tracking_uri), run_id, runner, runner.run)
     print(format_result(result))
     if getattr(args, "replay", None) is not None:
         print(format_replay(replay_all(runner, result, args.replay, replays), result))

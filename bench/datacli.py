@@ -32,10 +32,8 @@ import numpy as np
 from trajrobust.api import DatasetOptions, ScenarioSet
 from trajrobust.datasets.cache import load_split
 from trajrobust.datasets.scenario import LAT_NAMES, cv_ade_of
+from trajrobust.cachepaths import CACHE_ENV, DEFAULT_CACHE
 from trajrobust.registry import DATASETS
-
-CACHE_ENV = "TRAJROBUST_CACHE"
-DEFAULT_CACHE = ".trajrobust_cache"
 
 
 def _options(root: str | Path | None, opts: DatasetOptions | None) -> DatasetOptions:

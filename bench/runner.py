@@ -34,13 +34,14 @@ from trajrobust.registry import ATTACKS, DATASETS, DEFAULT_PREDICTOR, DEFENSES, 
 from trajrobust.runkey import RunSpec, run_key
 from trajrobust.settings import for_dataset, scoped, setting_budget
 from trajrobust.train import FitContext, read_epoch_logs
+from trajrobust import cachepaths
 
 PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
 DATASET_SPLITS = {"synthetic": ("train", "val", "test")}
 
 
 def default_cache_dir() -> Path:
-    return Path(os.environ.get("TRAJROBUST_CACHE", ".trajrobust_cache"))
+    return cachepaths.default_cache_dir()
 
 
 def parse_test_attacks(value: str | list[str]) -> list[str]:
@@ -212,8 +213,8 @@ class Runner:
         if key in self._models:
             return self._models[key]
         d = self.defense(defense, options)
-        work = self.cache_dir / "models" / key
-        final = work / "model.safetensors"
+        work = cachepaths.model_dir(self.cache_dir, key)
+        final = cachepaths.model_weights(self.cache_dir, key)
         model = self._network(d)  # filled from the cache, or with the trained weights below
         if not load_or_discard(model, final, self.device, warn=tqdm.write):
             init_seed_everything(self.cfg.seed)
@@ -311,7 +312,7 @@ class Runner:
                          records=pd.concat(recs, ignore_index=True), num_parameters=num_parameters(model),
                          wall_seconds=time.time() - t0, train_seconds=train_seconds,
                          limits=test.limits.as_dict(), exports=exports, spec=spec,
-                         training=read_epoch_logs(self.cache_dir / "models" / run_key(spec, "model")),
+                         training=read_epoch_logs(cachepaths.model_dir(self.cache_dir, run_key(spec, "model"))),
                          trained_weights=dict(self.trained_now))
 
 

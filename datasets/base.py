@@ -16,6 +16,7 @@ from typing import Any, ClassVar
 from trajrobust.datasets.limits import DEFAULT_PERCENTILE, PhysicalLimits
 from trajrobust.datasets.scenario import Scenario
 from trajrobust.registry import DATASETS, registration_decorator
+from trajrobust.cachepaths import DEFAULT_CACHE
 
 __all__ = ["DatasetOptions", "ScenarioSet", "Dataset", "register_dataset", "progress_off"]
 
@@ -38,7 +39,7 @@ class DatasetOptions:
     limits_percentile: float | None = DEFAULT_PERCENTILE
     # use the adapter's published reference limits where it declares them (Dataset.reference_limits)
     reference_limits: bool = True
-    cache_dir: Path = Path(".trajrobust_cache")
+    cache_dir: Path = Path(DEFAULT_CACHE)
     extra: dict[str, Any] = field(default_factory=dict)
 
 

@@ -22,6 +22,7 @@ from trajrobust.datasets.scenario import cv_ade_of, pack_scenarios, unpack_scena
 from trajrobust.hashing import stable_hash
 from trajrobust.io import atomic_write_bytes, atomic_write_json
 from trajrobust.registry import DATASETS
+from trajrobust.cachepaths import split_files
 
 
 def split_cache_key(name: str, split: str, opts: DatasetOptions) -> str:
@@ -37,8 +38,8 @@ def split_cache_key(name: str, split: str, opts: DatasetOptions) -> str:
 
 def cache_paths(name: str, split: str, opts: DatasetOptions) -> tuple[Path, Path, str]:
     key = split_cache_key(name, split, opts)
-    base = Path(opts.cache_dir) / "datasets" / name
-    return base / f"{split}-{key}.npz", base / f"{split}-{key}.json", key
+    npz, meta = split_files(opts.cache_dir, name, split, key)
+    return npz, meta, key
 
 
 def load_split(name: str, split: str, opts: DatasetOptions, *, rebuild: bool = False) -> ScenarioSet:

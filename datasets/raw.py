@@ -310,11 +310,12 @@ def limits_cached(cache_dir: Path, dataset: str, key: dict[str, Any], compute: C
     Building a validation split needs the training split's limits; caching them by the training
     files' fingerprint avoids re-reading the training split for every other split.
     """
+    from trajrobust.cachepaths import limits_file
     from trajrobust.datasets.limits import PhysicalLimits
     from trajrobust.hashing import stable_hash
     from trajrobust.io import atomic_write_json
 
-    path = Path(cache_dir) / "datasets" / dataset / f"limits-{stable_hash(key)}.json"
+    path = limits_file(cache_dir, dataset, stable_hash(key))
     if path.exists():
         return PhysicalLimits.from_json(json.loads(path.read_text()))
     limits = compute()

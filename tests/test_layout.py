@@ -171,3 +171,14 @@ def test_a_package_facade_exports_every_public_name_of_its_modules(package):
     modules_not_reexported = {"trajrobust.store.source", "trajrobust.store.facts", "trajrobust.store.export_checks"}
     missing = [x for x in missing if x.rsplit(".", 1)[0] not in modules_not_reexported]
     assert not missing, f"{package}/__init__.py does not re-export: {missing}"
+
+
+def test_one_module_owns_the_cache_layout():
+    """Every path into the cache is made by trajrobust.cachepaths (issue 27: the layout was built in
+    four files). A path joined onto a cache folder anywhere else fails this."""
+    import re
+
+    joined = re.compile(r"cache_dir\)?(\.resolve\(\))? / ")
+    outside = [f"{p.relative_to(ROOT)}:{i}" for m, p in MODULES.items() if m != "trajrobust.cachepaths"
+               for i, line in enumerate(p.read_text().splitlines(), 1) if joined.search(line)]
+    assert not outside, f"cache paths built outside trajrobust.cachepaths: {outside}"

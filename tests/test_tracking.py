@@ -296,3 +296,55 @@ def test_training_epochs_reach_the_run_while_it_trains_and_once(logged):
     store.finish_run(uri, run_id, logged.result, rows, steps_logged=live.logged)
     hist = c.get_metric_history(run_id, name)
     assert [(h.step, h.value) for h in hist] == [(1, 2.0), (2, 1.0)]  # not logged twice
+
+
+def _started(uri: str) -> str:
+    from trajrobust.store.session import start_run
+
+    return start_run(uri, store.ensure_experiment(uri, "synthetic"), run_name="life", params={}, tags={})
+
+
+def test_one_lifecycle_ends_every_run_finished_or_failed(tmp_path):
+    """Issue 27: ``bench run``, the matrix and the audit end their runs through store.tracked. The
+    work's result reaches ``finish``; an error in the work or in ``finish`` leaves the run FAILED
+    (never RUNNING) and is raised again."""
+    uri = store.resolve_uri(_tracking_fixture.fresh_store(tmp_path))
+    c = store.client(uri)
+    seen = []
+    ok = _started(uri)
+    assert store.tracked(uri, ok, lambda: 42, lambda r, logged: seen.append((r, logged))) == 42
+    assert seen == [(42, 0)] and c.get_run(ok).info.status == "RUNNING"  # finish decides how it ends
+    for where in ("work", "finish"):
+        rid = _started(uri)
+
+        def work():
+            if where == "work":
+                raise RuntimeError("broken work")
+            return 1
+
+        def finish(r, logged):
+            raise RuntimeError("broken finish")
+
+        with pytest.raises(RuntimeError, match=f"broken {where}"):
+            store.tracked(uri, rid, work, finish)
+        run = c.get_run(rid)
+        assert run.info.status == "FAILED", where
+        assert f"broken {where}" in run.data.tags["trajrobust.error"], where
+
+
+def test_an_audit_run_exists_while_it_works_and_fails_with_it(tmp_path, monkeypatch):
+    """The audit's run is created before its work (so the UI shows it running and its duration), and a
+    failing audit leaves it FAILED."""
+    uri = store.resolve_uri(_tracking_fixture.fresh_store(tmp_path))
+    params = {"dataset": "synthetic", "preset": "smoke", "seed": "0", "defense": "original", "train_attack": "none"}
+    rid = store.start_audit_run(uri, params)
+    c = store.client(uri)
+    assert c.get_run(rid).info.status == "RUNNING" and c.get_run(rid).data.tags["trajrobust.kind"] == "audit"
+
+    def work():
+        assert c.get_run(rid).info.status == "RUNNING"
+        raise ValueError("audit broke")
+
+    with pytest.raises(ValueError, match="audit broke"):
+        store.tracked(uri, rid, work, lambda r, _: None)
+    assert c.get_run(rid).info.status == "FAILED"

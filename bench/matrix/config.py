@@ -9,6 +9,7 @@ from typing import Any
 
 from trajrobust.matrix.grid import ALL_DEFENSES, PAPER_TRAIN_ATTACKS
 from trajrobust.registry import ATTACKS, DATASETS, DEFAULT_PREDICTOR, DEFENSES
+from trajrobust.cachepaths import DEFAULT_CACHE
 
 # ---------------------------------------------------------------------------------------------
 # Configuration and tasks
@@ -24,7 +25,7 @@ class MatrixConfig:
     preset: str = "quick"
     seeds: list[int] = field(default_factory=lambda: [0])
     device: str = "cpu"
-    cache_dir: Path = Path(".trajrobust_cache")
+    cache_dir: Path = Path(DEFAULT_CACHE)
     tracking_uri: str | None = None
     executor: str = "auto"  # "process" with one worker per free core on a CPU, else "sequential"
     jobs: int = 0  # 0 = cores // threads

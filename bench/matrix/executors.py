@@ -16,6 +16,7 @@ from typing import Any
 
 from trajrobust.matrix.config import MatrixConfig
 from trajrobust.matrix.worker import Task, _failed, run_task
+from trajrobust import cachepaths
 
 
 class _Sequential:
@@ -82,7 +83,7 @@ class _Submitit:
         except ImportError:
             raise RuntimeError("--executor submitit needs the submitit package: pip install 'trajrobust[cluster]' "
                                "(or pip install submitit)") from None
-        folder = Path(mc.submitit_folder or Path(mc.cache_dir) / "submitit").resolve()
+        folder = Path(mc.submitit_folder or cachepaths.submitit_dir(mc.cache_dir)).resolve()
         self.executor = submitit.AutoExecutor(folder=str(folder))
         params: dict[str, Any] = {"timeout_min": int(mc.timeout_min), "cpus_per_task": int(threads),
                                   "name": f"trajrobust-{mc.dataset}-{mc.preset}"}

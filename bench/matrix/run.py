@@ -18,7 +18,6 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
 from tqdm.auto import tqdm
@@ -31,6 +30,7 @@ from trajrobust.matrix.worker import Task, _runner
 from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
 from trajrobust.runkey import run_key
 from trajrobust.store import schema as S
+from trajrobust import cachepaths
 
 # ---------------------------------------------------------------------------------------------
 # The planner
@@ -108,7 +108,7 @@ def _tasks(mc: MatrixConfig, planned: list[PlannedCell], runners: dict[int, Any]
         if (seed, dep, "none") in in_grid:
             continue
         key = run_key(runners[seed].spec(dep, "none"), "model")
-        if not (Path(runners[seed].cache_dir) / "models" / key / "model.safetensors").exists():
+        if not cachepaths.model_weights(runners[seed].cache_dir, key).exists():
             tasks.append(Task("train", dep, "none", seed, config[seed], [], uri, experiment_id, "", **extra))
     # dependencies first; within a level training-only tasks first, then by seed and name
     return sorted(tasks, key=lambda t: (level(t.defense), t.mode != "train", t.seed, t.defense, t.train_attack))
@@ -216,7 +216,7 @@ def run_matrix(mc: MatrixConfig, *, echo: Callable[[str], None] = print) -> Matr
 
 
 def _start_matrix_run(mc: MatrixConfig, uri: str, experiment_id: str, threads: int, n: int):
-    lock = store.FileLock(Path(mc.cache_dir).resolve() / "locks" / "matrix" / f"{os.getpid()}-{time.time_ns()}.lock")
+    lock = store.FileLock(cachepaths.matrix_lock(mc.cache_dir, os.getpid(), time.time_ns()))
     lock.acquire()
     tags = store.environment_tags(mc.device)
     tags.update({S.tag("kind"): store.KIND_MATRIX, S.tag("lock"): str(lock.path),

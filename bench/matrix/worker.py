@@ -142,17 +142,8 @@ def _run_cell(task: Task, runner) -> dict[str, Any]:
                                f"{task.result_key}; the dataset cache or code changed during the matrix")
         run_id = store.start_cell_run(uri, task.experiment_id, spec, runner.cfg, task.test_attacks, result_key,
                                       model_key, lock=lock.path, parent_run_id=task.parent_run_id or None)
-        with store.Heartbeat(uri, run_id), store.LiveMetrics(uri, run_id, runner) as live:
-            result = runner.run(task.defense, task.train_attack, task.test_attacks)
-        store.finish_run(uri, run_id, result, runner.epoch_log, steps_logged=live.logged)
+        store.track_cell(uri, run_id, runner, lambda: runner.run(task.defense, task.train_attack, task.test_attacks))
         return {"status": "ran", "run_id": run_id}
-    except BaseException as exc:
-        if run_id is not None:
-            try:
-                store.fail_run(uri, run_id, exc)
-            except Exception:  # the store itself failed: the lock release still marks the run dead
-                pass
-        raise
     finally:
         lock.release()
 

@@ -19,8 +19,9 @@ from trajrobust.store.liveness import (
     Heartbeat, LiveMetrics, heartbeat_interval, heartbeat_stale, mark_dead, run_is_alive,
 )
 from trajrobust.store.session import (
-    begin_run, cell_note, cell_tags, end_run, export_subset, fail_run, finish_run, log_audit_run, log_run,
-    log_tables_run, preset_label, run_name_of, run_params, spec_run_name, split_inputs, start_cell_run, start_run,
+    T, begin_run, cell_note, cell_tags, end_run, export_subset, fail_run, finish_audit_run, finish_run,
+    log_audit_run, log_run, log_tables_run, preset_label, run_name_of, run_params, spec_run_name, split_inputs,
+    start_audit_run, start_cell_run, start_run, track_cell, tracked,
 )
 from trajrobust.store.queries import (
     cell_status, download_config, download_export, download_records, find_cell_runs, kind_frame, latest,

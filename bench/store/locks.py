@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
+from trajrobust import cachepaths
+
 # ---------------------------------------------------------------------------------------------
 # Locks and heartbeats
 
@@ -81,11 +83,11 @@ def lock_is_held(path: str | os.PathLike) -> bool:
 
 
 def cell_lock_path(cache_dir: str | os.PathLike, dataset: str, result_key: str) -> Path:
-    return Path(cache_dir).resolve() / "locks" / "cells" / f"{dataset}-{result_key}.lock"
+    return cachepaths.cell_lock(cache_dir, dataset, result_key)
 
 
 def model_lock_path(cache_dir: str | os.PathLike, model_key: str) -> Path:
-    return Path(cache_dir).resolve() / "locks" / "models" / f"{model_key}.lock"
+    return cachepaths.model_lock(cache_dir, model_key)
 
 
 @contextlib.contextmanager

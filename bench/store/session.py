@@ -10,7 +10,7 @@ import tempfile
 import time
 import traceback
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 import pandas as pd
@@ -29,7 +29,10 @@ from trajrobust.store.connection import (
     resolve_uri,
 )
 from trajrobust.store.facts import FACTS_COLUMN
+from trajrobust.store.liveness import Heartbeat, LiveMetrics
 from trajrobust.store.provenance import defense_facts_tag, environment_tags, plugin_tags
+
+T = TypeVar("T")
 
 # ---------------------------------------------------------------------------------------------
 # Writing runs
@@ -218,20 +221,25 @@ def log_tables_run(uri: str, datasets: list[str], out_dir: Path, prov: dict[str,
     return run.info.run_id
 
 
-def log_audit_run(uri: str, params: dict[str, str], result: Any, out_dir: Path) -> str:
-    """An ``audit`` run (tag ``trajrobust.kind = audit``) in the dataset's experiment: its params
-    (dataset, preset, seed, defense, train_attack, model_key, ...), one metric per objective and
-    member (``audit.<objective>.<member>.attacked`` / ``.added`` / ``.success_rate``, ``member`` =
-    ``worst`` for the worst case), the flags (1 = flagged) and ``out_dir``'s files as artifacts."""
-    from mlflow.entities import Metric, Param
-
-    uri = resolve_uri(uri)
+def start_audit_run(uri: str, params: dict[str, str]) -> str:
+    """A RUNNING ``audit`` run (tag ``trajrobust.kind = audit``) in the dataset's experiment, created
+    before the audit's work; :func:`finish_audit_run` ends it (through :func:`tracked`)."""
     note = (f"`bench audit` of **{params['defense']}** ({params['train_attack']}), preset `{params['preset']}`, "
-            f"seed {params['seed']}: {'flagged' if result.flagged else 'no flag'}")
-    c = client(uri)
-    run = _kind_run(uri, params["dataset"], KIND_AUDIT, note,
+            f"seed {params['seed']}: running")
+    run = _kind_run(resolve_uri(uri), params["dataset"], KIND_AUDIT, note,
                     f"audit {params['defense']} {params['train_attack']} s{params['seed']}",
                     device=params.get("device", "cpu"), tags={S.tag("model_key"): params.get("model_key", "")})
+    return run.info.run_id
+
+
+def finish_audit_run(uri: str, run_id: str, params: dict[str, str], result: Any, out_dir: Path) -> None:
+    """The audit's params (dataset, preset, seed, defense, train_attack, model_key, members, ...), one
+    metric per objective and member (``audit.<objective>.<member>.attacked`` / ``.added`` /
+    ``.success_rate``, ``member`` = ``worst`` for the worst case), the flags (1 = flagged) and
+    ``out_dir``'s files as artifacts; then FINISHED."""
+    from mlflow.entities import Metric, Param
+
+    c = client(resolve_uri(uri))
     now = int(time.time() * 1000)
     metrics = []
     for r in result.summary.to_dict(orient="records"):
@@ -242,11 +250,19 @@ def log_audit_run(uri: str, params: dict[str, str], result: Any, out_dir: Path) 
             metrics.append(Metric(f"audit.{o}.flag.{k}", float(bool(v)), now, 0))
     metrics.append(Metric("audit.flagged", float(result.flagged), now, 0))
     metrics.append(Metric("audit.seconds", float(result.seconds), now, 0))
-    _retry(c.log_batch, run.info.run_id, metrics=metrics,
-           params=[Param(k, str(v)) for k, v in sorted(params.items())])
-    _retry(c.log_artifacts, run.info.run_id, str(out_dir))
-    _retry(c.set_terminated, run.info.run_id, "FINISHED")
-    return run.info.run_id
+    _retry(c.log_batch, run_id, metrics=metrics, params=[Param(k, str(v)) for k, v in sorted(params.items())])
+    note = (f"`bench audit` of **{params['defense']}** ({params['train_attack']}), preset `{params['preset']}`, "
+            f"seed {params['seed']}: {'flagged' if result.flagged else 'no flag'}")
+    _retry(c.set_tag, run_id, "mlflow.note.content", note)
+    _retry(c.log_artifacts, run_id, str(out_dir))
+    _retry(c.set_terminated, run_id, "FINISHED")
+
+
+def log_audit_run(uri: str, params: dict[str, str], result: Any, out_dir: Path) -> str:
+    """An audit already done, logged in one go (:func:`start_audit_run` + :func:`finish_audit_run`)."""
+    run_id = start_audit_run(uri, params)
+    tracked(resolve_uri(uri), run_id, lambda: result, lambda r, _: finish_audit_run(uri, run_id, params, r, out_dir))
+    return run_id
 
 
 def fail_run(uri: str, run_id: str, error: BaseException | str) -> None:
@@ -314,6 +330,29 @@ def log_run(result: Any, tracking_uri: str | None = None, epoch_log: list[dict[s
         fail_run(uri, run_id, exc)
         raise
     return run_id
+
+
+def tracked(uri: str, run_id: str, work: Callable[[], T], finish: Callable[[T, int], None], runner: Any = None) -> T:
+    """A started run's life: alive while ``work()`` runs (a heartbeat, and ``runner``'s epoch
+    metrics as they come when a runner is given), then ``finish(result, live_steps_logged)``; or
+    FAILED with the error, which is raised again. ``bench run``, the matrix's cells and ``bench
+    audit`` all end their runs here, so a run is never left RUNNING by a failure."""
+    try:
+        live_metrics = LiveMetrics(uri, run_id, runner) if runner is not None else contextlib.nullcontext()
+        with Heartbeat(uri, run_id), live_metrics as live:
+            result = work()
+        finish(result, live.logged if live is not None else 0)
+        return result
+    except BaseException as exc:
+        with contextlib.suppress(Exception):  # the store itself failed: the dead lock still marks the run
+            fail_run(uri, run_id, exc)
+        raise
+
+
+def track_cell(uri: str, run_id: str, runner: Any, work: Callable[[], Any]) -> Any:
+    """:func:`tracked` for a cell: ``work()`` returns the runner's result, logged by :func:`finish_run`."""
+    return tracked(uri, run_id, work, lambda result, logged: finish_run(uri, run_id, result, runner.epoch_log,
+                                                                           steps_logged=logged), runner)
 
 
 def end_run(uri: str, run_id: str, metrics: dict[str, float], ok: bool) -> None:
