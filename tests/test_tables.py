@@ -273,8 +273,11 @@ def test_leaderboard_ranks_by_robust_error_with_paired_cis(fake_store, out):
     for e in entries:
         j = json.loads((out / "leaderboard" / DS / "smoke" / f"{e['defense']}.json").read_text())
         assert j["defense"] == e["defense"] and j["preset"] == "smoke"
+    # the one leaderboard page: the site of these cards (issue 27), with no external resource
     html = (out / "leaderboard.html").read_text()
-    assert "<table>" in html and not re.search(r"(src|href)=", html) and "<script" not in html
+    assert '<script type="application/json" id="cards">' in html and not re.search(r"(src|href)=", html)
+    shown = json.loads(re.search(r'id="cards">(.*?)</script>', html, re.S).group(1))
+    assert sorted(e["card"]["defense"] for g in shown for e in g["entries"]) == sorted(e["defense"] for e in entries)
 
 
 def test_reported_values_are_the_papers_for_the_same_dataset():

@@ -34,7 +34,7 @@ from trajrobust.report.cards import (
     validate_entry,
 )
 from trajrobust.report.data import ATTACKS3, TRAIN_ATTACKS3, ReportData, Stat, per_seed
-from trajrobust.report.leaderboard_render import render_html, render_markdown
+from trajrobust.report.leaderboard_render import render_markdown
 from trajrobust.report.paper import load_paper_tables
 from trajrobust.report.stats import (
     BOOTSTRAP_SEED,
@@ -240,7 +240,8 @@ def _subset_benign_ade(data: ReportData, ds: str, defense: str, seed: int) -> fl
 # Rendering
 
 def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance: str = "") -> list[Path]:
-    """``out/leaderboard/<dataset>/<preset>/<defense>.json``, ``leaderboard.md``, ``leaderboard.html``."""
+    """``out/leaderboard/<dataset>/<preset>/<defense>.json`` and ``leaderboard.md`` (the page,
+    ``leaderboard.html``, is the site of these cards: :func:`trajrobust.report.writers.write_page`)."""
     out = Path(out)
     paths = []
     for e in entries:
@@ -250,7 +251,7 @@ def write_leaderboard(entries: list[dict[str, Any]], out: str | Path, provenance
         atomic_write_json(p, e)
         paths.append(p)
     for name, text in (("leaderboard.md", render_markdown(entries, provenance)),
-                       ("leaderboard.html", render_html(entries, provenance))):
+):
         atomic_write_text(out / name, text)
         paths.append(out / name)
     return paths

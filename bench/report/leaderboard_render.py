@@ -4,7 +4,6 @@ the entries have them)."""
 
 from __future__ import annotations
 
-import html
 from typing import Any
 
 from trajrobust.report.data import MISSING
@@ -83,29 +82,3 @@ def render_markdown(entries: list[dict[str, Any]], provenance: str = "") -> str:
     if provenance:
         out += [f"_{provenance}_", ""]
     return "\n".join(out)
-
-
-def render_html(entries: list[dict[str, Any]], provenance: str = "") -> str:
-    """A static, self-contained page (inline CSS, no scripts, no external resources)."""
-    css = ("body{font-family:system-ui,sans-serif;margin:2em;color:#222}table{border-collapse:collapse;margin:1em 0}"
-           "th,td{border:1px solid #ccc;padding:.35em .6em;text-align:right}th{background:#f3f3f3}"
-           "td:nth-child(2),th:nth-child(2){text-align:left}tr.orig td{background:#fafafa;font-style:italic}"
-           "p.note,p.prov{max-width:60em;color:#555;font-size:.9em}")
-    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', "<title>trajrobust leaderboard</title>",
-             f"<style>{css}</style></head><body>", "<h1>trajrobust leaderboard</h1>",
-             f'<p class="note">{html.escape(NOTE)}</p>']
-    for ds in dict.fromkeys(e["dataset"] for e in entries):
-        group = [e for e in entries if e["dataset"] == ds]
-        parts.append(f"<h2>{html.escape(ds)} (preset {html.escape(group[0]['preset'])})</h2>")
-        head = "".join(f"<th>{html.escape(h)}</th>" for h in _header(group))
-        parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>")
-        for e, r in zip(group, _rows(group)):
-            cls = ' class="orig"' if e["defense"] == "original" else ""
-            parts.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>")
-        parts.append("</tbody></table>")
-    if not entries:
-        parts.append("<p>(no finished runs in the store)</p>")
-    if provenance:
-        parts.append(f'<p class="prov">{html.escape(provenance)}</p>')
-    parts.append("</body></html>")
-    return "\n".join(parts) + "\n"

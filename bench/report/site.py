@@ -9,6 +9,10 @@ by name; clicking a row opens its card (run ids included). Open it from disk, or
 
 from __future__ import annotations
 
+import html
+import string
+from importlib import resources
+
 import base64
 import json
 import os
@@ -24,9 +28,12 @@ from trajrobust.report.cards import MAX_PICTURE_BYTES, entry_model, incomparable
 COLUMNS = [  # (key in the row object, header, numeric)
     ("rank", "Rank", True), ("name", "Defense", False), ("worst", "Worst-case robust error (m)", True),
     ("flag", "Masking flag", False), ("robust", "Robust error (m)", True), ("ci", "95% CI", False),
+    ("mitigation", "Mitigation vs Original (%)", True),
     ("added", "Added error (m)", True), ("ade", "ADE atk (m)", True), ("lat", "Lat atk (m)", True),
     ("lon", "Lon atk (m)", True), ("benign", "Benign ADE (m)", True), ("seeds", "Seeds", True),
     ("source", "Source", False),
+    # the SSAT paper's own numbers for the same dataset (its split, model and attack), never ours
+    ("paper_robust", "Paper: robust error (m)", True), ("paper_mitigation", "Paper: mitigation (%)", True),
 ]
 
 
@@ -49,7 +56,7 @@ def card_paths(folder: str | Path) -> list[Path]:
     return paths
 
 
-def load_cards(folder: str | Path) -> list[dict[str, Any]]:
+def load_cards(folder: str | Path, check: bool = True) -> list[dict[str, Any]]:
     """The cards under ``folder`` (:func:`card_paths`), each with its picture's bytes, base64, under
     ``_figure`` where a ``<defense>.png`` lies beside it (the site embeds it; not part of the card)."""
     cards = []
@@ -64,7 +71,8 @@ def load_cards(folder: str | Path) -> list[dict[str, Any]]:
             card["_figure"] = base64.b64encode(blob).decode("ascii")
         card["_path"] = str(p)  # for errors below; not part of the card
         cards.append(card)
-    check_groups(cards)
+    if check:  # a published site ranks only cards that measure the same thing
+        check_groups(cards)
     for c in cards:
         c.pop("_path")
     return cards
@@ -126,6 +134,9 @@ def _row(card: dict[str, Any]) -> dict[str, Any]:
     return {"rank": card.get("rank"), "name": card.get("name"), "worst": au["worst_case_robust_error"] if au else None,
             "flag": ("FLAGGED" if au["flagged"] else "no") if au else "",
             "robust": re.get("mean"), "ci": f"[{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "",
+            "mitigation": (card.get("mitigation_pct") or {}).get("mean"),
+            "paper_robust": (card.get("reported") or {}).get("robust_error"),
+            "paper_mitigation": (card.get("reported") or {}).get("mitigation_pct"),
             "added": card.get("added_error", {}).get("mean"), "ade": m.get("ade_attack", {}).get("mean"),
             "lat": m.get("lateral_attack", {}).get("mean"), "lon": m.get("longitudinal_attack", {}).get("mean"),
             "benign": m.get("benign_ade", {}).get("mean"), "seeds": len(card.get("seeds", [])),
@@ -139,146 +150,9 @@ def _script_json(value: Any) -> str:
             .replace("&", "\\u0026"))
 
 
-_CSS = """
-body{font-family:system-ui,sans-serif;margin:2em;color:#222}
-table{border-collapse:collapse;margin:.5em 0 2em}
-th,td{border:1px solid #ccc;padding:.3em .55em;text-align:right;font-size:.92em}
-th{background:#f3f3f3;cursor:pointer;user-select:none}
-th.asc::after{content:" \\25B2"}th.desc::after{content:" \\25BC"}
-td.text,th.text{text-align:left}
-tr.entry:hover td{background:#f7fbff}
-tr.card td{background:#fcfcfc;text-align:left}
-pre{white-space:pre-wrap;max-height:28em;overflow:auto;margin:0;font-size:.85em}
-p.note{max-width:62em;color:#555;font-size:.9em}
-input#filter{padding:.3em;width:18em}
-"""
-
-_JS = """
-"use strict";
-const DATA = JSON.parse(document.getElementById("cards").textContent);
-const COLUMNS = JSON.parse(document.getElementById("columns").textContent);
-const state = {};
-function fmt(v, numeric) {
-  if (v === null || v === undefined || v === "") return "\\u2014";
-  return numeric && typeof v === "number" && !Number.isInteger(v) ? v.toFixed(2) : String(v);
-}
-function compare(a, b, numeric, dir) {  // missing values last in either direction
-  const na = a === null || a === undefined || a === "", nb = b === null || b === undefined || b === "";
-  if (na || nb) return na === nb ? 0 : (na ? 1 : -1);
-  return (numeric ? a - b : String(a).localeCompare(String(b))) * dir;
-}
-function render(group) {
-  const s = state[group.id];
-  const tbody = document.getElementById("body-" + group.id);
-  tbody.textContent = "";
-  const needle = document.getElementById("filter").value.trim().toLowerCase();
-  let rows = group.entries.filter(e => !needle || String(e.row.name).toLowerCase().includes(needle)
-                                    || String(e.card.defense).toLowerCase().includes(needle));
-  if (s.key !== null) {
-    const numeric = COLUMNS.find(c => c[0] === s.key)[2];
-    rows = rows.slice().sort((x, y) => compare(x.row[s.key], y.row[s.key], numeric, s.dir));
-  }
-  for (const e of rows) {
-    const tr = document.createElement("tr");
-    tr.className = "entry";
-    tr.dataset.defense = e.card.defense;
-    for (const [key, , numeric] of COLUMNS) {
-      const td = document.createElement("td");
-      if (!numeric) td.className = "text";
-      td.textContent = fmt(e.row[key], numeric);
-      tr.appendChild(td);
-    }
-    const detail = document.createElement("tr");
-    detail.className = "card";
-    detail.hidden = true;
-    const td = document.createElement("td");
-    td.colSpan = COLUMNS.length;
-    if (e.figure) {
-      const fig = document.createElement("figure");
-      const img = document.createElement("img");
-      img.src = "data:image/png;base64," + e.figure;
-      img.alt = "worst attacked scenario of " + e.card.name;
-      img.style.maxWidth = "26em";
-      const cap = document.createElement("figcaption");
-      const w = e.card.worst_scenario || {};
-      cap.textContent = "The exported scenario this defense is hurt most by: " + w.scenario_id + " under the "
-        + w.attack + " attack (+" + Number(w.added_ade_m).toFixed(2) + " m ADE, worst of " + w.among + ").";
-      fig.appendChild(img);
-      fig.appendChild(cap);
-      td.appendChild(fig);
-    }
-    if (e.links.length) {
-      const p = document.createElement("p");
-      p.className = "runs";
-      p.textContent = "MLflow runs: ";
-      for (const l of e.links) {
-        const a = document.createElement("a");
-        a.href = l.href;
-        a.textContent = l.run.slice(0, 8);
-        a.title = l.run;
-        p.appendChild(a);
-        p.appendChild(document.createTextNode(" "));
-      }
-      td.appendChild(p);
-    }
-    const pre = document.createElement("pre");
-    pre.textContent = JSON.stringify(e.card, null, 1);
-    td.appendChild(pre);
-    detail.appendChild(td);
-    tr.addEventListener("click", () => { detail.hidden = !detail.hidden; });
-    tbody.appendChild(tr);
-    tbody.appendChild(detail);
-  }
-  document.querySelectorAll("#table-" + group.id + " th").forEach(th => {
-    th.classList.remove("asc", "desc");
-    if (th.dataset.key === s.key) th.classList.add(s.dir > 0 ? "asc" : "desc");
-  });
-  document.getElementById("count-" + group.id).textContent = rows.length + " of " + group.entries.length + " entries";
-}
-function build() {
-  const root = document.getElementById("groups");
-  for (const group of DATA) {
-    state[group.id] = {key: null, dir: 1};
-    const h2 = document.createElement("h2");
-    h2.textContent = group.dataset + " (preset " + group.preset + ", predictor " + group.model + ")" +
-      (group.fixture ? ": CI fixture, not a result" : "");
-    const note = document.createElement("p");
-    note.className = "note";
-    note.textContent = "Ranked by " + (group.entries[0] ? group.entries[0].row.ranked_by : "") + ". ";
-    const count = document.createElement("span");
-    count.id = "count-" + group.id;
-    note.appendChild(count);
-    const table = document.createElement("table");
-    table.id = "table-" + group.id;
-    const thead = document.createElement("thead");
-    const tr = document.createElement("tr");
-    for (const [key, header, numeric] of COLUMNS) {
-      const th = document.createElement("th");
-      th.textContent = header;
-      th.dataset.key = key;
-      if (!numeric) th.className = "text";
-      th.addEventListener("click", () => {
-        const s = state[group.id];
-        s.dir = s.key === key ? -s.dir : 1;
-        s.key = key;
-        render(group);
-      });
-      tr.appendChild(th);
-    }
-    thead.appendChild(tr);
-    const tbody = document.createElement("tbody");
-    tbody.id = "body-" + group.id;
-    table.appendChild(thead);
-    table.appendChild(tbody);
-    root.appendChild(h2);
-    root.appendChild(note);
-    root.appendChild(table);
-    render(group);
-  }
-  document.getElementById("filter").addEventListener("input", () => DATA.forEach(render));
-}
-build();
-"""
+def template(name: str) -> str:
+    """A file of ``trajrobust/report/templates/`` (the page's HTML, CSS and JS live there, not in code)."""
+    return (resources.files("trajrobust.report") / "templates" / name).read_text(encoding="utf-8")
 
 
 #: presets whose cards are CI fixtures (seconds of training, benign errors of metres), not results:
@@ -296,7 +170,8 @@ def is_fixture(preset: Any) -> bool:
     return str(preset).split("[", 1)[0] in FIXTURE_PRESETS
 
 
-def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboard", mlflow_url: str | None = None) -> str:
+def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboard", mlflow_url: str | None = None,
+                provenance: str = "") -> str:
     """The page's HTML: one group per (dataset, preset), rows in rank order; each row's card opens
     with its worst-scenario picture (``_figure``) and links to its runs on ``mlflow_url``."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
@@ -309,19 +184,10 @@ def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboar
         data.append({"id": i, "dataset": ds, "preset": preset, "model": model, "fixture": is_fixture(preset),
                      "entries": [{"row": _row(c), "card": {k: v for k, v in c.items() if k != "_figure"},
                                   "figure": c.get("_figure"), "links": run_links(c, mlflow_url)} for c in group]})
-    esc = title.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
-    return "\n".join([
-        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-        '<meta name="viewport" content="width=device-width, initial-scale=1">', f"<title>{esc}</title>",
-        f"<style>{_CSS}</style></head><body>", f"<h1>{esc}</h1>",
-        '<p class="note">Lower is more robust. Robust error: the mean over the ADE, lateral and longitudinal '
-        "attacks of the paper's Table 2 cells; worst-case robust error: the same under the audit's attack "
-        "ensemble (bench audit). Click a column to sort, a row to open its model card.</p>",
-        '<p><label>Filter by name: <input id="filter" type="search" placeholder="e.g. ssat"></label></p>',
-        '<div id="groups"></div>',
-        f'<script type="application/json" id="cards">{_script_json(data)}</script>',
-        f'<script type="application/json" id="columns">{_script_json(COLUMNS)}</script>',
-        f"<script>{_JS}</script>", "</body></html>", ""])
+    prov = f'<p class="note">{html.escape(provenance)}</p>\n' if provenance else ""
+    return string.Template(template("site.html")).substitute(
+        title=html.escape(title), css=template("site.css"), js=template("site.js"), provenance=prov,
+        cards=_script_json(data), columns=_script_json(COLUMNS))
 
 
 def write_site(cards: list[dict[str, Any]], out_dir: str | Path, mlflow_url: str | None = None) -> Path:

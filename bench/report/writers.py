@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from trajrobust.io import atomic_write_json, atomic_write_text, staged_output
-from trajrobust.report import audit_report, claims, figures, leaderboard, worst_scenario
+from trajrobust.report import audit_report, claims, figures, leaderboard, site, worst_scenario
 from trajrobust.report.data import AT_TABLES, DEFAULT_PREDICTOR, ReportData
 from trajrobust.report.load import load_report_data, models_in
 from trajrobust.report.paper import paper_reference_markdown
@@ -87,6 +87,19 @@ def write_paper_reference(r: Report) -> list[Path]:
     return _write_text(r.out, [("paper_reference.md", paper_reference_markdown())])
 
 
+def write_page(r: Report) -> list[Path]:
+    """``leaderboard.html``: the leaderboard site (``bench leaderboard --site``) of this output's own
+    cards, the one leaderboard page (the smoke preset's fixtures are labelled). The pictures stay
+    beside the cards (``leaderboard/<dataset>/<preset>/<defense>.png``) instead of inside the page
+    (a megabyte more per results folder); ``bench leaderboard --site`` embeds them. The cards are
+    this run's own, so they are shown even where their seeds differ (a matrix still running); the
+    site's comparability check is for cards gathered from elsewhere."""
+    if not r.entries:
+        return []
+    cards = [{k: v for k, v in c.items() if k != "_figure"} for c in site.load_cards(r.out, check=False)]
+    return _write_text(r.out, [("leaderboard.html", site.render_site(cards, provenance=r.line))])
+
+
 def write_claims(r: Report) -> list[Path]:
     rows = claims.build_claims(r.data, resamples=max(r.bootstrap, 1))
     return _write_text(r.out, [("claims.md", claims.render_markdown(rows, r.line)), ("claims.csv", claims.render_csv(rows))])
@@ -100,6 +113,7 @@ WRITERS: list[tuple[str, Callable[[Report], list[Path]]]] = [
     ("figures", lambda r: figures.write_figures(r.data, r.out)),
     ("leaderboard", lambda r: leaderboard.write_leaderboard(r.entries, r.out, r.line)),
     ("worst_scenarios", lambda r: worst_scenario.write_worst_figures(r.data, r.entries, r.out)),
+    ("leaderboard_page", lambda r: write_page(r)),
     ("audit", lambda r: audit_report.write_audit_report(r.data, r.entries, r.out, r.line)),
     ("claims", write_claims),
 ]
