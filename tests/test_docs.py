@@ -65,3 +65,21 @@ def test_the_folder_map_in_method_md_matches_the_installed_packages():
     assert not gone, f"docs/METHOD.md's folder table names packages that are not installed: {sorted(gone)}"
     for folder, _ in rows:
         assert (ROOT / folder).is_dir(), f"docs/METHOD.md's folder table: {folder}/ does not exist"
+
+
+def test_the_layout_picture_is_drawn_from_the_installed_packages(tmp_path):
+    """docs/img/layout.png comes from scripts/layout_figure.py, whose graph has one node per package
+    pyproject installs and only edges that the code's imports make."""
+    import importlib.util
+    import tomllib
+
+    spec = importlib.util.spec_from_file_location("layout_figure", ROOT / "scripts" / "layout_figure.py")
+    fig = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fig)
+    graph = fig.package_graph()
+    packages = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    assert set(graph) == packages
+    assert "trajrobust.store" in graph["trajrobust.report"] and "trajrobust.report" not in graph["trajrobust.store"]
+    out = fig.draw(tmp_path / "layout.png")
+    assert out.read_bytes().startswith(b"\x89PNG") and (ROOT / "docs" / "img" / "layout.png").is_file()
+    assert "img/layout.png" in (ROOT / "docs" / "METHOD.md").read_text()
