@@ -62,7 +62,9 @@ def test_plugin_strings_cannot_close_the_script_or_inject_markup():
 
 
 def _browser():
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    # Debian's chromium (this workplace, .ci/run), or the Google Chrome GitHub's ubuntu runners ship
+    chromium = next(filter(None, map(shutil.which, ("chromium", "chromium-browser", "google-chrome",
+                                                    "google-chrome-stable"))), None)
     driver = shutil.which("chromedriver")
     try:
         import selenium  # noqa: F401

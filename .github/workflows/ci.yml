@@ -1,6 +1,7 @@
 # The benchmark's CI, for this repository and for a fork or a repository that uses it: install,
 # test, rebuild every committed results folder from its export, regenerate smoke, and build the
-# leaderboard site as an artifact ready for GitHub Pages. Each step is a script in scripts/, the
+# leaderboard site as an artifact (a zip of one index.html; to publish it with Pages, add a job with
+# actions/upload-pages-artifact and actions/deploy-pages and the pages: write permission). Each step is a script in scripts/, the
 # same ones .ci/run runs.
 name: ci
 
