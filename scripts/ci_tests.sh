@@ -5,14 +5,6 @@
 # Run by .ci/run and by .github/workflows/ci.yml, so both run the same command.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# GitHub's ubuntu runners ship Google Chrome and chromedriver; Ubuntu's own chromium is a snap stub
-browser=""
-for b in chromium chromium-browser google-chrome google-chrome-stable; do
-  command -v "$b" >/dev/null && browser=$b && break
-done
-if [ -z "$browser" ] || ! command -v chromedriver >/dev/null; then
-  sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
-  $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq chromium chromium-driver > /dev/null
-fi
+bash scripts/ci_browser.sh
 export TRAJROBUST_REQUIRE_BROWSER=1
 python3 -m pytest "$@"
