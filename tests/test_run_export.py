@@ -48,6 +48,33 @@ def test_export_rebuilds_every_file_byte_for_byte(published, tmp_path):
     assert any("table2.csv" in p for p in compare_exact(published, tmp_path / "q"))
 
 
+def test_records_are_split_into_files_under_the_size_limit_and_rebuild_the_same(published, smoke_store, tmp_path,
+                                                                               monkeypatch):
+    from trajrobust.store import source as SRC
+
+    whole = json.loads((published / "runs" / "manifest.json").read_text())
+    assert len(set(whole["records"].values())) == 1
+    # the report's columns only: the store keeps the rest
+    import pandas as pd
+
+    cols = set(pd.read_parquet(published / "runs" / "records-0.parquet").columns)
+    assert cols <= set(SRC.REPORT_RECORD_COLUMNS) | {"run_id"} and {"adv_ade", "ade", "scenario_id"} <= cols
+    limit = max(p.stat().st_size for p in (published / "runs").glob("records-*.parquet")) // 3
+    monkeypatch.setattr(SRC, "RECORDS_FILE_BYTES", limit)
+    monkeypatch.setattr(SRC._records_chunks, "__defaults__", (limit,))
+    out = tmp_path / "split"
+    RW.write_all(out, tracking_uri=smoke_store, preset="smoke", bootstrap=100, allow_dirty=True, allow_mixed=True,
+                 export_runs=True)
+    files = sorted((out / "runs").glob("records-*.parquet"))
+    manifest = json.loads((out / "runs" / "manifest.json").read_text())
+    assert len(files) >= 3 and sorted(set(manifest["records"].values())) == [f.name for f in files]
+    per_file = {f.name: sum(v == f.name for v in manifest["records"].values()) for f in files}
+    assert all(f.stat().st_size <= limit or per_file[f.name] == 1 for f in files)  # a run is never split
+    assert main(["tables", "--from", str(out / "runs"), "--out", str(tmp_path / "q"), "--bootstrap", "100",
+                 "--allow-dirty", "--allow-mixed"]) == 0
+    assert compare_exact(published, tmp_path / "q") == []
+
+
 def test_a_changed_export_file_is_refused_by_name(published, tmp_path):
     import shutil
 

@@ -10,8 +10,10 @@ leaderboard read from a store, in plain files (no pickle), so that a reader can 
   every summary metric), as :func:`trajrobust.store.queries.load_cells` returns them;
 - ``configs.json``: each run's logged ``config.json`` (run configuration, full spec with the
   resolved preset and budgets, keys, physical limits);
-- ``records-<n>.parquet``: the per-scenario records of every run, with a ``run_id`` column (one
-  file per column layout, so no column is padded with nulls and every dtype survives);
+- ``records-<n>.parquet``: the per-scenario records of every run, with a ``run_id`` column, in the
+  columns the report reads (:data:`REPORT_RECORD_COLUMNS`; the store keeps every column). One file
+  per column layout, so no column is padded with nulls and every dtype survives, split by runs
+  into files of at most :data:`RECORDS_FILE_BYTES` (a repository refuses larger files);
 - ``exports.npz``: the example trajectories the figures draw (``<run>/<attack>/<array>``);
 - ``matrix_runs.json``: the ``bench matrix`` invocations (wall times, executors);
 - ``audits.json`` (when the store has ``bench audit`` runs of the preset): each audit's params and
@@ -53,6 +55,12 @@ from trajrobust.store.queries import (
 FORMAT = "trajrobust-runs/1"
 MANIFEST = "manifest.json"
 MAX_EXPORT_BYTES = 4_000_000_000  # an array header claiming more is refused before it is read
+#: the per-scenario columns that the tables, claims, leaderboard and figures read
+#: (trajrobust.report.stats, .leaderboard, .data); an export drops the others, which are not needed
+#: to rebuild a results folder and would triple its size (ApolloScape: 19.5 MB -> 7.2 MB)
+REPORT_RECORD_COLUMNS = ("scenario_id", "index", "attack", "setting", "ade", "lateral", "longitudinal",
+                         "adv_ade", "adv_lateral", "adv_longitudinal", "theta")
+RECORDS_FILE_BYTES = 4_000_000  # GitHub warns at 50 MB; this project's repository refuses files over 5 MB
 
 
 class RunSource(Protocol):
@@ -241,6 +249,17 @@ def _parquet_bytes(df: pd.DataFrame) -> bytes:
     return buf.getvalue()
 
 
+def _records_chunks(frames: list[tuple[str, pd.DataFrame]],
+                    limit: int = RECORDS_FILE_BYTES) -> list[tuple[bytes, list[str]]]:
+    """One layout's runs as parquet files of at most ``limit`` bytes each (a run is never split;
+    runs keep their order): (file bytes, its run ids)."""
+    blob = _parquet_bytes(pd.concat([f for _, f in frames], ignore_index=True))
+    if len(blob) <= limit or len(frames) == 1:
+        return [(blob, [run_id for run_id, _ in frames])]
+    half = len(frames) // 2
+    return _records_chunks(frames[:half], limit) + _records_chunks(frames[half:], limit)
+
+
 def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) -> list[Path]:
     """Write the runs behind ``data`` (a :class:`trajrobust.report.data.ReportData`) to
     ``folder``; ``exports`` are the (run id, attack) pairs whose example arrays the figures draw."""
@@ -256,13 +275,15 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     layouts: dict[tuple[str, ...], list[tuple[str, pd.DataFrame]]] = {}
     for run_id in map(str, runs["run_id"]):
         rec = data.source.records(run_id)  # every setting's rows, not the view's
+        rec = rec[[c for c in REPORT_RECORD_COLUMNS if c in rec.columns]]
         layout = tuple(f"{c}:{rec[c].dtype}" for c in rec.columns)
         layouts.setdefault(layout, []).append((run_id, rec.assign(run_id=run_id)))
     record_files: dict[str, str] = {}
-    for n, (_, frames) in enumerate(sorted(layouts.items())):
+    chunks = [chunk for _, frames in sorted(layouts.items()) for chunk in _records_chunks(frames)]
+    for n, (blob, run_ids) in enumerate(chunks):
         name = f"records-{n}.parquet"
-        blobs[name] = _parquet_bytes(pd.concat([f for _, f in frames], ignore_index=True))
-        record_files.update({run_id: name for run_id, _ in frames})
+        blobs[name] = blob
+        record_files.update({run_id: name for run_id in run_ids})
     configs = {str(r): data.source.config(str(r)) for r in runs["run_id"]}
     blobs["configs.json"] = (json.dumps(configs, indent=1, sort_keys=True, default=str) + "\n").encode()
     arrays = {}
