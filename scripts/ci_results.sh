@@ -7,10 +7,6 @@ cd "$(dirname "$0")/.."
 for dir in results/*/; do
   name=$(basename "$dir")
   [ -f "$dir/meta.json" ] || continue
-  if [ ! -f "$dir/runs/records-0.parquet" ]; then  # apolloscape's 19.5 MB of records are not committed
-    echo "results/$name: its per-scenario records are not in the repository; rebuild skipped"
-    continue
-  fi
   if [ "$name" = smoke ]; then
     bash scripts/check_results.sh smoke --regenerate
   else
