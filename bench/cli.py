@@ -260,6 +260,9 @@ def _add_optional(sub, perf) -> None:
     from trajrobust import auditcli
 
     auditcli.add_audit_parser(sub, _common, _run_args)
+    from trajrobust import transfercli
+
+    transfercli.add_transfer_parser(sub, _common, _run_args)
     try:
         from trajrobust import datacli
     except ImportError:

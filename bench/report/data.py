@@ -90,6 +90,9 @@ class ReportData:
     # ``bench audit`` runs of the preset (latest per defense, train attack and seed; see
     # trajrobust.report.audit_report)
     audits: list[dict[str, Any]] = field(default_factory=list)
+    # ``bench transfer`` runs of the preset (latest per seed and predictors; see
+    # trajrobust.report.transfer_table)
+    transfers: list[dict[str, Any]] = field(default_factory=list)
     model: str = DEFAULT_PREDICTOR  # the predictor whose cells these are
     # Table 1's other predictors: model -> its ReportData (the same preset and source)
     other_models: dict[str, "ReportData"] = field(default_factory=dict)

@@ -134,4 +134,5 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
     audits = [a for a in audits if str(a.get("model_key")) in keys]
     return ReportData(uri=source.uri, preset=preset, cells=cells, runs=runs,
                       matrix_runs=source.matrix_runs(datasets, preset), source=source, option_runs=option_runs,
-                      audits=audits, model=model)
+                      audits=audits, model=model,
+                      transfers=source.transfers(datasets, preset) if hasattr(source, "transfers") else [])

@@ -3,7 +3,7 @@
 Writes ``DIR/table1..table5`` as ``.md``, ``.tex`` and ``.csv``, ``DIR/meta.json`` (provenance:
 commits, preset, seeds, date, wall times, versions), ``DIR/paper_reference.md`` (the paper's own
 numbers, labelled, never mixed into ours), the figures, the leaderboard, the worst-scenario
-pictures, the audit report and the claims. :data:`WRITERS` is the one list of them: a new output
+pictures, the audit report, the transfer table and the claims. :data:`WRITERS` is the one list of them: a new output
 is one ``(name, fn(report) -> paths)`` entry there.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from trajrobust.io import atomic_write_json, atomic_write_text, staged_output
-from trajrobust.report import audit_report, claims, figures, leaderboard, site, worst_scenario
+from trajrobust.report import audit_report, claims, figures, leaderboard, site, transfer_table, worst_scenario
 from trajrobust.report.data import AT_TABLES, DEFAULT_PREDICTOR, ReportData
 from trajrobust.report.load import load_report_data, models_in
 from trajrobust.report.paper import paper_reference_markdown
@@ -115,6 +115,7 @@ WRITERS: list[tuple[str, Callable[[Report], list[Path]]]] = [
     ("worst_scenarios", lambda r: worst_scenario.write_worst_figures(r.data, r.entries, r.out)),
     ("leaderboard_page", lambda r: write_page(r)),
     ("audit", lambda r: audit_report.write_audit_report(r.data, r.entries, r.out, r.line)),
+    ("transfer", lambda r: transfer_table.write_transfer_table(r.data, r.out, r.line)),
     ("claims", write_claims),
 ]
 #: What each further evaluation setting gets, in its own subfolder

@@ -10,7 +10,7 @@ mlflow itself is imported inside the functions that talk to it, so importing thi
 
 from trajrobust.store.connection import (
     DEFAULT_URI, EXPERIMENT_KIND, EXPERIMENT_KIND_TAG, INSERT_RACES, KIND_AUDIT, KIND_CELL, KIND_MATRIX,
-    KIND_TABLES, RACES, client, ensure_experiment, experiment_name, experiments, open_sqlite_store, quiet_mlflow,
+    KIND_TABLES, KIND_TRANSFER, RACES, client, ensure_experiment, experiment_name, experiments, open_sqlite_store, quiet_mlflow,
     resolve_uri, sqlite_path,
 )
 from trajrobust.store.provenance import defense_facts_tag, environment_tags, git_info, plugin_tags, versions
@@ -27,3 +27,4 @@ from trajrobust.store.queries import (
     cell_status, download_config, download_export, download_records, find_cell_runs, kind_frame, latest,
     load_audit_documents, load_audits, load_cells, load_matrix_runs, running_runs, search_frame,
 )
+from trajrobust.store.transfers import finish_transfer_run, load_transfer_documents, start_transfer_run

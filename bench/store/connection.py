@@ -24,6 +24,7 @@ KIND_CELL = "cell"
 KIND_MATRIX = "matrix"
 KIND_TABLES = "tables"
 KIND_AUDIT = "audit"
+KIND_TRANSFER = "transfer"
 
 log = logging.getLogger(__name__)
 

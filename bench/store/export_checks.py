@@ -12,7 +12,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-#: files every export lists in its manifest (and so hashes); ``audits.json`` is optional
+from trajrobust.store.schema import TRANSFER_ROW_FIELDS
+
+#: files every export lists in its manifest (and so hashes); ``audits.json`` and ``transfers.json`` are optional
 REQUIRED_FILES = ("runs.parquet", "configs.json", "exports.npz", "matrix_runs.json")
 RUN_COLUMNS = ("run_id", "dataset", "preset", "seed", "defense", "train_attack", "test_attacks", "result_key",
                "model_key", "end_time")
@@ -92,6 +94,25 @@ def check_matrix_runs(runs: list[Any], path: Path) -> None:
             v = m.get(key)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v)):
                 raise ValueError(f"{path}: entry {i}: {key} must be a finite number, got {v!r:.60}")
+
+
+def check_transfers(transfers: list[Any], path: Path) -> None:
+    """Each entry: dataset, preset and models strings, an integer seed, and a ``doc`` whose rows
+    carry every field of :data:`trajrobust.store.schema.TRANSFER_ROW_FIELDS` with finite numbers."""
+    for i, t in enumerate(transfers):
+        if not isinstance(t, dict) or not all(isinstance(t.get(k), str) for k in ("dataset", "preset", "models")) \
+                or not isinstance(t.get("seed"), int):
+            raise ValueError(f"{path}: entry {i} must be an object with dataset, preset and models strings and a seed")
+        rows = t.get("doc", {}).get("rows") if isinstance(t.get("doc"), dict) else None
+        if not isinstance(rows, list) or not rows:
+            raise ValueError(f"{path}: entry {i}: 'doc' must be an object with a list of rows")
+        for j, row in enumerate(rows):
+            missing = [k for k in TRANSFER_ROW_FIELDS if k not in row] if isinstance(row, dict) else list(TRANSFER_ROW_FIELDS)
+            if missing:
+                raise ValueError(f"{path}: entry {i}, row {j}: no {', '.join(missing)}")
+            bad = [k for k in TRANSFER_ROW_FIELDS[4:] if not isinstance(row[k], (int, float)) or not np.isfinite(row[k])]
+            if bad:
+                raise ValueError(f"{path}: entry {i}, row {j}: {', '.join(bad)} must be finite numbers")
 
 
 def check_audits(audits: list[Any], path: Path) -> None:

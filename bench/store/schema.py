@@ -191,3 +191,9 @@ def step_metrics(epoch_log: Iterable[dict[str, Any]]) -> list[tuple[str, float, 
                 continue
             out.append((train_metric(stage, k), float(v), step))
     return out
+
+
+#: the fields of a row of a ``transfer`` run's ``transfer.json`` (trajrobust.transfer.run_transfer):
+#: who attacked, who is attacked, the attack and its metric, the scenario count, then the values (m)
+TRANSFER_ROW_FIELDS = ("source", "target", "attack", "metric", "n", "benign", "replayed", "white_box_target",
+                       "white_box_source")

@@ -17,7 +17,9 @@ leaderboard read from a store, in plain files (no pickle), so that a reader can 
 - ``exports.npz``: the example trajectories the figures draw (``<run>/<attack>/<array>``);
 - ``matrix_runs.json``: the ``bench matrix`` invocations (wall times, executors);
 - ``audits.json`` (when the store has ``bench audit`` runs of the preset): each audit's params and
-  its ``audit.json``.
+  its ``audit.json``;
+- ``transfers.json`` (when the store has ``bench transfer`` runs of the preset): each transfer's
+  params and its ``transfer.json``.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from trajrobust.store.export_checks import (
     check_matrix_runs,
     check_records,
     check_runs,
+    check_transfers,
     read_json,
 )
 from trajrobust.store.queries import (
@@ -51,6 +54,7 @@ from trajrobust.store.queries import (
     load_cells,
     load_matrix_runs,
 )
+from trajrobust.store.transfers import load_transfer_documents
 
 FORMAT = "trajrobust-runs/1"
 MANIFEST = "manifest.json"
@@ -79,6 +83,8 @@ class RunSource(Protocol):
     def export(self, run_id: str, attack: str) -> dict[str, np.ndarray] | None: ...
 
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
+
+    def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
 
 
 class StoreSource:
@@ -117,6 +123,9 @@ class StoreSource:
 
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return load_audit_documents(self.uri, datasets, preset)
+
+    def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        return load_transfer_documents(self.uri, datasets, preset)
 
 
 class ExportSource:
@@ -238,6 +247,14 @@ class ExportSource:
         check_audits(every, path)
         return [a for a in every if (not datasets or a["dataset"] in datasets) and a["preset"] == preset]
 
+    def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        if "transfers.json" not in self.manifest.get("files", {}):  # an export without transfer runs
+            return []
+        path = self.folder / "transfers.json"
+        every = read_json(path, list, "the transfers")
+        check_transfers(every, path)
+        return [t for t in every if (not datasets or t["dataset"] in datasets) and t["preset"] == preset]
+
 
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
@@ -295,11 +312,11 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     blobs["exports.npz"] = buf.getvalue()
     matrix = [{**m, "preset": m.get("preset", data.preset)} for m in data.matrix_runs]
     blobs["matrix_runs.json"] = (json.dumps(matrix, indent=1, sort_keys=True, default=str) + "\n").encode()
-    stale = out / "audits.json"
-    if data.audits:
-        blobs["audits.json"] = (json.dumps(data.audits, indent=1, sort_keys=True, default=str) + "\n").encode()
-    elif stale.exists():
-        stale.unlink()
+    for name, docs in (("audits.json", data.audits), ("transfers.json", getattr(data, "transfers", []))):
+        if docs:
+            blobs[name] = (json.dumps(docs, indent=1, sort_keys=True, default=str) + "\n").encode()
+        elif (out / name).exists():  # an earlier export's, no longer in the store
+            (out / name).unlink()
     written = []
     for name, blob in blobs.items():
         atomic_write_bytes(out / name, blob)
