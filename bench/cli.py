@@ -263,6 +263,9 @@ def _add_optional(sub, perf) -> None:
     from trajrobust import transfercli
 
     transfercli.add_transfer_parser(sub, _common, _run_args)
+    from trajrobust import verifycli
+
+    verifycli.add_verify_parser(sub, _common)
     try:
         from trajrobust import datacli
     except ImportError:

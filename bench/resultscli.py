@@ -67,6 +67,9 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                    help="read a committed run export (e.g. results/quick/runs) instead of the store")
     p.add_argument("--export-runs", action="store_true",
                    help="also write OUT/runs/: the runs behind the tables, for bench tables --from")
+    p.add_argument("--ship-weights", default=None, metavar="SEEDS",
+                   help="also write OUT/weights/<model key>.safetensors for the cells of these seeds (comma "
+                        "list), from the store: the weights the cards reference and bench verify re-evaluates")
     p.add_argument("--where", action="append", default=[], metavar="PARAM=VALUE",
                    help="keep only runs with this logged parameter (repeatable), e.g. --where result_key=KEY")
     p.add_argument("--allow-dirty", action="store_true",
@@ -226,6 +229,12 @@ def _check_models_fit(models: list[str], defenses: list[str], preset: Any) -> No
             raise ValueError(f"{first} (asked for: {', '.join(refused)}; pass --defenses without them)")
 
 
+def _seeds(value: str) -> list[int]:
+    from trajrobust.matrix.grid import parse_seeds
+
+    return parse_seeds(value)
+
+
 def cmd_tables(args: argparse.Namespace) -> int:
     from trajrobust.report.writers import write_all
     from trajrobust.store.source import ExportSource
@@ -234,7 +243,8 @@ def cmd_tables(args: argparse.Namespace) -> int:
     paths = write_all(args.out, tracking_uri=args.tracking_uri, datasets=_datasets(args.dataset), preset=args.preset,
                       bootstrap=args.bootstrap, source=source, where=_where(args.where),
                       allow_dirty=args.allow_dirty, allow_mixed=args.allow_mixed, export_runs=args.export_runs,
-                      force=args.force, model=args.model)
+                      force=args.force, model=args.model,
+                      ship_weights=_seeds(args.ship_weights) if args.ship_weights else None)
     for p in paths:
         print(f"wrote {p}")
     if source is None and not args.no_track:

@@ -97,10 +97,18 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
                              "also_evaluated": [x for x in preset.get("eval_settings") or [] if x != "default"]}
                             if "over_limits" in budget else {})},
         "run_ids": [str(r) for r in cells["run_id"]],
+        # each cell's trained model by content hash (bench verify re-evaluates the shipped ones)
+        "models": _models(data, cells),
         # for links to the runs on a tracking server (bench leaderboard --site --mlflow-url)
         "experiment_id": _one(cells.get("experiment_id")),
         "commits": sorted({str(c) for c in cells.get(S.tag("git_commit"), []) if str(c)}),
     }
+
+
+def _models(data: Any, cells: Any) -> list[dict[str, Any]]:
+    digests = data.source.weights_digests([str(r) for r in cells["run_id"]]) if len(cells) else {}
+    return [{"seed": int(r["seed"]), "train_attack": str(r["train_attack"]), "model_key": str(r["model_key"]),
+             "weights_sha256": digests.get(str(r["model_key"]))} for r in cells.to_dict("records")]
 
 
 #: the evaluation budget's optimiser fields a card states (AttackBudget; the audit's at their defaults

@@ -149,7 +149,7 @@ def compare_exact(expected: Path, actual: Path) -> list[str]:
     problems = []
     for exp in sorted(p for p in expected.rglob("*") if p.is_file()):
         rel = exp.relative_to(expected)
-        if rel.parts[0] == "runs" or rel.name in MADE_ELSEWHERE:
+        if rel.parts[0] in ("runs", "weights") or rel.name in MADE_ELSEWHERE or rel.name.endswith(".verified.json"):
             continue
         act = actual / rel
         if not act.is_file():

@@ -23,7 +23,7 @@ from typing import Any
 
 from trajrobust.io import atomic_write_text, staged_output
 from trajrobust.registry import DEFAULT_PREDICTOR
-from trajrobust.report.cards import MAX_PICTURE_BYTES, entry_model, incomparable, read_card, read_regular
+from trajrobust.report.cards import MAX_CARD_BYTES, MAX_PICTURE_BYTES, entry_model, incomparable, read_card, read_regular
 
 COLUMNS = [  # (key in the row object, header, numeric)
     ("rank", "Rank", True), ("name", "Defense", False), ("worst", "Worst-case robust error (m)", True),
@@ -31,7 +31,7 @@ COLUMNS = [  # (key in the row object, header, numeric)
     ("mitigation", "Mitigation vs Original (%)", True),
     ("added", "Added error (m)", True), ("ade", "ADE atk (m)", True), ("lat", "Lat atk (m)", True),
     ("lon", "Lon atk (m)", True), ("benign", "Benign ADE (m)", True), ("seeds", "Seeds", True),
-    ("source", "Source", False),
+    ("source", "Source", False), ("verified", "Verified", False),
     # the SSAT paper's own numbers for the same dataset (its split, model and attack), never ours
     ("paper_robust", "Paper: robust error (m)", True), ("paper_mitigation", "Paper: mitigation (%)", True),
 ]
@@ -42,10 +42,14 @@ _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 _EXPERIMENT_ID = re.compile(r"^[0-9]+$")
 
 
+VERIFIED_SUFFIX = ".verified.json"
+
+
 def card_paths(folder: str | Path) -> list[Path]:
     """Every ``leaderboard/<dataset>/<preset>/<defense>.json`` under ``folder`` (sorted by path)."""
     folder = Path(folder)
     paths = sorted(folder.glob("**/leaderboard/*/*/*.json")) or sorted(folder.glob("*/*/*.json"))
+    paths = [p for p in paths if not p.name.endswith(VERIFIED_SUFFIX)]  # bench verify's records beside the cards
     if not paths:
         raise FileNotFoundError(f"{folder}: no leaderboard cards (leaderboard/<dataset>/<preset>/<defense>.json) here")
     for p in paths:  # a symlinked folder on the way would publish cards from outside ``folder``
@@ -69,6 +73,9 @@ def load_cards(folder: str | Path, check: bool = True) -> list[dict[str, Any]]:
             if not blob.startswith(PNG_SIGNATURE):
                 raise ValueError(f"{png}: not a PNG file (the site embeds only PNG pictures)")
             card["_figure"] = base64.b64encode(blob).decode("ascii")
+        verified = p.with_name(p.stem + VERIFIED_SUFFIX)
+        if verified.is_symlink() or verified.exists():
+            card["_verified"] = read_verified(verified)
         card["_path"] = str(p)  # for errors below; not part of the card
         cards.append(card)
     if check:  # a published site ranks only cards that measure the same thing
@@ -76,6 +83,18 @@ def load_cards(folder: str | Path, check: bool = True) -> list[dict[str, Any]]:
     for c in cards:
         c.pop("_path")
     return cards
+
+
+def read_verified(path: Path) -> dict[str, Any]:
+    """A ``bench verify --record`` file: a regular file, JSON, with its date and verifier."""
+    raw = read_regular(path, MAX_CARD_BYTES, "verification record")
+    try:
+        doc = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ValueError(f"{path}: not a JSON verification record (bench verify --record writes it)") from None
+    if not (isinstance(doc, dict) and isinstance(doc.get("verified_at"), str) and isinstance(doc.get("verifier"), dict)):
+        raise ValueError(f"{path}: a verification record needs 'verified_at' and 'verifier' (bench verify --record)")
+    return doc
 
 
 def check_groups(cards: list[dict[str, Any]]) -> None:
@@ -141,7 +160,11 @@ def _row(card: dict[str, Any]) -> dict[str, Any]:
             "lat": m.get("lateral_attack", {}).get("mean"), "lon": m.get("longitudinal_attack", {}).get("mean"),
             "benign": m.get("benign_ade", {}).get("mean"), "seeds": len(card.get("seeds", [])),
             "source": (card.get("card") or {}).get("source", ""), "ranked_by": card.get("ranked_by", ""),
-            "runs": (card.get("card") or {}).get("run_ids", [])}
+            "runs": (card.get("card") or {}).get("run_ids", []),
+            # bench verify --record: re-run by a verifier (its date and commit), or never
+            "verified": (f"yes, {card['_verified']['verified_at'][:10]} at "
+                         f"{str(card['_verified']['verifier'].get('trajrobust_commit') or '?')[:10]}"
+                         if card.get("_verified") else "no")}
 
 
 def _script_json(value: Any) -> str:

@@ -96,7 +96,10 @@ def write_page(r: Report) -> list[Path]:
     site's comparability check is for cards gathered from elsewhere."""
     if not r.entries:
         return []
-    cards = [{k: v for k, v in c.items() if k != "_figure"} for c in site.load_cards(r.out, check=False)]
+    # without the pictures, and without bench verify's records: the page is rebuilt from the export
+    # alone (the published site, bench leaderboard --site, shows them)
+    cards = [{k: v for k, v in c.items() if k not in ("_figure", "_verified")}
+             for c in site.load_cards(r.out, check=False)]
     return _write_text(r.out, [("leaderboard.html", site.render_site(cards, provenance=r.line))])
 
 
@@ -132,10 +135,12 @@ def write_setting(data: ReportData, out: Path, line: str, bootstrap: int) -> lis
 def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets: list[str] | None = None,
               preset: str | None = None, bootstrap: int = 1000, source: Any = None,
               where: dict[str, str] | None = None, allow_dirty: bool = False, allow_mixed: bool = False,
-              export_runs: bool = False, force: bool = False, model: str = DEFAULT_PREDICTOR) -> list[Path]:
+              export_runs: bool = False, force: bool = False, model: str = DEFAULT_PREDICTOR,
+              ship_weights: list[int] | None = None) -> list[Path]:
     """Write the tables, figures, leaderboard, claims, reference tables and meta.json; returns the
     paths. ``source`` (default: the store at ``tracking_uri``) may be a committed run export;
-    ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.store.source`). The folder
+    ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.store.source`), ``ship_weights``
+    (seeds) ``out_dir/weights/`` (:func:`write_weights`). The folder
     is replaced whole, in one step, when every file is written."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -161,12 +166,34 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     line = data.provenance_line(prov)
     # everything goes to a staging folder that replaces ``out`` whole at the end: a kill leaves the
     # previous output complete, and the earlier run's files this one no longer writes are gone
-    with staged_output(out, keep=_not_ours(out, export_runs)) as stage:
+    with staged_output(out, keep=_not_ours(out, export_runs, ship_weights is not None)) as stage:
         written = _write_outputs(data, stage, prov, line, bootstrap, export_runs)
+        if ship_weights is not None:
+            written += write_weights(data, stage / "weights", ship_weights)
     return [out / p.relative_to(stage) for p in written]
 
 
-def _not_ours(out: Path, export_runs: bool) -> Any:
+def write_weights(data: ReportData, folder: Path, seeds: list[int]) -> list[Path]:
+    """``folder/<model key>.safetensors``: the trained weights of the report's cells of ``seeds``,
+    from the store (each is the file whose SHA-256 the cards give)."""
+    cells = data.cells[data.cells["seed"].astype(int).isin(seeds)]
+    if cells.empty:
+        raise ValueError(f"--ship-weights {','.join(map(str, seeds))}: no cell of those seeds in this report")
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for r in cells.sort_values("model_key").to_dict("records"):
+        blob = data.source.weights_bytes(str(r["model_key"]))
+        if blob is None:
+            raise ValueError(f"cell {r['defense']}/{r['train_attack']}/seed{r['seed']} (run {r['run_id']}): the store "
+                             f"holds no weights for its model {r['model_key']} (--ship-weights reads a store whose "
+                             "cells trained their models, not an export)")
+        path = folder / f"{r['model_key']}.safetensors"
+        path.write_bytes(blob)
+        written.append(path)
+    return written
+
+
+def _not_ours(out: Path, export_runs: bool, ship_weights: bool = False) -> Any:
     """Which of ``out``'s files a rewrite keeps: those an earlier ``bench tables`` did not write (its
     meta.json lists them; a README or a script's table beside them stays), and ``runs/`` unless
     this run writes a new export."""
@@ -181,7 +208,9 @@ def _not_ours(out: Path, export_runs: bool) -> Any:
         if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
             raise ValueError(f"{meta}: 'files' is not a list of paths; move it away or choose another --out")
         ours = set(files)
-    return lambda rel: rel not in ours and not (export_runs and rel.split("/", 1)[0] == "runs")
+    fresh = {"runs"} if export_runs else set()
+    fresh |= {"weights"} if ship_weights else set()
+    return lambda rel: rel not in ours and rel.split("/", 1)[0] not in fresh
 
 
 def _write_outputs(data: ReportData, out: Path, prov: dict[str, Any], line: str, bootstrap: int,

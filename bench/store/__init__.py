@@ -25,6 +25,7 @@ from trajrobust.store.session import (
 )
 from trajrobust.store.queries import (
     cell_status, download_config, download_export, download_records, find_cell_runs, kind_frame, latest,
-    load_audit_documents, load_audits, load_cells, load_matrix_runs, running_runs, search_frame,
+    download_weights, load_audit_documents, load_audits, load_cells, load_matrix_runs, running_runs, search_frame,
+    weights_index,
 )
 from trajrobust.store.transfers import finish_transfer_run, load_transfer_documents, start_transfer_run

@@ -96,6 +96,14 @@ def check_matrix_runs(runs: list[Any], path: Path) -> None:
                 raise ValueError(f"{path}: entry {i}: {key} must be a finite number, got {v!r:.60}")
 
 
+def check_digests(digests: dict[str, Any], path: Path) -> None:
+    """model key -> a SHA-256 in hex, or null."""
+    for key, digest in digests.items():
+        if digest is not None and not (isinstance(digest, str) and len(digest) == 64
+                                       and all(ch in "0123456789abcdef" for ch in digest)):
+            raise ValueError(f"{path}: model {key}: {digest!r} is not a SHA-256 in hex (or null)")
+
+
 def check_transfers(transfers: list[Any], path: Path) -> None:
     """Each entry: dataset, preset and models strings, an integer seed, and a ``doc`` whose rows
     carry every field of :data:`trajrobust.store.schema.TRANSFER_ROW_FIELDS` with finite numbers."""

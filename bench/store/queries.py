@@ -217,3 +217,30 @@ def download_export(uri: str, run_id: str, attack: str) -> dict[str, np.ndarray]
             return None
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
+
+
+def weights_index(uri: str, run_ids: list[str]) -> dict[str, str]:
+    """model key -> the run (of ``run_ids``) whose artifacts hold its trained weights
+    (``models/<model key>/model.safetensors``: the run that trained it logged them, once)."""
+    c = client(resolve_uri(uri))
+    out: dict[str, str] = {}
+    for run_id in run_ids:
+        try:
+            entries = _retry(c.list_artifacts, run_id, "models")
+        except Exception:  # a run without artifacts (a store made elsewhere, its files not copied)
+            continue
+        for e in entries:
+            if e.is_dir:
+                out.setdefault(Path(e.path).name, run_id)
+    return out
+
+
+def download_weights(uri: str, run_id: str, model_key: str) -> bytes | None:
+    """The weights file of ``model_key`` that ``run_id`` logged (None when it holds none)."""
+    c = client(resolve_uri(uri))
+    with tempfile.TemporaryDirectory(prefix="trajrobust-weights-") as tmp:
+        try:
+            path = c.download_artifacts(run_id, f"models/{model_key}/model.safetensors", tmp)
+        except Exception:
+            return None
+        return Path(path).read_bytes()

@@ -19,7 +19,9 @@ leaderboard read from a store, in plain files (no pickle), so that a reader can 
 - ``audits.json`` (when the store has ``bench audit`` runs of the preset): each audit's params and
   its ``audit.json``;
 - ``transfers.json`` (when the store has ``bench transfer`` runs of the preset): each transfer's
-  params and its ``transfer.json``.
+  params and its ``transfer.json``;
+- ``weights.json``: each cell's model key -> the SHA-256 of its trained weights
+  (``model.safetensors``; null where the store holds none), which the cards reference.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from trajrobust.store.export_checks import (
     check_matrix_runs,
     check_records,
     check_runs,
+    check_digests,
     check_transfers,
     read_json,
 )
@@ -50,9 +53,11 @@ from trajrobust.store.queries import (
     download_config,
     download_export,
     download_records,
+    download_weights,
     load_audit_documents,
     load_cells,
     load_matrix_runs,
+    weights_index,
 )
 from trajrobust.store.transfers import load_transfer_documents
 
@@ -86,6 +91,10 @@ class RunSource(Protocol):
 
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
 
+    def weights_digests(self, run_ids: list[str]) -> dict[str, str | None]: ...
+
+    def weights_bytes(self, model_key: str) -> bytes | None: ...
+
 
 class StoreSource:
     """An MLflow tracking store (``sqlite:///mlflow.db``, a server URL, ...)."""
@@ -98,6 +107,8 @@ class StoreSource:
         self._configs: dict[str, dict[str, Any]] = {}
         self._cells: dict[tuple[str, ...], pd.DataFrame] = {}
         self._exports: dict[tuple[str, str], dict[str, np.ndarray] | None] = {}
+        self._weights: dict[str, str] | None = None  # model key -> the run holding its weights
+        self._digests: dict[str, str | None] = {}
 
     def cells(self, datasets: list[str] | None) -> pd.DataFrame:
         key = tuple(datasets or ())
@@ -126,6 +137,23 @@ class StoreSource:
 
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return load_transfer_documents(self.uri, datasets, preset)
+
+    def weights_bytes(self, model_key: str) -> bytes | None:
+        if self._weights is None:  # every finished cell of the store: a model may be logged by another cell
+            self._weights = weights_index(self.uri, [str(r) for r in self.cells(None)["run_id"]])
+        run_id = self._weights.get(model_key)
+        return download_weights(self.uri, run_id, model_key) if run_id else None
+
+    def weights_digests(self, run_ids: list[str]) -> dict[str, str | None]:
+        for key in self._model_keys(run_ids):
+            if key not in self._digests:
+                blob = self.weights_bytes(key)
+                self._digests[key] = _sha256(blob) if blob is not None else None
+        return {k: self._digests[k] for k in self._model_keys(run_ids)}
+
+    def _model_keys(self, run_ids: list[str]) -> list[str]:
+        cells = self.cells(None)
+        return sorted(set(map(str, cells.loc[cells["run_id"].isin(run_ids), "model_key"])))
 
 
 class ExportSource:
@@ -168,6 +196,7 @@ class ExportSource:
         self._records: dict[str, pd.DataFrame] = {}
         self._exports: dict[str, np.ndarray] | None = None
         self._checked_exports: set[str] = set()
+        self._digests: dict[str, Any] | None = None
         # the small files are checked whole now: a bad one fails before any table is written
         self._runs = self._read_runs()
         missing = sorted(set(self._runs["run_id"]) - set(self.manifest.get("records", {})))
@@ -255,6 +284,19 @@ class ExportSource:
         check_transfers(every, path)
         return [t for t in every if (not datasets or t["dataset"] in datasets) and t["preset"] == preset]
 
+    def weights_bytes(self, model_key: str) -> bytes | None:
+        return None  # an export holds no weights: a results folder ships them beside it (weights/)
+
+    def weights_digests(self, run_ids: list[str]) -> dict[str, str | None]:
+        keys = sorted(set(map(str, self._runs.loc[self._runs["run_id"].isin(run_ids), "model_key"])))
+        if "weights.json" not in self.manifest.get("files", {}):  # an export made before weights were hashed
+            return {k: None for k in keys}
+        if self._digests is None:
+            path = self.folder / "weights.json"
+            self._digests = read_json(path, dict, "the weights' digests")
+            check_digests(self._digests, path)
+        return {k: self._digests.get(k) for k in keys}
+
 
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
@@ -312,6 +354,8 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     blobs["exports.npz"] = buf.getvalue()
     matrix = [{**m, "preset": m.get("preset", data.preset)} for m in data.matrix_runs]
     blobs["matrix_runs.json"] = (json.dumps(matrix, indent=1, sort_keys=True, default=str) + "\n").encode()
+    digests = data.source.weights_digests(list(map(str, runs["run_id"])))
+    blobs["weights.json"] = (json.dumps(digests, indent=1, sort_keys=True) + "\n").encode()
     for name, docs in (("audits.json", data.audits), ("transfers.json", getattr(data, "transfers", []))):
         if docs:
             blobs[name] = (json.dumps(docs, indent=1, sort_keys=True, default=str) + "\n").encode()

@@ -1,0 +1,261 @@
+"""``bench verify``: re-create a leaderboard entry's evaluation from what its card declares.
+
+A card (``results/<name>/leaderboard/<dataset>/<preset>/<defense>.json``) is checked in three steps,
+each giving rows of number / card / re-run / difference / tolerance / pass:
+
+1. **What it declares can be had here**: the defense's plugin distribution and version and the
+   predictor are installed; each re-created split has the card's dataset version (fingerprint);
+   each cell's configuration, re-created from the card (dataset, preset, seed, predictor, defense,
+   train attack), gives the cell's model key, so the threat model, limits and budgets are the
+   card's; each shipped weights file has the card's SHA-256.
+2. **Its numbers are its runs'**: the card's entry is rebuilt from the run export beside it
+   (``results/<name>/runs``) by the code that wrote it, and every number must match (a doctored
+   card fails here, naming the number).
+3. **Its runs' numbers come from its models**: the shipped weights (``results/<name>/weights``) are
+   re-evaluated on a seeded sample of each attack's attacked scenarios (``--full``: all of them),
+   and each scenario's attacked metric and benign ADE are compared with the export's records.
+
+The tolerances are in :data:`TOLERANCES`, each with its reason (README, "Determinism: what holds
+where").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from trajrobust.hashing import stable_hash
+
+#: name -> (tolerance, why); ``bench verify --help`` and the README print them
+TOLERANCES: dict[str, tuple[float, str]] = {
+    "card": (1e-6, "the card is rebuilt from its export by the same code: only the 6-decimal rounding may differ"),
+    "scenario": (1e-3, "one scenario's attacked metric (m) from the same weights, the same attack and its seeded "
+                       "starts; what differs is the batch the scenario is attacked in (a sample, not the whole "
+                       "subset) and, on another CPU, the float kernels (measured: README, Determinism)"),
+}
+SAMPLE = 8  # attacked scenarios per cell and attack by default
+PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
+
+
+@dataclass
+class Check:
+    number: str
+    card: Any
+    rerun: Any
+    tolerance: str  # a TOLERANCES key, or "exact"
+    ok: bool
+    worst: float | None = None  # the largest per-scenario difference behind a mean
+
+    @property
+    def difference(self) -> float | None:
+        if isinstance(self.card, (int, float)) and isinstance(self.rerun, (int, float)):
+            return abs(float(self.card) - float(self.rerun))
+        return None
+
+
+@dataclass
+class Layout:
+    """Where a card's export and weights lie: ``results/<name>/leaderboard/<ds>/<preset>/<d>.json``."""
+
+    card: Path
+    export: Path
+    weights: Path
+
+    @classmethod
+    def of(cls, card: Path, export: Path | None = None, weights: Path | None = None) -> "Layout":
+        root = card.resolve().parents[3] if len(card.resolve().parents) > 3 else card.parent
+        return cls(card, export or root / "runs", weights or root / "weights")
+
+
+def close(a: Any, b: Any, tol: float) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return (math.isnan(a) and math.isnan(b)) or abs(float(a) - float(b)) <= tol
+    return a == b
+
+
+def diff_leaves(card: Any, rebuilt: Any, path: str = "") -> list[tuple[str, Any, Any]]:
+    """Every leaf of ``card`` that ``rebuilt`` does not have within the card tolerance: (path, card, rebuilt)."""
+    tol = TOLERANCES["card"][0]
+    if isinstance(card, dict) and isinstance(rebuilt, dict):
+        out = []
+        for k in sorted(set(card) | set(rebuilt)):
+            out += diff_leaves(card.get(k), rebuilt.get(k), f"{path}.{k}" if path else str(k))
+        return out
+    if isinstance(card, list) and isinstance(rebuilt, list) and len(card) == len(rebuilt):
+        return [d for i, (a, b) in enumerate(zip(card, rebuilt)) for d in diff_leaves(a, b, f"{path}[{i}]")]
+    return [] if close(card, rebuilt, tol) else [(path, card, rebuilt)]
+
+
+def check_declared(entry: dict[str, Any]) -> list[Check]:
+    """The defense's and the predictor's sources as the card names them, installed here."""
+    from trajrobust.registry import DEFENSES, MODELS
+
+    out = []
+    for what, registry, name, declared in (("defense", DEFENSES, entry["defense"], entry["card"]["source"]),
+                                           ("predictor", MODELS, entry["card"]["predictor"]["name"],
+                                            entry["card"]["predictor"]["source"])):
+        if name not in registry:
+            hint = f"install {declared}" if declared != "built-in" else "a built-in of another trajrobust version"
+            out.append(Check(f"{what} {name}: installed", declared, "not installed", "exact", False))
+            out[-1].rerun = f"not installed ({hint})"
+            continue
+        here = registry.source(name)
+        if declared != "built-in" and " " in declared:  # "<distribution> <version>"
+            dist, version = declared.rsplit(" ", 1)
+            try:
+                here = f"{dist} {metadata.version(dist)}"
+            except metadata.PackageNotFoundError:
+                here = f"{dist} not installed"
+            ok = here == f"{dist} {version}" and registry.source(name) == declared
+        else:
+            ok = here == declared
+        out.append(Check(f"{what} {name}: source and version", declared, here, "exact", ok))
+    return out
+
+
+_ENTRIES: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+
+
+def check_card_numbers(entry: dict[str, Any], export: Path) -> list[Check]:
+    """The entry rebuilt from ``export`` beside it, number for number."""
+    from trajrobust.report.leaderboard import build_entries
+    from trajrobust.report.load import load_report_data
+    from trajrobust.store.source import ExportSource
+
+    key = (str(export.resolve()), entry["dataset"], entry["preset"], entry["card"]["predictor"]["name"],
+           int(entry["bootstrap"]["resamples"]))
+    if key not in _ENTRIES:  # one rebuild per export, however many of its cards are verified
+        data = load_report_data(None, [key[1]], key[2], source=ExportSource(export), model=key[3])
+        _ENTRIES[key] = build_entries(data, bootstrap=key[4])
+    rebuilt = [e for e in _ENTRIES[key] if e["defense"] == entry["defense"]]
+    if not rebuilt:
+        return [Check(f"entry {entry['defense']} in {export}", "present", "absent", "exact", False)]
+    mine = {k: v for k, v in rebuilt[0].items() if not k.startswith("_")}
+    card = {k: v for k, v in entry.items() if not k.startswith("_") and k != "verified"}
+    diffs = diff_leaves(card, mine)
+    if not diffs:
+        return [Check(f"every number of the card, rebuilt from {export.name}/", "all", "all equal", "card", True)]
+    return [Check(path, a, b, "card", False) for path, a, b in diffs]
+
+
+def sample_ids(ids: list[str], n: int | None, key: dict[str, Any]) -> list[str]:
+    """``n`` of ``ids`` by keyed hash (all when ``n`` is None), in their order."""
+    if n is None or n >= len(ids):
+        return list(ids)
+    chosen = set(sorted(ids, key=lambda i: stable_hash({**key, "scenario": i}))[:n])
+    return [i for i in ids if i in chosen]
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def reevaluate(entry: dict[str, Any], layout: Layout, *, seeds: list[int] | None, sample: int | None,
+               cache_dir: Path, device: str, progress: bool,
+               say: Callable[[str], None] = lambda _: None) -> list[Check]:
+    """Step 1's configuration checks and step 3, for every model of the card whose weights are
+    shipped (of ``seeds``, default all shipped ones)."""
+    from trajrobust.store.source import ExportSource
+
+    models = entry["card"].get("models") or []
+    if not models:
+        return [Check("the card's models (weights by SHA-256)", "none listed", "-", "exact", False)]
+    shipped = [m for m in models if m["weights_sha256"] and (layout.weights / f"{m['model_key']}.safetensors").is_file()]
+    if seeds is None:
+        seeds = sorted({m["seed"] for m in shipped})
+    todo = [m for m in models if m["seed"] in seeds]
+    if not todo:
+        return [Check(f"shipped weights in {layout.weights}", "at least one seed", "none", "exact", False)]
+    source = ExportSource(layout.export)
+    runs = source.cells([entry["dataset"]])
+    out: list[Check] = []
+    for m in todo:
+        path = layout.weights / f"{m['model_key']}.safetensors"
+        label = f"seed {m['seed']}, {m['train_attack']}"
+        if not path.is_file():
+            out.append(Check(f"{label}: weights {path.name}", m["weights_sha256"], "missing", "exact", False))
+            continue
+        digest = sha256(path)
+        out.append(Check(f"{label}: weights SHA-256", m["weights_sha256"], digest, "exact", digest == m["weights_sha256"]))
+        if digest != m["weights_sha256"]:
+            continue
+        row = runs[(runs["model_key"].astype(str) == m["model_key"]) & (runs["defense"] == entry["defense"])]
+        if row.empty:
+            out.append(Check(f"{label}: its run in {layout.export}", m["model_key"], "absent", "exact", False))
+            continue
+        say(f"{label}: re-evaluating")
+        out += _reevaluate_one(entry, m, path, source.records(str(row["run_id"].iloc[0])), sample=sample,
+                               cache_dir=cache_dir, device=device, progress=progress)
+    return out
+
+
+def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, records: Any, *, sample: int | None,
+                    cache_dir: Path, device: str, progress: bool) -> list[Check]:
+    from trajrobust.api import ScenarioSet
+    from trajrobust.checkpoint import load_weights
+    from trajrobust.evaluate import evaluate_attack
+    from trajrobust.predictor import DefendedPredictor
+    from trajrobust.runkey import run_key
+    from trajrobust.runner import RunConfig, Runner
+    from trajrobust.settings import setting_budget
+    from trajrobust.store.schema import TABLE_METRIC
+
+    label = f"seed {m['seed']}, {m['train_attack']}"
+    preset, overrides = split_preset(entry["preset"])
+    runner = Runner(RunConfig(dataset=entry["dataset"], preset=preset, overrides=overrides, seed=m["seed"],
+                              model=entry["card"]["predictor"]["name"], defense=entry["defense"],
+                              train_attack=m["train_attack"] if m["train_attack"] != "none" else "ade",
+                              test_attacks=[], cache_dir=cache_dir, device=device, progress=progress))
+    out = []
+    declared = entry["card"]["training"]["dataset_version"] or {}
+    for role in ("train", "val", "test"):
+        here = runner.split(role).cache_key
+        out.append(Check(f"{label}: dataset version ({role} split)", declared.get(role), here, "exact",
+                         declared.get(role) == here))
+    key = run_key(runner.spec(entry["defense"], m["train_attack"]), scope="model")
+    out.append(Check(f"{label}: model key of the re-created configuration", m["model_key"], key, "exact",
+                     key == m["model_key"]))
+    if not all(c.ok for c in out):
+        return out
+    defense = runner.defense(entry["defense"])
+    net = load_weights(runner._network(defense), weights, runner.device).eval()
+    predictor = DefendedPredictor(net, defense)
+    test, p = runner.split("test"), runner.preset
+    by_id = {s.scenario_id: s for s in test.scenarios}
+    budget = setting_budget(p.eval_attack, p.eval_settings[0])
+    for attack in PAPER_ATTACKS:
+        mine = records[records["attack"] == attack]
+        ids = sample_ids([str(i) for i in mine["scenario_id"]], sample,
+                         {"verify": entry["defense"], "seed": m["seed"], "train_attack": m["train_attack"], "attack": attack})
+        if not ids:
+            continue
+        sub = ScenarioSet(**{**test.__dict__, "scenarios": [by_id[i] for i in ids]})
+        got = evaluate_attack(predictor, sub, attack, dataclasses.replace(budget, subset=None), seed=m["seed"],
+                              batch_size=p.eval_batch_size, num_scales=p.model.num_scales, device=runner.device,
+                              tau_m=float(entry["card"]["threat_model"]["success_tau_m"]), progress=False,
+                              planning=p.planning).records.set_index("scenario_id")
+        want = mine.set_index("scenario_id").loc[ids]
+        metric = TABLE_METRIC[attack]
+        for column, name in ((f"adv_{metric}", f"{attack} attack: {metric}"), ("ade", "benign ADE")):
+            a, b = want[column].astype(float).to_numpy(), got.loc[ids, column].astype(float).to_numpy()
+            worst = int(np.argmax(np.abs(a - b)))
+            ok = bool(np.all(np.abs(a - b) <= TOLERANCES["scenario"][0]))
+            out.append(Check(f"{label}: {name}, {len(ids)} scenarios (mean; worst {ids[worst]})",
+                             round(float(a.mean()), 6), round(float(b.mean()), 6), "scenario", ok,
+                             worst=float(np.abs(a - b).max())))
+    return out
+
+
+def split_preset(label: str) -> tuple[str, list[str]]:
+    """``quick`` -> (quick, []); ``smoke[train.epochs=6,sizes.train=40]`` -> (smoke, [the overrides])."""
+    if "[" not in label:
+        return label, []
+    name, rest = label.split("[", 1)
+    return name, [x for x in rest.rstrip("]").split(",") if x]

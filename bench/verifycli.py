@@ -1,0 +1,121 @@
+"""``bench verify``: re-run a leaderboard entry from its card and check every number.
+
+    bench verify results/quick/leaderboard/synthetic/quick/ssat.json
+    bench verify --defense ssat --cards results/quick          # the same card, found by name
+    bench verify CARD --full                                   # every attacked scenario, not a sample
+    bench verify CARD --record                                 # on a pass, write <card>.verified.json
+
+What it checks, and the tolerance of each number: :mod:`trajrobust.verify`. Exits 1 on any
+mismatch: a number, a weights hash, a plugin version or a dataset version.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+
+def find_cards(args: argparse.Namespace) -> list[Path]:
+    from trajrobust.report.site import card_paths
+
+    if args.card is not None:
+        if args.defense or args.cards:
+            raise ValueError("give a card, or --defense NAME --cards DIR, not both")
+        return [args.card]
+    if not (args.defense and args.cards):
+        raise ValueError("give a card file, or --defense NAME and --cards DIR")
+    found = [p for p in card_paths(args.cards) if p.stem == args.defense]
+    if not found:
+        raise ValueError(f"--cards {args.cards}: no card of defense {args.defense!r} (the cards lie at "
+                         "leaderboard/<dataset>/<preset>/<defense>.json)")
+    return found
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from trajrobust import verify as V
+    from trajrobust.report.cards import read_card
+
+    failed = 0
+    for path in find_cards(args):
+        t0 = time.time()
+        entry = read_card(path)
+        layout = V.Layout.of(path, args.export, args.weights)
+        checks = V.check_declared(entry)
+        if all(c.ok for c in checks):
+            checks += V.check_card_numbers(entry, layout.export)
+            say = (lambda msg: None) if args.quiet else (lambda msg, stem=path.stem: tqdm.write(f"{stem}: {msg}"))
+            checks += V.reevaluate(entry, layout, seeds=args.seeds, sample=None if args.full else args.sample,
+                                   cache_dir=args.cache_dir, device=args.device, progress=not args.quiet, say=say)
+        ok = all(c.ok for c in checks)
+        print(render(path, checks, time.time() - t0))
+        if ok and args.record:
+            print(f"wrote {record(path, entry, checks, args)}")
+        failed += not ok
+    return 1 if failed else 0
+
+
+def render(path: Path, checks: list[Any], seconds: float) -> str:
+    from tabulate import tabulate
+
+    from trajrobust.verify import TOLERANCES
+
+    rows = [[c.number, _fmt(c.card), _fmt(c.rerun), _fmt(c.difference if c.worst is None else c.worst),
+             "exact" if c.tolerance == "exact" else f"{TOLERANCES[c.tolerance][0]:g} ({c.tolerance})",
+             "pass" if c.ok else "FAIL"] for c in checks]
+    bad = sum(not c.ok for c in checks)
+    head = f"\n{path}: {'PASS' if not bad else f'FAIL ({bad} of {len(checks)} checks)'} in {seconds:.0f} s"
+    notes = "\n".join(f"  tolerance {k} = {v:g}: {why}" for k, (v, why) in TOLERANCES.items())
+    return (head + "\n" + tabulate(rows, headers=["number", "card", "re-run", "difference", "tolerance", "result"])
+            + "\n" + notes)
+
+
+def _fmt(x: Any) -> str:
+    if isinstance(x, float):
+        return f"{x:.6g}"
+    text = str(x)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def record(path: Path, entry: dict[str, Any], checks: list[Any], args: argparse.Namespace) -> Path:
+    """``<card>.verified.json``: who verified the card, with what and when (the site shows it)."""
+    from trajrobust.io import atomic_write_json
+    from trajrobust.store.provenance import git_info, versions
+
+    diffs = [c.worst if c.worst is not None else c.difference for c in checks]
+    doc = {"card": path.name, "verified_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+           "verifier": {"trajrobust_commit": git_info().get("git_commit"), "uncommitted_changes": git_info().get("git_dirty") == "true",
+                        "versions": versions(),
+                        "machine": f"{platform.machine()} {platform.processor() or platform.platform()}",
+                        "device": args.device},
+           "seeds": sorted({int(c.number.split(",")[0].split()[1]) for c in checks if c.number.startswith("seed ")}),
+           "scenarios_per_attack": "all" if args.full else args.sample,
+           "checks": len(checks), "largest_difference": max((d for d in diffs if d is not None), default=0.0)}
+    out = path.with_suffix(".verified.json")
+    atomic_write_json(out, doc)
+    return out
+
+
+def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None]) -> None:
+    from trajrobust.matrix.grid import parse_seeds
+    from trajrobust.verify import SAMPLE
+
+    p = sub.add_parser("verify", help="re-run a leaderboard entry from its card and check every number",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("card", nargs="?", type=Path, default=None, help="a card (leaderboard/<dataset>/<preset>/<defense>.json)")
+    p.add_argument("--defense", default=None, help="find the card of this defense under --cards")
+    p.add_argument("--cards", type=Path, default=None, help="a results folder (or any folder holding cards)")
+    p.add_argument("--export", type=Path, default=None, help="the run export (default: the results folder's runs/)")
+    p.add_argument("--weights", type=Path, default=None, help="the shipped weights (default: the results folder's weights/)")
+    p.add_argument("--seeds", type=parse_seeds, default=None, help="seeds to re-evaluate (default: every shipped one)")
+    p.add_argument("--sample", type=int, default=SAMPLE,
+                   help="attacked scenarios per model and attack, drawn by keyed hash (default %(default)s)")
+    p.add_argument("--full", action="store_true", help="every attacked scenario")
+    p.add_argument("--record", action="store_true", help="on a pass, write <card>.verified.json beside the card")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    common(p)
+    p.set_defaults(func=cmd_verify)

@@ -1,0 +1,116 @@
+"""`bench verify`: an honest entry of the example defense plugin passes, with its shipped weights;
+one number changed by 0.01, a plugin version not installed, a changed weights file and a card
+without weights each fail, naming what is wrong; `--record` is shown on the site."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+CARD = Path("leaderboard") / "synthetic" / "smoke" / "gauss-smoothing.json"
+
+
+@pytest.fixture(scope="module")
+def entry(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("verify")
+    src = Path(__file__).resolve().parent / "plugins" / "example_defense"
+    shutil.copytree(src, tmp / "src")
+    pip = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--quiet",
+                          "--target", str(tmp / "site"), str(tmp / "src")], capture_output=True, text=True, timeout=300)
+    assert pip.returncode == 0, pip.stderr[-2000:]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp / "site"), os.environ.get("PYTHONPATH", "")]),
+           "MLFLOW_TRACKING_URI": f"sqlite:///{tmp}/mlflow.db", "TRAJROBUST_CACHE": str(tmp / "cache")}
+
+    def bench(*args: str, ok: bool = True) -> subprocess.CompletedProcess:
+        out = subprocess.run([sys.executable, "-m", "trajrobust.cli", *args], capture_output=True, text=True,
+                             env=env, cwd=tmp, timeout=900)
+        if ok:
+            assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+        return out
+
+    bench("matrix", "--preset", "smoke", "--seeds", "0", "--defenses", "original,gauss-smoothing", "--quiet")
+    bench("tables", "--out", str(tmp / "res"), "--preset", "smoke", "--export-runs", "--ship-weights", "0",
+          "--allow-dirty", "--bootstrap", "50", "--no-track")
+    return tmp, bench
+
+
+def _doctored(tmp: Path, name: str, change) -> Path:
+    """A copy of the results folder whose card ``change`` edits."""
+    dest = tmp / name
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(tmp / "res", dest)
+    card = json.loads((dest / CARD).read_text())
+    change(card)
+    (dest / CARD).write_text(json.dumps(card))
+    return dest
+
+
+def test_the_honest_plugin_entry_passes_with_its_shipped_weights(entry):
+    tmp, bench = entry
+    card = json.loads((tmp / "res" / CARD).read_text())
+    models = card["card"]["models"]
+    assert models and all(len(m["weights_sha256"]) == 64 for m in models)
+    assert card["card"]["source"] == "trajrobust-example-defense 0.2.0"
+    out = bench("verify", "--defense", "gauss-smoothing", "--cards", str(tmp / "res"), "--quiet").stdout
+    assert "PASS" in out and "FAIL" not in out
+    assert "every number of the card, rebuilt from runs/" in out
+    assert "ade attack: ade, 8 scenarios" in out and "weights SHA-256" in out
+
+
+def test_one_number_changed_by_a_hundredth_fails_naming_it(entry):
+    tmp, bench = entry
+
+    def change(card):
+        card["metrics"]["lateral_attack"]["per_seed"][0] += 0.01
+
+    res = bench("verify", str(_doctored(tmp, "doctored", change) / CARD), "--quiet", ok=False)
+    assert res.returncode == 1
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("metrics.lateral_attack.per_seed[0]"))
+    assert "FAIL" in line and "0.01" in line
+    assert "FAIL (1 of" in res.stdout
+
+
+def test_a_plugin_version_that_is_not_installed_fails_with_the_installed_one(entry):
+    tmp, bench = entry
+
+    def change(card):
+        card["card"]["source"] = "trajrobust-example-defense 9.9.9"
+
+    res = bench("verify", str(_doctored(tmp, "version", change) / CARD), "--quiet", ok=False)
+    assert res.returncode == 1
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("defense gauss-smoothing"))
+    assert "trajrobust-example-defense 9.9.9" in line and "trajrobust-example-defense 0.2.0" in line and "FAIL" in line
+
+
+def test_changed_weights_and_missing_weights_fail(entry):
+    tmp, bench = entry
+    res_dir = _doctored(tmp, "weights", lambda card: None)
+    key = json.loads((res_dir / CARD).read_text())["card"]["models"][0]["model_key"]
+    target = res_dir / "weights" / f"{key}.safetensors"
+    blob = bytearray(target.read_bytes())
+    blob[-1] ^= 1
+    target.write_bytes(bytes(blob))
+    res = bench("verify", str(res_dir / CARD), "--quiet", ok=False)
+    assert res.returncode == 1 and any("weights SHA-256" in ln and "FAIL" in ln for ln in res.stdout.splitlines())
+    shutil.rmtree(res_dir / "weights")
+    res = bench("verify", str(res_dir / CARD), "--quiet", ok=False)
+    assert res.returncode == 1 and "shipped weights in" in res.stdout
+
+
+def test_record_writes_who_verified_and_the_site_shows_it(entry):
+    tmp, bench = entry
+    res_dir = _doctored(tmp, "recorded", lambda card: None)
+    out = bench("verify", str(res_dir / CARD), "--quiet", "--record").stdout
+    record = json.loads((res_dir / CARD).with_suffix(".verified.json").read_text())
+    assert record["seeds"] == [0] and record["scenarios_per_attack"] == 8 and record["largest_difference"] <= 1e-3
+    assert record["verifier"]["versions"] and "wrote" in out
+    bench("leaderboard", "--site", str(tmp / "site_out"), "--cards", str(res_dir), "--include-fixtures")
+    page = (tmp / "site_out" / "index.html").read_text()
+    assert f"yes, {record['verified_at'][:10]}" in page and '"verified": "no"' in page  # original: not verified
