@@ -1,6 +1,7 @@
 """``bench verify``: re-run a leaderboard entry from its card and check every number.
 
     bench verify results/quick/leaderboard/synthetic/quick/ssat.json
+    bench verify results/quick/leaderboard/synthetic/quick/*.json  # every card (one export rebuild)
     bench verify --defense ssat --cards results/quick          # the same card, found by name
     bench verify CARD --full                                   # every attacked scenario, not a sample
     bench verify CARD --record                                 # on a pass, write <card>.verified.json
@@ -19,14 +20,15 @@ from typing import Any, Callable
 
 
 def find_cards(args: argparse.Namespace) -> list[Path]:
-    from trajrobust.report.site import card_paths
+    from trajrobust.report.site import VERIFIED_SUFFIX, card_paths
 
-    if args.card is not None:
+    if args.card:
         if args.defense or args.cards:
-            raise ValueError("give a card, or --defense NAME --cards DIR, not both")
-        return [args.card]
+            raise ValueError("give cards, or --defense NAME --cards DIR, not both")
+        # a shell glob over a card folder also matches bench verify's own records beside the cards
+        return [c for c in args.card if not c.name.endswith(VERIFIED_SUFFIX)]
     if not (args.defense and args.cards):
-        raise ValueError("give a card file, or --defense NAME and --cards DIR")
+        raise ValueError("give card files, or --defense NAME and --cards DIR")
     found = [p for p in card_paths(args.cards) if p.stem == args.defense]
     if not found:
         raise ValueError(f"--cards {args.cards}: no card of defense {args.defense!r} (the cards lie at "
@@ -40,8 +42,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from trajrobust import verify as V
     from trajrobust.report.cards import read_card
 
-    failed = 0
-    for path in find_cards(args):
+    failed: list[str] = []
+    cards = find_cards(args)
+    for path in cards:
         t0 = time.time()
         entry = read_card(path)
         layout = V.Layout.of(path, args.export, args.weights)
@@ -55,7 +58,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
         print(render(path, checks, time.time() - t0))
         if ok and args.record:
             print(f"wrote {record(path, entry, checks, args)}")
-        failed += not ok
+        failed.extend([] if ok else [str(path)])
+    if len(cards) > 1:
+        print(f"\n{len(cards)} cards: {len(cards) - len(failed)} passed, {len(failed)} failed"
+              + "".join(f"\n  FAIL {f}" for f in failed))
     return 1 if failed else 0
 
 
@@ -106,7 +112,7 @@ def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None
 
     p = sub.add_parser("verify", help="re-run a leaderboard entry from its card and check every number",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("card", nargs="?", type=Path, default=None, help="a card (leaderboard/<dataset>/<preset>/<defense>.json)")
+    p.add_argument("card", nargs="*", type=Path, help="cards (leaderboard/<dataset>/<preset>/<defense>.json)")
     p.add_argument("--defense", default=None, help="find the card of this defense under --cards")
     p.add_argument("--cards", type=Path, default=None, help="a results folder (or any folder holding cards)")
     p.add_argument("--export", type=Path, default=None, help="the run export (default: the results folder's runs/)")

@@ -43,3 +43,31 @@ jobs:
         with:
           name: leaderboard-site
           path: site/
+
+  verify-entries:
+    # a pull request that adds or changes a leaderboard card, a defense or a plugin: bench verify
+    # re-creates those entries from their cards and shipped weights (scripts/ci_verify.sh says which)
+    if: github.event_name == 'pull_request'
+    runs-on: ubuntu-latest
+    timeout-minutes: 60
+    steps:
+      - uses: actions/checkout@v5
+        with:
+          fetch-depth: 0
+      - uses: actions/setup-python@v6
+        with:
+          python-version: "3.11"
+      - name: Cache pip downloads
+        uses: actions/cache@v5
+        with:
+          path: ~/.cache/pip
+          key: pip-${{ runner.os }}-${{ hashFiles('pyproject.toml') }}
+          restore-keys: pip-${{ runner.os }}-
+      - name: Install (torch's CPU build where no GPU is wanted)
+        env:
+          PIP_EXTRA_INDEX_URL: https://download.pytorch.org/whl/cpu
+        run: bash scripts/setup.sh
+      - name: bench verify on the entries the pull request adds or changes
+        env:
+          BASE_REF: ${{ github.base_ref }}
+        run: bash scripts/ci_verify.sh
