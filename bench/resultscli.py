@@ -63,8 +63,9 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p.add_argument("--preset", default=None,
                    help="preset to report, e.g. smoke or smoke[train.epochs=6] (default: the only one in the store)")
     p.add_argument("--bootstrap", type=resample_count, default=1000, help="bootstrap resamples for the leaderboard's CIs")
-    p.add_argument("--from", dest="from_dir", type=Path, default=None, metavar="DIR",
-                   help="read a committed run export (e.g. results/quick/runs) instead of the store")
+    p.add_argument("--from", dest="from_dir", type=Path, action="append", default=None, metavar="DIR",
+                   help="read a committed run export (e.g. results/quick/runs) instead of the store; repeat it "
+                        "to merge a submission's export into a folder's (the first wins for a cell in both)")
     p.add_argument("--export-runs", action="store_true",
                    help="also write OUT/runs/: the runs behind the tables, for bench tables --from")
     p.add_argument("--ship-weights", default=None, metavar="SEEDS",
@@ -235,11 +236,20 @@ def _seeds(value: str) -> list[int]:
     return parse_seeds(value)
 
 
-def cmd_tables(args: argparse.Namespace) -> int:
-    from trajrobust.report.writers import write_all
+def _export_source(folders: list[Path] | None) -> Any:
+    """None (the store), one export, or several merged (trajrobust.store.merged)."""
+    from trajrobust.store.merged import MergedSource
     from trajrobust.store.source import ExportSource
 
-    source = ExportSource(args.from_dir) if args.from_dir is not None else None
+    if not folders:
+        return None
+    return ExportSource(folders[0]) if len(folders) == 1 else MergedSource(folders)
+
+
+def cmd_tables(args: argparse.Namespace) -> int:
+    from trajrobust.report.writers import write_all
+
+    source = _export_source(args.from_dir)
     paths = write_all(args.out, tracking_uri=args.tracking_uri, datasets=_datasets(args.dataset), preset=args.preset,
                       bootstrap=args.bootstrap, source=source, where=_where(args.where),
                       allow_dirty=args.allow_dirty, allow_mixed=args.allow_mixed, export_runs=args.export_runs,
