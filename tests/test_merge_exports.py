@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 import _tracking_fixture
+import pytest
 from test_tables import CELLS, DS, fake_result
+
 from trajrobust import store
 from trajrobust.cli import main
 from trajrobust.report.compare import compare_exact
