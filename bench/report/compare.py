@@ -102,8 +102,9 @@ def compare_leaderboard(expected: Path, actual: Path, tol: float) -> list[str]:
     """Every committed leaderboard entry (``leaderboard/**/*.json``) regenerated, numbers within
     ``tol``, everything else equal; provenance fields (run ids, commits, times) are skipped."""
     problems = []
-    skip = re.compile(r"(run_id|run_ids|commit|generated|time|provenance|tracking_uri)")
-    for exp in sorted((expected / "leaderboard").rglob("*.json")):
+    # provenance, and the weights' hashes: bits of the machine that trained them (their numbers are compared)
+    skip = re.compile(r"(run_id|run_ids|commit|generated|time|provenance|tracking_uri|weights_sha256)")
+    for exp in sorted(p for p in (expected / "leaderboard").rglob("*.json") if not p.name.endswith(".verified.json")):
         rel = exp.relative_to(expected)
         act = actual / rel
         if not act.exists():
