@@ -36,6 +36,8 @@ from trajrobust.hashing import stable_hash
 #: name -> (tolerance, why); ``bench verify --help`` and the README print them
 TOLERANCES: dict[str, tuple[float, str]] = {
     "card": (1e-6, "the card is rebuilt from its export by the same code: only the 6-decimal rounding may differ"),
+    "retrain": (2.0, "two of the entry's own seed-to-seed standard deviations: a model trained again, on another "
+                     "machine or another CPU, is another draw, not the same bits (README, Determinism)"),
     "scenario": (1e-3, "one scenario's attacked metric (m) from the same weights, the same attack and its seeded "
                        "starts; what differs is the batch the scenario is attacked in (a sample, not the whole "
                        "subset) and, on another CPU, the float kernels (measured: README, Determinism)"),
@@ -52,6 +54,7 @@ class Check:
     tolerance: str  # a TOLERANCES key, or "exact"
     ok: bool
     worst: float | None = None  # the largest per-scenario difference behind a mean
+    allowed: float | None = None  # the tolerance in the number's own unit, where it is not the key's value
 
     @property
     def difference(self) -> float | None:
@@ -250,6 +253,62 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, rec
             out.append(Check(f"{label}: {name}, {len(ids)} scenarios (mean; worst {ids[worst]})",
                              round(float(a.mean()), 6), round(float(b.mean()), 6), "scenario", ok,
                              worst=float(np.abs(a - b).max())))
+    return out
+
+
+#: the card's numbers a retrain re-measures: card metric -> (attack, the attack's table metric)
+RETRAIN_NUMBERS = {"benign_ade": ("none", "ade"), "ade_attack": ("ade", "ade"),
+                   "lateral_attack": ("lateral", "lateral"), "longitudinal_attack": ("longitudinal", "longitudinal")}
+
+
+def retrain(entry: dict[str, Any], *, seeds: list[int] | None, cache_dir: Path, device: str, progress: bool,
+            say: Callable[[str], None] = lambda _: None) -> list[Check]:
+    """``--retrain``: each cell of ``seeds`` (default the card's first) trained again from scratch,
+    in a cache of its own (the dataset splits copied from ``cache_dir``), and evaluated as the matrix
+    does; each number, averaged over the seed's train attacks as the card averages it, must lie
+    within two of the entry's seed standard deviations of the card's value for that seed."""
+    import shutil
+    import tempfile
+
+    from trajrobust import cachepaths
+    from trajrobust.runner import RunConfig, Runner
+    from trajrobust.store.schema import TABLE_METRIC
+
+    card_seeds = [int(x) for x in entry["seeds"]]
+    seeds = seeds or card_seeds[:1]
+    missing = [s_ for s_ in seeds if s_ not in card_seeds]
+    if missing:
+        return [Check(f"--retrain seed {missing[0]}", f"seeds {card_seeds}", "not a seed of the card", "exact", False)]
+    preset, overrides = split_preset(entry["preset"])
+    out = []
+    with tempfile.TemporaryDirectory(prefix="trajrobust-retrain-") as tmp:
+        fresh = Path(tmp)
+        data = cachepaths.dataset_dir(cache_dir, entry["dataset"])
+        if data.is_dir():  # the splits are not what is verified: no need to build them again
+            shutil.copytree(data, cachepaths.dataset_dir(fresh, entry["dataset"]))
+        for seed in seeds:
+            values: dict[str, list[float]] = {k: [] for k in RETRAIN_NUMBERS}
+            for m in [m for m in entry["card"]["models"] if m["seed"] == seed]:
+                say(f"seed {seed}, {m['train_attack']}: training again")
+                runner = Runner(RunConfig(dataset=entry["dataset"], preset=preset, overrides=overrides, seed=seed,
+                                          model=entry["card"]["predictor"]["name"], defense=entry["defense"],
+                                          train_attack=m["train_attack"] if m["train_attack"] != "none" else "ade",
+                                          test_attacks=list(PAPER_ATTACKS), cache_dir=fresh, device=device,
+                                          progress=progress))
+                result = runner.run()
+                for name, (attack, metric) in RETRAIN_NUMBERS.items():
+                    values[name].append(float(result.benign["all"][metric]) if attack == "none"
+                                        else float(result.attacks[attack][f"{TABLE_METRIC[attack]}_adv"]))
+            for name, got in values.items():
+                stat = entry["metrics"][name]
+                card = float(stat["per_seed"][card_seeds.index(seed)])
+                std = stat.get("std")
+                # one seed has no spread: then only the same bits pass (a machine of the same kind)
+                allowed = TOLERANCES["retrain"][0] * float(std) if std else TOLERANCES["scenario"][0]
+                rerun = float(np.mean(got))
+                out.append(Check(f"seed {seed} retrained: {name} (mean over {len(got)} train attacks)", round(card, 6),
+                                 round(rerun, 6), "retrain" if std else "scenario", abs(card - rerun) <= allowed,
+                                 allowed=allowed))
     return out
 
 

@@ -5,6 +5,7 @@
     bench verify --defense ssat --cards results/quick          # the same card, found by name
     bench verify CARD --full                                   # every attacked scenario, not a sample
     bench verify CARD --record                                 # on a pass, write <card>.verified.json
+    bench verify CARD --retrain --seeds 0                      # train seed 0 again; judged by the seed spread
 
 What it checks, and the tolerance of each number: :mod:`trajrobust.verify`. Exits 1 on any
 mismatch: a number, a weights hash, a plugin version or a dataset version.
@@ -52,8 +53,12 @@ def cmd_verify(args: argparse.Namespace) -> int:
         if all(c.ok for c in checks):
             checks += V.check_card_numbers(entry, layout.export)
             say = (lambda msg: None) if args.quiet else (lambda msg, stem=path.stem: tqdm.write(f"{stem}: {msg}"))
-            checks += V.reevaluate(entry, layout, seeds=args.seeds, sample=None if args.full else args.sample,
-                                   cache_dir=args.cache_dir, device=args.device, progress=not args.quiet, say=say)
+            if args.retrain:
+                checks += V.retrain(entry, seeds=args.seeds, cache_dir=args.cache_dir, device=args.device,
+                                    progress=not args.quiet, say=say)
+            else:
+                checks += V.reevaluate(entry, layout, seeds=args.seeds, sample=None if args.full else args.sample,
+                                       cache_dir=args.cache_dir, device=args.device, progress=not args.quiet, say=say)
         ok = all(c.ok for c in checks)
         print(render(path, checks, time.time() - t0))
         if ok and args.record:
@@ -71,7 +76,9 @@ def render(path: Path, checks: list[Any], seconds: float) -> str:
     from trajrobust.verify import TOLERANCES
 
     rows = [[c.number, _fmt(c.card), _fmt(c.rerun), _fmt(c.difference if c.worst is None else c.worst),
-             "exact" if c.tolerance == "exact" else f"{TOLERANCES[c.tolerance][0]:g} ({c.tolerance})",
+             "exact" if c.tolerance == "exact" else
+             f"{c.allowed:.3g} ({c.tolerance})" if c.allowed is not None else
+             f"{TOLERANCES[c.tolerance][0]:g} ({c.tolerance})",
              "pass" if c.ok else "FAIL"] for c in checks]
     bad = sum(not c.ok for c in checks)
     head = f"\n{path}: {'PASS' if not bad else f'FAIL ({bad} of {len(checks)} checks)'} in {seconds:.0f} s"
@@ -99,7 +106,7 @@ def record(path: Path, entry: dict[str, Any], checks: list[Any], args: argparse.
                         "machine": f"{platform.machine()} {platform.processor() or platform.platform()}",
                         "device": args.device},
            "seeds": sorted({int(c.number.split(",")[0].split()[1]) for c in checks if c.number.startswith("seed ")}),
-           "scenarios_per_attack": "all" if args.full else args.sample,
+           "scenarios_per_attack": "retrained" if args.retrain else "all" if args.full else args.sample,
            "checks": len(checks), "largest_difference": max((d for d in diffs if d is not None), default=0.0)}
     out = path.with_suffix(".verified.json")
     atomic_write_json(out, doc)
@@ -121,6 +128,9 @@ def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None
     p.add_argument("--sample", type=int, default=SAMPLE,
                    help="attacked scenarios per model and attack, drawn by keyed hash (default %(default)s)")
     p.add_argument("--full", action="store_true", help="every attacked scenario")
+    p.add_argument("--retrain", action="store_true",
+                   help="train the cells of --seeds (default the card's first seed) again from scratch and judge "
+                        "each number against the entry's seed spread (minutes per model at quick)")
     p.add_argument("--record", action="store_true", help="on a pass, write <card>.verified.json beside the card")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     common(p)

@@ -114,3 +114,12 @@ def test_record_writes_who_verified_and_the_site_shows_it(entry):
     bench("leaderboard", "--site", str(tmp / "site_out"), "--cards", str(res_dir), "--include-fixtures")
     page = (tmp / "site_out" / "index.html").read_text()
     assert f"yes, {record['verified_at'][:10]}" in page and '"verified": "no"' in page  # original: not verified
+
+
+def test_retrain_trains_the_seed_again_and_matches_on_this_machine(entry):
+    tmp, bench = entry
+    out = bench("verify", str(tmp / "res" / CARD), "--retrain", "--quiet").stdout
+    rows = [ln for ln in out.splitlines() if ln.startswith("seed 0 retrained:")]
+    assert len(rows) == 4 and all(ln.rstrip().endswith("pass") for ln in rows), out
+    res = bench("verify", str(tmp / "res" / CARD), "--retrain", "--seeds", "5", "--quiet", ok=False)
+    assert res.returncode == 1 and "not a seed of the card" in res.stdout
