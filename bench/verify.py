@@ -148,6 +148,42 @@ def check_card_numbers(entry: dict[str, Any], export: Path) -> list[Check]:
     return [Check(path, a, b, "card", False) for path, a, b in diffs]
 
 
+def check_runs_against_records(entry: dict[str, Any], export: Path) -> list[Check]:
+    """Each of the card's runs: its logged numbers (what the card averages: the benign ADE and each
+    attack's own metric, attacked and benign, under every setting) are the means of its records
+    (what the re-evaluation checks scenario by scenario), so neither can be changed alone."""
+    from trajrobust.settings import split_scoped
+    from trajrobust.store import schema as S
+    from trajrobust.store.source import ExportSource
+
+    source = ExportSource(export)
+    runs = source.cells([entry["dataset"]]).set_index("run_id")
+    out, n = [], 0
+    for run_id in entry["card"]["run_ids"]:
+        if run_id not in runs.index:
+            out.append(Check(f"run {run_id}: in {export}", "present", "absent", "exact", False))
+            continue
+        row, rec = runs.loc[run_id], source.records(run_id)
+        label = f"run {run_id[:8]} ({row['defense']}/{row['train_attack']}/seed{row['seed']})"
+        pairs = [(S.benign_metric("ade"), rec.loc[rec["attack"] == "none", "ade"])]
+        for key in sorted(set(map(str, rec["attack"])) - {"none"}):
+            metric = S.TABLE_METRIC.get(split_scoped(key)[1], "ade")
+            rows = rec[rec["attack"] == key]
+            pairs += [(S.attack_metric(key, metric), rows[f"adv_{metric}"]),
+                      (S.attack_metric(key, metric, benign=True), rows[metric])]
+        for name, values in pairs:
+            logged = float(row[name]) if name in row.index and row[name] == row[name] else float("nan")
+            mean = float(np.nanmean(values.astype(float))) if len(values) else float("nan")
+            n += 1
+            if not close(logged, mean, TOLERANCES["card"][0]):
+                out.append(Check(f"{label}: {name} = mean of its records", round(logged, 6), round(mean, 6),
+                                 "card", False))
+    if not [c for c in out if not c.ok]:
+        out.append(Check(f"{n} logged numbers of {len(entry['card']['run_ids'])} runs = the means of their records",
+                         "all", "all equal", "card", True))
+    return out
+
+
 def sample_ids(ids: list[str], n: int | None, key: dict[str, Any]) -> list[str]:
     """``n`` of ``ids`` by keyed hash (all when ``n`` is None), in their order."""
     if n is None or n >= len(ids):
@@ -161,16 +197,21 @@ def sha256(path: Path) -> str:
 
 
 def reevaluate(entry: dict[str, Any], layout: Layout, *, seeds: list[int] | None, sample: int | None,
-               cache_dir: Path, device: str, progress: bool,
+               cache_dir: Path, device: str, progress: bool, draw: int = 0,
                say: Callable[[str], None] = lambda _: None) -> list[Check]:
     """Step 1's configuration checks and step 3, for every model of the card whose weights are
     shipped (of ``seeds``, default all shipped ones)."""
+    from trajrobust.checkpoint import CorruptCheckpoint  # torch: imported when a model is loaded
     from trajrobust.store.source import ExportSource
 
     models = entry["card"].get("models") or []
     if not models:
         return [Check("the card's models (weights by SHA-256)", "none listed", "-", "exact", False)]
     shipped = [m for m in models if m["weights_sha256"] and (layout.weights / f"{m['model_key']}.safetensors").is_file()]
+    card_seeds = sorted({m["seed"] for m in models})
+    foreign = [s_ for s_ in seeds or [] if s_ not in card_seeds]
+    if foreign:
+        return [Check(f"--seeds {foreign[0]}", f"the card's seeds {card_seeds}", "not a seed of the card", "exact", False)]
     if seeds is None:
         seeds = sorted({m["seed"] for m in shipped})
     todo = [m for m in models if m["seed"] in seeds]
@@ -194,13 +235,16 @@ def reevaluate(entry: dict[str, Any], layout: Layout, *, seeds: list[int] | None
             out.append(Check(f"{label}: its run in {layout.export}", m["model_key"], "absent", "exact", False))
             continue
         say(f"{label}: re-evaluating")
-        out += _reevaluate_one(entry, m, path, source.records(str(row["run_id"].iloc[0])), sample=sample,
-                               cache_dir=cache_dir, device=device, progress=progress)
+        try:
+            out += _reevaluate_one(entry, m, path, source.records(str(row["run_id"].iloc[0])), sample=sample,
+                                   cache_dir=cache_dir, device=device, progress=progress, draw=draw)
+        except CorruptCheckpoint as exc:  # weights of another network, or garbled: a failed check
+            out.append(Check(f"{label}: weights load into the card's network", "loadable", str(exc), "exact", False))
     return out
 
 
 def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, records: Any, *, sample: int | None,
-                    cache_dir: Path, device: str, progress: bool) -> list[Check]:
+                    cache_dir: Path, device: str, progress: bool, draw: int = 0) -> list[Check]:
     from trajrobust.api import ScenarioSet
     from trajrobust.checkpoint import load_weights
     from trajrobust.evaluate import evaluate_attack
@@ -236,7 +280,8 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, rec
     for attack in PAPER_ATTACKS:
         mine = records[records["attack"] == attack]
         ids = sample_ids([str(i) for i in mine["scenario_id"]], sample,
-                         {"verify": entry["defense"], "seed": m["seed"], "train_attack": m["train_attack"], "attack": attack})
+                         {"verify": entry["defense"], "seed": m["seed"], "train_attack": m["train_attack"], "attack": attack,
+                          "draw": draw})
         if not ids:
             continue
         sub = ScenarioSet(**{**test.__dict__, "scenarios": [by_id[i] for i in ids]})

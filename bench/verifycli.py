@@ -27,7 +27,13 @@ def find_cards(args: argparse.Namespace) -> list[Path]:
         if args.defense or args.cards:
             raise ValueError("give cards, or --defense NAME --cards DIR, not both")
         # a shell glob over a card folder also matches bench verify's own records beside the cards
-        return [c for c in args.card if not c.name.endswith(VERIFIED_SUFFIX)]
+        cards = [c for c in args.card if not c.name.endswith(VERIFIED_SUFFIX)]
+        for c in cards:
+            if c.is_dir():
+                raise ValueError(f"{c}: a folder; give card files, or --defense NAME --cards {c}")
+            if not c.exists() and not c.is_symlink():
+                raise ValueError(f"{c}: no such card")
+        return cards
     if not (args.defense and args.cards):
         raise ValueError("give card files, or --defense NAME and --cards DIR")
     found = [p for p in card_paths(args.cards) if p.stem == args.defense]
@@ -38,6 +44,8 @@ def find_cards(args: argparse.Namespace) -> list[Path]:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
+    import secrets
+
     from tqdm import tqdm
 
     from trajrobust import verify as V
@@ -45,6 +53,11 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
     failed: list[str] = []
     cards = find_cards(args)
+    # the sample's key: unknown to whoever made the card, unless given (then the same scenarios again)
+    draw = args.draw if args.draw is not None else secrets.randbelow(10**9)
+    if not args.retrain:
+        print(f"sample of {'every' if args.full else args.sample} attacked scenario(s) per model and attack, "
+              f"--draw {draw}")
     for path in cards:
         t0 = time.time()
         entry = read_card(path)
@@ -52,17 +65,19 @@ def cmd_verify(args: argparse.Namespace) -> int:
         checks = V.check_declared(entry)
         if all(c.ok for c in checks):
             checks += V.check_card_numbers(entry, layout.export)
+            checks += V.check_runs_against_records(entry, layout.export)
             say = (lambda msg: None) if args.quiet else (lambda msg, stem=path.stem: tqdm.write(f"{stem}: {msg}"))
             if args.retrain:
                 checks += V.retrain(entry, seeds=args.seeds, cache_dir=args.cache_dir, device=args.device,
                                     progress=not args.quiet, say=say)
             else:
                 checks += V.reevaluate(entry, layout, seeds=args.seeds, sample=None if args.full else args.sample,
-                                       cache_dir=args.cache_dir, device=args.device, progress=not args.quiet, say=say)
+                                       cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
+                                       draw=draw, say=say)
         ok = all(c.ok for c in checks)
         print(render(path, checks, time.time() - t0))
         if ok and args.record:
-            print(f"wrote {record(path, entry, checks, args)}")
+            print(f"wrote {record(path, layout, checks, args, draw)}")
         failed.extend([] if ok else [str(path)])
     if len(cards) > 1:
         print(f"\n{len(cards)} cards: {len(cards) - len(failed)} passed, {len(failed)} failed"
@@ -94,13 +109,18 @@ def _fmt(x: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-def record(path: Path, entry: dict[str, Any], checks: list[Any], args: argparse.Namespace) -> Path:
-    """``<card>.verified.json``: who verified the card, with what and when (the site shows it)."""
+def record(path: Path, layout: Any, checks: list[Any], args: argparse.Namespace, draw: int) -> Path:
+    """``<card>.verified.json``: who verified the card, with what and when, and the SHA-256 of the
+    card and of its export's manifest (the site shows it only while the card is that card)."""
+    import hashlib
+
     from trajrobust.io import atomic_write_json
     from trajrobust.store.provenance import git_info, versions
 
     diffs = [c.worst if c.worst is not None else c.difference for c in checks]
-    doc = {"card": path.name, "verified_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    doc = {"card": path.name, "card_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+           "export_manifest_sha256": hashlib.sha256((layout.export / "manifest.json").read_bytes()).hexdigest(),
+           "draw": draw, "verified_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
            "verifier": {"trajrobust_commit": git_info().get("git_commit"), "uncommitted_changes": git_info().get("git_dirty") == "true",
                         "versions": versions(),
                         "machine": f"{platform.machine()} {platform.processor() or platform.platform()}",
@@ -114,6 +134,7 @@ def record(path: Path, entry: dict[str, Any], checks: list[Any], args: argparse.
 
 
 def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None]) -> None:
+    from trajrobust.argtypes import integer_in
     from trajrobust.matrix.grid import parse_seeds
     from trajrobust.verify import SAMPLE
 
@@ -125,8 +146,10 @@ def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None
     p.add_argument("--export", type=Path, default=None, help="the run export (default: the results folder's runs/)")
     p.add_argument("--weights", type=Path, default=None, help="the shipped weights (default: the results folder's weights/)")
     p.add_argument("--seeds", type=parse_seeds, default=None, help="seeds to re-evaluate (default: every shipped one)")
-    p.add_argument("--sample", type=int, default=SAMPLE,
+    p.add_argument("--sample", type=integer_in(1, 10**6), default=SAMPLE,
                    help="attacked scenarios per model and attack, drawn by keyed hash (default %(default)s)")
+    p.add_argument("--draw", type=integer_in(0, 10**18), default=None,
+                   help="the sample's key (default: a random one, printed; give it to re-check the same scenarios)")
     p.add_argument("--full", action="store_true", help="every attacked scenario")
     p.add_argument("--retrain", action="store_true",
                    help="train the cells of --seeds (default the card's first seed) again from scratch and judge "

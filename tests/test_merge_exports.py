@@ -61,3 +61,10 @@ def test_the_merged_folder_rebuilds_from_its_own_export(merged, tmp_path):
                  "--bootstrap", "50", "--allow-dirty", "--allow-mixed"]) == 0
     assert compare_exact(out, tmp_path / "again") == []
 
+
+
+def test_one_export_given_twice_is_refused(merged, tmp_path, capsys):
+    folder, _, _ = merged
+    assert main(["tables", "--from", str(folder / "runs"), "--from", str(folder / "runs"), "--out",
+                 str(tmp_path / "x"), "--preset", "smoke", "--allow-dirty"]) != 0
+    assert "given twice" in capsys.readouterr().err

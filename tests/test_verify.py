@@ -123,3 +123,60 @@ def test_retrain_trains_the_seed_again_and_matches_on_this_machine(entry):
     assert len(rows) == 4 and all(ln.rstrip().endswith("pass") for ln in rows), out
     res = bench("verify", str(tmp / "res" / CARD), "--retrain", "--seeds", "5", "--quiet", ok=False)
     assert res.returncode == 1 and "not a seed of the card" in res.stdout
+
+
+def _rewrite_export(folder: Path, change) -> None:
+    """``change(runs_frame)`` applied to the export's runs.parquet, the manifest's hash fixed (so the
+    export opens: a doctored export, not a corrupted one)."""
+    import hashlib
+
+    import pandas as pd
+
+    runs = pd.read_parquet(folder / "runs" / "runs.parquet")
+    change(runs)
+    runs.to_parquet(folder / "runs" / "runs.parquet", index=False)
+    manifest = json.loads((folder / "runs" / "manifest.json").read_text())
+    manifest["files"]["runs.parquet"] = hashlib.sha256((folder / "runs" / "runs.parquet").read_bytes()).hexdigest()
+    (folder / "runs" / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_logged_numbers_lowered_with_the_card_rebuilt_to_match_still_fail(entry):
+    """The red team's case: every headline number of the entry lowered in the export's runs, the
+    folder rebuilt from that export so that card and export agree; the records disagree."""
+    tmp, bench = entry
+    doctored = _doctored(tmp, "runs_doctored", lambda card: None)
+
+    def lower(runs):
+        mine = runs["defense"] == "gauss-smoothing"
+        for col in ("v1/ade/ade", "v1/lateral/lateral", "v1/longitudinal/longitudinal", "v1/benign/ade"):
+            runs.loc[mine, col] = runs.loc[mine, col] - 5.0
+
+    _rewrite_export(doctored, lower)
+    rebuilt = tmp / "runs_doctored_out"
+    bench("tables", "--from", str(doctored / "runs"), "--out", str(rebuilt), "--preset", "smoke", "--export-runs",
+          "--allow-dirty", "--bootstrap", "50")
+    shutil.copytree(doctored / "weights", rebuilt / "weights")
+    res = bench("verify", str(rebuilt / CARD), "--quiet", ok=False)
+    assert res.returncode == 1
+    assert any("v1/ade/ade = mean of its records" in ln and "FAIL" in ln for ln in res.stdout.splitlines())
+
+
+def test_a_card_cannot_claim_its_verification_and_a_record_counts_for_its_own_card_only(entry):
+    tmp, bench = entry
+    claimed = _doctored(tmp, "claimed", lambda card: card.update(_verified={"verified_at": "2026-01-01T00:00:00Z",
+                                                                            "verifier": {}}))
+    res = bench("verify", str(claimed / CARD), "--quiet", ok=False)
+    assert res.returncode != 0 and "'_verified' is not a card field" in res.stderr
+    honest = _doctored(tmp, "honest", lambda card: None)
+    bench("verify", str(honest / CARD), "--quiet", "--record")
+    edited = _doctored(tmp, "edited", lambda card: card.update(name="Gauss (best)"))
+    shutil.copy((honest / CARD).with_suffix(".verified.json"), (edited / CARD).with_suffix(".verified.json"))
+    bench("leaderboard", "--site", str(tmp / "edited_site"), "--cards", str(edited), "--include-fixtures")
+    page = (tmp / "edited_site" / "index.html").read_text()
+    assert "yes, " not in page  # the copied record is for another card
+
+
+def test_a_sample_below_one_is_refused(entry):
+    tmp, bench = entry
+    res = bench("verify", str(tmp / "res" / CARD), "--sample", "0", "--quiet", ok=False)
+    assert res.returncode == 2 and "--sample" in res.stderr

@@ -195,6 +195,9 @@ def read_card(path: Path) -> dict[str, Any]:
         raise ValueError(f"{path}: nested too deeply to be a card") from None
     if not isinstance(card, dict):
         raise ValueError(f"{path}: a card is a JSON object, not {type(card).__name__}")
+    claimed = sorted(k for k in card if str(k).startswith("_") or k == "verified")
+    if claimed:  # the site's own fields: a card cannot set them (verification is bench verify's record)
+        raise ValueError(f"{path}: field {claimed[0]!r} is not a card field (a card cannot claim its verification)")
     validate_entry(card, where_from=str(path))
     return card
 

@@ -14,6 +14,7 @@ import string
 from importlib import resources
 
 import base64
+import hashlib
 import json
 import os
 import re
@@ -75,7 +76,10 @@ def load_cards(folder: str | Path, check: bool = True) -> list[dict[str, Any]]:
             card["_figure"] = base64.b64encode(blob).decode("ascii")
         verified = p.with_name(p.stem + VERIFIED_SUFFIX)
         if verified.is_symlink() or verified.exists():
-            card["_verified"] = read_verified(verified)
+            doc = read_verified(verified)
+            # a record counts for the card it verified, not for one edited (or copied in) since
+            if doc.get("card_sha256") == hashlib.sha256(read_regular(p, MAX_CARD_BYTES, "card")).hexdigest():
+                card["_verified"] = doc
         card["_path"] = str(p)  # for errors below; not part of the card
         cards.append(card)
     if check:  # a published site ranks only cards that measure the same thing

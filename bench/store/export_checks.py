@@ -111,6 +111,10 @@ def check_transfers(transfers: list[Any], path: Path) -> None:
         if not isinstance(t, dict) or not all(isinstance(t.get(k), str) for k in ("dataset", "preset", "models")) \
                 or not isinstance(t.get("seed"), int):
             raise ValueError(f"{path}: entry {i} must be an object with dataset, preset and models strings and a seed")
+        keys = t["doc"].get("model_keys") if isinstance(t.get("doc"), dict) else None
+        if not isinstance(keys, dict) or not keys or not all(isinstance(k, str) and isinstance(v, str)
+                                                             for k, v in keys.items()):
+            raise ValueError(f"{path}: entry {i}: doc.model_keys must map each predictor to its model key")
         rows = t.get("doc", {}).get("rows") if isinstance(t.get("doc"), dict) else None
         if not isinstance(rows, list) or not rows:
             raise ValueError(f"{path}: entry {i}: 'doc' must be an object with a list of rows")
@@ -118,7 +122,11 @@ def check_transfers(transfers: list[Any], path: Path) -> None:
             missing = [k for k in TRANSFER_ROW_FIELDS if k not in row] if isinstance(row, dict) else list(TRANSFER_ROW_FIELDS)
             if missing:
                 raise ValueError(f"{path}: entry {i}, row {j}: no {', '.join(missing)}")
-            bad = [k for k in TRANSFER_ROW_FIELDS[4:] if not isinstance(row[k], (int, float)) or not np.isfinite(row[k])]
+            bad = [k for k in TRANSFER_ROW_FIELDS[:4] if not isinstance(row[k], str)]
+            if bad or not isinstance(row["n"], int):
+                raise ValueError(f"{path}: entry {i}, row {j}: {', '.join(bad) or 'n'} must be "
+                                 f"{'strings' if bad else 'a whole number'}")
+            bad = [k for k in TRANSFER_ROW_FIELDS[5:] if not isinstance(row[k], (int, float)) or not np.isfinite(row[k])]
             if bad:
                 raise ValueError(f"{path}: entry {i}, row {j}: {', '.join(bad)} must be finite numbers")
 

@@ -27,12 +27,28 @@ def _cells_of(df: pd.DataFrame) -> pd.DataFrame:
     return df.assign(model=model)[CELL].astype(str)
 
 
+def _once(docs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each run once (two exports made from one store share their matrix, audit and transfer runs)."""
+    seen: set[str] = set()
+    out = []
+    for d in docs:
+        key = str(d.get("run_id", id(d)))
+        if key not in seen:
+            seen.add(key)
+            out.append(d)
+    return out
+
+
 class MergedSource:
     """The exports at ``folders``, the first taking precedence cell by cell."""
 
     def __init__(self, folders: list[str | Path]):
         if len(folders) < 2:
             raise ValueError("a merge needs two exports or more")
+        real = [Path(f).resolve() for f in folders]
+        twice = next((f for i, f in enumerate(real) if f in real[:i]), None)
+        if twice is not None:
+            raise ValueError(f"--from {twice}: given twice (a merge reads each export once)")
         self.parts = [ExportSource(f) for f in folders]
         self.uri = " + ".join(str(p.folder) for p in self.parts)
         kept, seen = [], set()
@@ -69,13 +85,13 @@ class MergedSource:
         return self._part(run_id).export(run_id, attack)
 
     def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        return [m for p in self.parts for m in p.matrix_runs(datasets, preset)]
+        return _once([m for p in self.parts for m in p.matrix_runs(datasets, preset)])
 
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        return [a for p in self.parts for a in p.audits(datasets, preset)]
+        return _once([a for p in self.parts for a in p.audits(datasets, preset)])
 
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        return [t for p in self.parts for t in p.transfers(datasets, preset)]
+        return _once([t for p in self.parts for t in p.transfers(datasets, preset)])
 
     def weights_bytes(self, model_key: str) -> bytes | None:
         return None  # exports hold no weights
