@@ -36,11 +36,12 @@ from trajrobust.hashing import stable_hash
 #: name -> (tolerance, why); ``bench verify --help`` and the README print them
 TOLERANCES: dict[str, tuple[float, str]] = {
     "card": (1e-6, "the card is rebuilt from its export by the same code: only the 6-decimal rounding may differ"),
-    "retrain": (2.0, "two of the entry's own seed-to-seed standard deviations: a model trained again, on another "
-                     "machine or another CPU, is another draw, not the same bits (README, Determinism)"),
-    "scenario": (1e-3, "one scenario's attacked metric (m) from the same weights, the same attack and its seeded "
-                       "starts; what differs is the batch the scenario is attacked in (a sample, not the whole "
-                       "subset) and, on another CPU, the float kernels (measured: README, Determinism)"),
+    "retrain": (5.0, "five of the entry's own seed-to-seed standard deviations: a model trained again on another CPU "
+                     "is another draw; regenerated under an emulated CPU without AVX2, quick seed 0's numbers moved "
+                     "by a median 1.4 and at most 4.2 seed standard deviations (README, Determinism)"),
+    "scenario": (1e-3, "one scenario's metric (m) from the same weights, the same attack and its seeded starts, in "
+                       "another batch (a sample, not the whole subset): 0 here; at most 1.2e-5 m under an emulated "
+                       "CPU without AVX2 (README, Determinism)"),
 }
 SAMPLE = 8  # attacked scenarios per cell and attack by default
 PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
@@ -311,7 +312,7 @@ def retrain(entry: dict[str, Any], *, seeds: list[int] | None, cache_dir: Path, 
     """``--retrain``: each cell of ``seeds`` (default the card's first) trained again from scratch,
     in a cache of its own (the dataset splits copied from ``cache_dir``), and evaluated as the matrix
     does; each number, averaged over the seed's train attacks as the card averages it, must lie
-    within two of the entry's seed standard deviations of the card's value for that seed."""
+    within five of the entry's seed standard deviations of the card's value for that seed."""
     import shutil
     import tempfile
 

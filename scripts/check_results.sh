@@ -5,7 +5,8 @@
 # 1. rebuilt from its committed run export (results/<preset>/runs, seconds): byte for byte but the
 #    time stamp;
 # 2. with --regenerate, also regenerated from scratch (a fresh matrix in a temporary store and
-#    cache): every number of the CSVs and leaderboard entries within 1e-3.
+#    cache): every number of the CSVs and leaderboard entries within 1e-3 on the kind of machine
+#    that made them (results/<name>/machine.txt), the structure only on another.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 name=${1:-smoke}
@@ -33,5 +34,15 @@ if [ "$regenerate" = "--regenerate" ]; then
   bench matrix --dataset synthetic --preset "$preset" --quiet
   # the cells of a working tree with uncommitted changes are allowed here: only numbers are compared
   bench tables --out "$tmp/out" --dataset synthetic --preset "$preset" --allow-dirty > /dev/null
-  python3 -m trajrobust.report.compare "results/$name" "$tmp/out" --tol 1e-3
+  # exact to 1e-3 on the kind of machine that made the committed numbers; on another CPU a trained
+  # model is another draw (README, Determinism: quick seed 0 moved by a median 1.4 seed standard
+  # deviations), so there only the structure, keys and labels are compared, not the numbers
+  here=$(python3 -c "import platform, torch; print(platform.machine(), torch.backends.cpu.get_cpu_capability())")
+  made=$(cat "results/$name/machine.txt" 2>/dev/null || echo unknown)
+  if [ "$here" = "$made" ]; then
+    python3 -m trajrobust.report.compare "results/$name" "$tmp/out" --tol 1e-3
+  else
+    echo "results/$name was made on '$made', this machine is '$here': numbers not compared (README, Determinism)"
+    python3 -m trajrobust.report.compare "results/$name" "$tmp/out" --tol inf
+  fi
 fi

@@ -128,7 +128,7 @@ def compare_leaderboard(expected: Path, actual: Path, tol: float) -> list[str]:
 #: committed beside the tables but not written by bench tables: the folder's notes, and the
 #: studies of scripts/threat_sweep.py and scripts/tune_predictor.py (they train and attack models
 #: under many settings, which are not cells of the matrix)
-MADE_ELSEWHERE = ("README.md", "threat_sweep.md", "threat_sweep.csv", "threat_sweep.png",
+MADE_ELSEWHERE = ("README.md", "machine.txt", "threat_sweep.md", "threat_sweep.csv", "threat_sweep.png",
                   "threat_sweep_apolloscape.md", "threat_sweep_apolloscape.csv", "threat_sweep_apolloscape.png",
                   "tuning_lanegcn.md", "tuning_lanegcn.json")
 
