@@ -190,3 +190,19 @@ def test_bench_tables_logs_its_files_as_a_tables_run_and_splits_as_inputs(smoke_
     assert len(runs) == 1
     names = {f.path for f in c.list_artifacts(runs[0].info.run_id)}
     assert {"table2.md", "meta.json", "leaderboard.html"} <= names and "runs" not in names
+
+
+def test_weights_a_cell_loaded_from_the_cache_come_from_the_cache(smoke_store, tmp_path, monkeypatch):
+    """A cell whose model was trained by an earlier run (logged elsewhere) logged no weights: its
+    store falls back to the cache's file of that model key, the bits the cell evaluated."""
+    from trajrobust import cachepaths
+    from trajrobust.store.source import StoreSource
+
+    source = StoreSource(smoke_store)
+    key = str(source.cells(None)["model_key"].iloc[0])
+    monkeypatch.setenv("TRAJROBUST_CACHE", str(tmp_path))
+    assert source.weights_bytes(key) is None
+    path = cachepaths.model_weights(tmp_path, key)
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"weights")
+    assert source.weights_bytes(key) == b"weights"

@@ -184,9 +184,9 @@ def write_weights(data: ReportData, folder: Path, seeds: list[int]) -> list[Path
     for r in cells.sort_values("model_key").to_dict("records"):
         blob = data.source.weights_bytes(str(r["model_key"]))
         if blob is None:
-            raise ValueError(f"cell {r['defense']}/{r['train_attack']}/seed{r['seed']} (run {r['run_id']}): the store "
-                             f"holds no weights for its model {r['model_key']} (--ship-weights reads a store whose "
-                             "cells trained their models, not an export)")
+            raise ValueError(f"cell {r['defense']}/{r['train_attack']}/seed{r['seed']} (run {r['run_id']}): neither the "
+                             f"store nor the cache ($TRAJROBUST_CACHE) holds the weights of its model {r['model_key']} "
+                             "(--ship-weights reads a store, not an export)")
         path = folder / f"{r['model_key']}.safetensors"
         path.write_bytes(blob)
         written.append(path)

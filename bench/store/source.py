@@ -35,6 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
+from trajrobust import cachepaths
 from trajrobust.io import atomic_write_bytes, atomic_write_json, npz_headers
 from trajrobust.store.connection import resolve_uri, sqlite_path
 from trajrobust.store.export_checks import (
@@ -139,10 +140,16 @@ class StoreSource:
         return load_transfer_documents(self.uri, datasets, preset)
 
     def weights_bytes(self, model_key: str) -> bytes | None:
+        """The model's weights as the run that trained it logged them; else, for a model a cell
+        loaded from the cache (trained by an earlier run logged elsewhere), the cache's file of
+        that model key (``$TRAJROBUST_CACHE``): the bits the cell evaluated."""
         if self._weights is None:  # every finished cell of the store: a model may be logged by another cell
             self._weights = weights_index(self.uri, [str(r) for r in self.cells(None)["run_id"]])
         run_id = self._weights.get(model_key)
-        return download_weights(self.uri, run_id, model_key) if run_id else None
+        if run_id:
+            return download_weights(self.uri, run_id, model_key)
+        cached = cachepaths.model_weights(cachepaths.default_cache_dir(), model_key)
+        return cached.read_bytes() if cached.is_file() else None
 
     def weights_digests(self, run_ids: list[str]) -> dict[str, str | None]:
         for key in self._model_keys(run_ids):
