@@ -23,7 +23,9 @@ if [ ! -f "results/$name/runs/manifest.json" ]; then
   echo "results/$name/runs is missing: write it with bench tables --export-runs" >&2
   exit 1
 fi
-bench tables --from "results/$name/runs" --out "$tmp/rebuilt" --preset "$preset" > /dev/null
+# --allow-mixed: a folder a submission was merged into holds cells of several commits (its
+# provenance lines list them); the byte comparison below still catches any other difference
+bench tables --from "results/$name/runs" --out "$tmp/rebuilt" --preset "$preset" --allow-mixed > /dev/null
 python3 -m trajrobust.report.compare "results/$name" "$tmp/rebuilt" --exact
 if [ "$regenerate" = "--regenerate" ]; then
   export TRAJROBUST_CACHE="$tmp/cache" MLFLOW_TRACKING_URI="sqlite:///$tmp/mlflow.db"
