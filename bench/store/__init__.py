@@ -24,7 +24,7 @@ from trajrobust.store.session import (
     start_audit_run, start_cell_run, start_run, track_cell, tracked,
 )
 from trajrobust.store.queries import (
-    cell_status, download_config, download_export, download_records, find_cell_runs, kind_frame, latest,
+    artifact_bytes, cell_status, download_config, download_export, download_records, find_cell_runs, kind_frame, latest,
     download_weights, load_audit_documents, load_audits, load_cells, load_matrix_runs, running_runs, search_frame,
     weights_index,
 )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import tempfile
 from pathlib import Path
@@ -180,15 +181,22 @@ def download_records(uri: str, run_id: str) -> pd.DataFrame:
         return pd.read_parquet(path)
 
 
+def artifact_bytes(uri: str, run_id: str, name: str) -> bytes | None:
+    """The bytes of the artifact ``name`` (a path under the run's artifacts) of ``run_id``, or None
+    when the run holds none."""
+    c = client(resolve_uri(uri))
+    with tempfile.TemporaryDirectory(prefix="trajrobust-artifact-") as tmp:
+        try:
+            path = c.download_artifacts(run_id, name, tmp)
+        except Exception:
+            return None
+        return Path(path).read_bytes()
+
+
 def download_config(uri: str, run_id: str) -> dict[str, Any]:
     """A cell's logged ``config.json`` (empty for a run logged before it existed)."""
-    c = client(resolve_uri(uri))
-    with tempfile.TemporaryDirectory(prefix="trajrobust-config-") as tmp:
-        try:
-            path = c.download_artifacts(run_id, "config.json", tmp)
-        except Exception:
-            return {}
-        return json.loads(Path(path).read_text())
+    blob = artifact_bytes(uri, run_id, "config.json")
+    return json.loads(blob.decode()) if blob is not None else {}
 
 
 def load_audit_documents(uri: str, datasets: list[str] | None = None, preset: str | None = None) -> list[dict[str, Any]]:
@@ -209,14 +217,11 @@ def load_audit_documents(uri: str, datasets: list[str] | None = None, preset: st
 
 def download_export(uri: str, run_id: str, attack: str) -> dict[str, np.ndarray] | None:
     """A cell's logged export arrays for ``attack`` (None when the run has none)."""
-    c = client(resolve_uri(uri))
-    with tempfile.TemporaryDirectory(prefix="trajrobust-export-") as tmp:
-        try:
-            path = c.download_artifacts(run_id, f"exports/{attack}.npz", tmp)
-        except Exception:
-            return None
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+    blob = artifact_bytes(uri, run_id, f"exports/{attack}.npz")
+    if blob is None:
+        return None
+    with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
 
 
 def weights_index(uri: str, run_ids: list[str]) -> dict[str, str]:
@@ -237,10 +242,4 @@ def weights_index(uri: str, run_ids: list[str]) -> dict[str, str]:
 
 def download_weights(uri: str, run_id: str, model_key: str) -> bytes | None:
     """The weights file of ``model_key`` that ``run_id`` logged (None when it holds none)."""
-    c = client(resolve_uri(uri))
-    with tempfile.TemporaryDirectory(prefix="trajrobust-weights-") as tmp:
-        try:
-            path = c.download_artifacts(run_id, f"models/{model_key}/model.safetensors", tmp)
-        except Exception:
-            return None
-        return Path(path).read_bytes()
+    return artifact_bytes(uri, run_id, f"models/{model_key}/model.safetensors")

@@ -11,10 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from trajrobust.store.connection import KIND_TRANSFER, _retry, client, resolve_uri
-from trajrobust.store.queries import kind_frame
+from trajrobust.store.queries import artifact_bytes, kind_frame
 from trajrobust.store.schema import TRANSFER_ROW_FIELDS
 from trajrobust.store.session import _kind_run
-
 
 
 def start_transfer_run(uri: str, params: dict[str, str]) -> str:
@@ -56,11 +55,12 @@ def load_transfer_documents(uri: str, datasets: list[str] | None = None,
         return []
     df = df.rename(columns=lambda col: col[len("params."):] if col.startswith("params.") else col)
     df = df.sort_values(["end_time", "run_id"]).drop_duplicates(["dataset", "preset", "seed", "models"], keep="last")
-    c = client(resolve_uri(uri))
     out = []
     for r in df.sort_values(["dataset", "preset", "seed", "models"]).to_dict("records"):
-        with tempfile.TemporaryDirectory(prefix="trajrobust-transfer-") as tmp:
-            doc = json.loads(Path(c.download_artifacts(r["run_id"], "transfer.json", tmp)).read_text())
+        blob = artifact_bytes(uri, r["run_id"], "transfer.json")
+        if blob is None:  # a FINISHED transfer run always logged it: its files were not copied with the store
+            raise ValueError(f"{uri}: transfer run {r['run_id']} has no transfer.json artifact")
+        doc = json.loads(blob.decode())
         out.append({"run_id": r["run_id"], "dataset": r["dataset"], "preset": r["preset"], "seed": int(r["seed"]),
                     "models": r["models"], "doc": doc})
     return out
