@@ -43,6 +43,12 @@ class ModelConfig:
     # 0.4 s span at 10 Hz) or 2 (LaneGCN's own rule, the last displacement; docs/FRAME.md: as
     # accurate, 1.1-2x as fragile). Left out of the JSON (and every run key) at 5
     frame_frames: int = 5
+    # (ours) each actor's raw kinematics (its last and its mean displacement per frame, in metres,
+    # in the target's frame) embedded and added to its ActorNet feature: ActorNet's bias-free
+    # convolutions under GroupNorm see a history's speed only through normalised features. Tried on
+    # ApolloScape's validation split, no better over three seeds (docs/REAL_DATA.md). Left out of
+    # the JSON (and every run key) at False
+    kinematics_input: bool = False
     # SSAT head
     z_gauss_dim: int = 16  # (ours) docs/METHOD.md §5
     aae_hidden: int = 128
@@ -55,6 +61,8 @@ class ModelConfig:
         if isinstance(self.frame_frames, bool) or not isinstance(self.frame_frames, int) or self.frame_frames < 2:
             raise ValueError(f"model.frame_frames must be a whole number >= 2 (frames of the heading's displacement), "
                              f"got {self.frame_frames!r}")
+        if not isinstance(self.kinematics_input, bool):
+            raise ValueError(f"model.kinematics_input must be true or false, got {self.kinematics_input!r}")
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -62,7 +70,8 @@ class ModelConfig:
 
 #: model fields added after runs were published: left out of the resolved preset (and so of every
 #: run key) while at these values
-MODEL_FIELD_DEFAULTS: dict[str, Any] = {"frame_frames": 5, "score_dist_m": 2.0, "top1_weight": 0.0}
+MODEL_FIELD_DEFAULTS: dict[str, Any] = {"frame_frames": 5, "score_dist_m": 2.0, "top1_weight": 0.0,
+                                        "kinematics_input": False}
 #: the same for TrainConfig's later fields
 TRAIN_FIELD_DEFAULTS: dict[str, Any] = {"grad_clip_norm": 10.0}
 
@@ -320,9 +329,10 @@ PAPER = Preset(
 REAL = Preset(
     name="real",
     sizes={"train": None, "val": None, "test": None},
-    # score weight 10: the lowest validation ADE of the configurations tried on ApolloScape (quick's 3:
-    # 2.37 m, 10: 2.23, 30: 2.33, 100: 2.28; results/apolloscape/tuning_lanegcn.md)
-    model=replace(QUICK.model, score_weight=10.0),
+    # score weight 10 and a smooth-L1 term on the top-scored mode (top1_weight 1): the lowest mean
+    # validation ADE over three seeds of the configurations tried on ApolloScape (2.28 m against
+    # score weight 10 alone 2.43, whose seeds spread 2.23-2.63; docs/REAL_DATA.md, "The predictor")
+    model=replace(QUICK.model, score_weight=10.0, top1_weight=1.0),
     train=QUICK.train,
     eval_attack=replace(QUICK.eval_attack, subset=400),
     train_attack=QUICK.train_attack,

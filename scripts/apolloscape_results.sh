@@ -7,9 +7,9 @@
 # real preset's matrix (LaneGCN's nine defenses and ssat-benign, three train attacks, seeds 0-2, both
 # evaluation settings; resumable: an interrupted run continues where it stopped), the
 # Trajectron++-style predictor's original model for Table 1, and writes the tables, figures, claims,
-# cards and leaderboard with their run export into OUT (default results/apolloscape). About 2.5
-# hours on two CPU cores from an empty cache (139 min of running measured; results/apolloscape/
-# README.md says where it goes). Where the release's SHA256SUMS is there, it is checked first.
+# cards and leaderboard with their run export into OUT (default results/apolloscape). Its cost
+# on two CPU cores from an empty cache is measured in results/apolloscape/README.md ("How it was
+# made, and what it cost"). Where the release's SHA256SUMS is there, it is checked first.
 # The store and cache are the usual ones (MLFLOW_TRACKING_URI, TRAJROBUST_CACHE); extra arguments
 # after OUT go to both bench matrix calls (e.g. --device cuda).
 set -euo pipefail
@@ -37,7 +37,18 @@ if [ -f "$root/SHA256SUMS" ]; then  # a partial or changed release would run the
 else
   echo "note: $root has no SHA256SUMS; the files are used unchecked" >&2
 fi
-bench matrix --dataset apolloscape --root "$root" --preset real --seeds 0,1,2 "$@"
+# The Trajectron++ cells run beside LaneGCN's grid in a process of their own (one worker), so no
+# core idles while the grid's last cells finish. Both parse the release into the cache on their own
+# at first (its writes are atomic: the same split twice is a few seconds lost, never a torn file).
+bench matrix --dataset apolloscape --root "$root" --preset real --seeds 0,1,2 "$@" &
+grid=$!
+trajectron=0
 bench matrix --dataset apolloscape --root "$root" --preset real --seeds 0,1,2 --models trajectron \
-  --defenses original "$@"
+  --defenses original --executor sequential "$@" || trajectron=$?
+grid_rc=0
+wait "$grid" || grid_rc=$?
+if [ "$grid_rc" -ne 0 ] || [ "$trajectron" -ne 0 ]; then
+  echo "bench matrix failed (LaneGCN grid rc $grid_rc, Trajectron++ rc $trajectron); run this again to resume" >&2
+  exit 1
+fi
 bench tables --out "$out" --dataset apolloscape --preset real --export-runs

@@ -129,3 +129,42 @@ def test_gradient_clipping_is_an_option_that_keeps_earlier_keys_at_its_default()
     assert changed.train.grad_clip_norm == 1.0 and changed.to_json()["train"]["grad_clip_norm"] == 1.0
     with pytest.raises(ValueError, match="grad_clip_norm must be > 0"):
         apply_overrides(SMOKE, ["train.grad_clip_norm=0"])
+
+
+def test_kinematics_input_gives_the_model_the_scale_its_normalisation_hides():
+    """ActorNet's bias-free convolutions under GroupNorm see a history's scale only through its
+    normalised features: ``model.kinematics_input`` adds each actor's raw last and mean displacement
+    (metres). Off (the default) it is out of the preset's JSON, so every earlier run key stays, and
+    the network has no such layer; on, the same path at two speeds gives features that differ more
+    (measured at initialisation: 0.15 against 0.08 relative)."""
+    from dataclasses import replace
+
+    import pytest
+
+    from trajrobust.presets import QUICK, ModelConfig, apply_overrides
+
+    assert "kinematics_input" not in QUICK.to_json()["model"]
+    on = apply_overrides(QUICK, ["model.kinematics_input=true"])
+    assert on.to_json()["model"]["kinematics_input"] is True
+    with pytest.raises(ValueError, match="kinematics_input must be true or false"):
+        ModelConfig(kinematics_input=1)
+    torch.manual_seed(0)
+    plain = LaneGCN(SMOKE.model, 20, 30).eval()
+    assert plain.kin_net is None and not any(k.startswith("kin_net") for k in plain.state_dict())
+    torch.manual_seed(0)
+    kin = LaneGCN(replace(SMOKE.model, kinematics_input=True), 20, 30).eval()
+    assert any(k.startswith("kin_net") for k in kin.state_dict())
+
+    def spread(model):  # relative feature change when the target's history is twice as fast
+        slow = collate([straight_scenario(0, lanes=False, n_nbr=0)])
+        fast = collate([straight_scenario(0, lanes=False, n_nbr=0)])
+        fast.hist = fast.hist * 2.0  # same straight path, twice the displacement per frame
+        a, _ = model.features(slow)
+        b, _ = model.features(fast)
+        return float((a - b).norm() / a.norm())
+
+    assert spread(kin) > 1.5 * spread(plain)
+    batch = collate([straight_scenario(i) for i in range(2)], num_scales=3)
+    hist = batch.hist.clone().requires_grad_(True)
+    kin(batch, hist).top().sum().backward()  # the attack's gradient still reaches the history
+    assert hist.grad is not None and hist.grad.abs().sum() > 0

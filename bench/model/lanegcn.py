@@ -174,6 +174,9 @@ class LaneGCN(Model):
             [f"suc{k}" for k in range(cfg.num_scales)] + ["left", "right"]
         w = cfg.width
         self.actor_net = ActorNet(cfg)
+        # ModelConfig.kinematics_input: the scale ActorNet's normalisation hides, given back
+        self.kin_net = (nn.Sequential(nn.Linear(4, w), nn.ReLU(inplace=True), nn.Linear(w, w))
+                        if cfg.kinematics_input else None)
         self.map_net = MapNet(cfg, self.relations)
         self.a2m = AttStack(w, w, cfg.fusion_layers)
         self.m2m = GraphFuse(w, self.relations, cfg.map_layers)
@@ -208,7 +211,12 @@ class LaneGCN(Model):
         flat_mask = actor_mask.reshape(-1)
         feats = x.new_zeros(b * a, self.cfg.width)
         idx = flat_mask.nonzero(as_tuple=True)[0]
-        feats = feats.index_copy(0, idx, self.actor_net(x.reshape(b * a, th, 3)[idx].transpose(1, 2)))
+        actor_feats = self.actor_net(x.reshape(b * a, th, 3)[idx].transpose(1, 2))
+        if self.kin_net is not None:
+            steps = step_ok.sum(dim=-1, keepdim=True).clamp_min(1).to(hist.dtype)  # (B, A, 1)
+            kin = torch.cat([disp[:, :, -1], disp.sum(dim=2) / steps], dim=-1)  # last, mean (B, A, 4)
+            actor_feats = actor_feats + self.kin_net(kin.reshape(b * a, 4)[idx])
+        feats = feats.index_copy(0, idx, actor_feats)
         flat_ctrs = ctrs.reshape(b * a, 2)
         if batch.num_lanes and bool(batch.lane_mask.any()):
             L = batch.num_lanes
