@@ -5,7 +5,9 @@ Each configuration is a set of preset overrides (``--config NAME:KEY=VALUE,KEY=V
 the ``original`` model of ``--model`` is trained (or loaded from the cache: every model has its
 own key) on the preset's training split and measured on the **whole validation split**: top-1
 ADE and FDE, minADE6, the constant-velocity ADE and the ratio. Rows are appended to ``--json`` as
-they finish, so an interrupted sweep resumes where it stopped; ``--md`` renders the table.
+they finish, so an interrupted sweep resumes where it stopped; ``--md`` renders the table (one
+row per configuration and seed, or, once the rows hold several seeds, one row per configuration
+with each seed's ADE and the mean: run the sweep once per ``--seed`` into the same ``--json``).
 
     python scripts/tune_predictor.py --dataset apolloscape --root ../shared/data/apolloscape \\
         --preset real --json tune.json --md tune.md \\
@@ -57,6 +59,36 @@ def render(rows: list[dict], title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def render_seeds(rows: list[dict], title: str) -> str:
+    """One row per configuration over its seeds: each seed's validation ADE, their mean and sample
+    standard deviation, the mean over constant velocity and the mean minADE6. The lowest mean among
+    the configurations with the most seeds is marked (a one-seed row is not compared with a mean)."""
+    import statistics
+
+    by_name: dict[str, list[dict]] = {}
+    for r in rows:
+        by_name.setdefault(r["name"], []).append(r)
+    most = max((len({r["seed"] for r in rs}) for rs in by_name.values()), default=0)
+
+    def mean(rs: list[dict], key: str) -> float:
+        return statistics.fmean(r[key] for r in rs)
+
+    full = {n: rs for n, rs in by_name.items() if len({r["seed"] for r in rs}) == most}
+    best = min(full, key=lambda n: mean(full[n], "val_ade")) if full else None
+    lines = [f"# {title}", "", "| configuration | overrides | val ADE per seed (m) | mean ± sd | mean / CV ADE | "
+             "mean minADE6 | seeds |", "|---|---|---|---|---|---|---|"]
+    for name, rs in by_name.items():
+        rs = sorted(rs, key=lambda r: r["seed"])
+        ades = [r["val_ade"] for r in rs]
+        sd = statistics.stdev(ades) if len(ades) > 1 else float("nan")
+        mark = " **(lowest)**" if name == best else ""
+        lines.append(f"| {name}{mark} | {' '.join(f'`{o}`' for o in rs[0]['overrides']) or '(preset)'} | "
+                     f"{' / '.join(f'{a:.3f}' for a in ades)} | {statistics.fmean(ades):.3f} ± {sd:.3f} | "
+                     f"{statistics.fmean(ades) / mean(rs, 'val_cv_ade'):.3f} | {mean(rs, 'val_min_ade'):.3f} | "
+                     f"{', '.join(str(r['seed']) for r in rs)} |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", default="apolloscape")
@@ -85,8 +117,13 @@ def main() -> None:
         out.write_text(json.dumps(rows, indent=1))
         print(json.dumps(row), flush=True)
     if args.md:
-        Path(args.md).write_text(render([r for r in rows if r["model"] == args.model],
-                                        f"{args.model} on {args.dataset} validation ({args.preset}, seed {args.seed})"))
+        mine = [r for r in rows if r["model"] == args.model]
+        if len({r["seed"] for r in mine}) > 1:  # several seeds: one row per configuration, with its mean
+            text = render_seeds(mine, f"{args.model} on {args.dataset} validation ({args.preset}, "
+                                      f"seeds {', '.join(str(s) for s in sorted({r['seed'] for r in mine}))})")
+        else:
+            text = render(mine, f"{args.model} on {args.dataset} validation ({args.preset}, seed {args.seed})")
+        Path(args.md).write_text(text)
 
 
 if __name__ == "__main__":
