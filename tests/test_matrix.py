@@ -70,6 +70,11 @@ def test_grid_expansion_and_dependency_order():
     assert M.parse_seeds("0-2,5") == [0, 1, 2, 5] and M.parse_seeds("3") == [3]
     with pytest.raises(ValueError, match="not a seed"):
         M.parse_seeds("x")
+    for typo in ("0,,1", "0,", ",1"):  # an empty item is a typo: refused, not dropped
+        with pytest.raises(ValueError, match="empty item"):
+            M.parse_seeds(typo)
+    with pytest.raises(ValueError, match="empty defense name in 'original,,ssat'"):
+        M.parse_list("original,,ssat", M.ALL_DEFENSES, "defense", list(M.ALL_DEFENSES))
     assert M.parse_list("all", M.ALL_DEFENSES, "defense", list(M.ALL_DEFENSES)) == list(M.ALL_DEFENSES)
     with pytest.raises(ValueError, match="unknown defense 'nope'"):
         M.parse_list("original,nope", M.ALL_DEFENSES, "defense", list(M.ALL_DEFENSES))

@@ -40,7 +40,10 @@ class Cell:
 
 def parse_list(value: str | list[str], everything: tuple[str, ...], kind: str, valid: list[str]) -> list[str]:
     """``all`` -> ``everything``; else a comma list, each checked against ``valid`` (order kept)."""
-    names = value if isinstance(value, list) else [v.strip() for v in value.split(",") if v.strip()]
+    names = value if isinstance(value, list) else [v.strip() for v in value.split(",")]
+    if any(not n for n in names) and len(names) > 1:  # "a,,b" or "a,": a typo, not a list of two
+        raise ValueError(f"empty {kind} name in {value!r}: give NAME[,NAME...] without empty items")
+    names = [n for n in names if n]
     out: list[str] = []
     for n in names:
         for m in (everything if n == "all" else (n,)):
@@ -58,7 +61,10 @@ def parse_seeds(value: str | list[int]) -> list[int]:
     if isinstance(value, list):
         return sorted(set(int(v) for v in value))
     seeds: set[int] = set()
-    for part in (p.strip() for p in str(value).split(",")):
+    parts = [p.strip() for p in str(value).split(",")]
+    if len(parts) > 1 and any(not p for p in parts):  # "0,,1" or "0,": a typo, not a list of two
+        raise ValueError(f"--seeds: empty item in {value!r}: give 0 | 0,1,2 | 0-4 without empty items")
+    for part in parts:
         if not part:
             continue
         try:
