@@ -130,7 +130,7 @@ def compare_leaderboard(expected: Path, actual: Path, tol: float) -> list[str]:
 #: under many settings, which are not cells of the matrix)
 MADE_ELSEWHERE = ("README.md", "machine.txt", "threat_sweep.md", "threat_sweep.csv", "threat_sweep.png",
                   "threat_sweep_apolloscape.md", "threat_sweep_apolloscape.csv", "threat_sweep_apolloscape.png",
-                  "tuning_lanegcn.md", "tuning_lanegcn.json")
+                  "tuning_lanegcn.md", "tuning_lanegcn.json", "tuning_trajectron.md", "tuning_trajectron.json")
 
 _STAMP = re.compile(rb"generated \d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ")
 VOLATILE_META = ("generated_at", "tables_code")
