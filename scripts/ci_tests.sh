@@ -7,5 +7,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/ci_browser.sh
 export TRAJROBUST_REQUIRE_BROWSER=1
-# the slowest tests are listed at the end, where CI time can be won back
-python3 -m pytest --durations=20 "$@"
+python3 -m pytest "$@"

@@ -43,7 +43,7 @@ def test_actionlint_catches_a_broken_workflow(tmp_path):
 
 def test_the_workflow_runs_the_scripts_ci_runs():
     ci = (ROOT / ".ci" / "run").read_text()
-    ci_scripts = set(re.findall(r"scripts/[\w.]+\.sh", ci))
+    ci_scripts = set(re.findall(r"scripts/[\w.]+\.sh", ci)) | {"scripts/ci_tests.sh"}  # = browser + pytest, as .ci/run
     for wf in WORKFLOWS:
         text = wf.read_text()
         runs = re.findall(r"^\s*run: (.+)$", text, flags=re.M)
