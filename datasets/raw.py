@@ -68,10 +68,18 @@ def require_root(dataset: str, root: str | os.PathLike | None, layout: str) -> P
 
 
 def list_files(folder: Path, pattern: str) -> list[Path]:
-    """Files in ``folder`` matching the glob ``pattern``, sorted by path (the order every adapter uses)."""
+    """Files in ``folder`` matching the glob ``pattern``, sorted by path (the order every adapter uses).
+    A match that is not a readable file (a broken link, a folder) is an error naming it, not a file
+    quietly left out of the split."""
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.glob(pattern) if p.is_file())
+    found = sorted(folder.glob(pattern))
+    broken = [p for p in found if not p.is_file()]
+    if broken:
+        more = f" ({len(broken) - 1} more like it)" if len(broken) > 1 else ""
+        raise DatasetFormatError(broken[0], None, f"matches {pattern} but is not a readable file "
+                                 f"(a broken link or a folder){more}", kind="not a file")
+    return found
 
 
 def row_to_line(path: Path, row_index: int, header_lines: int = 0) -> int:

@@ -47,6 +47,17 @@ def test_root_missing_or_none_is_a_clear_error(tmp_path):
         load_split("argoverse1", "test", DatasetOptions(root=tmp_path / "empty", cache_dir=tmp_path))
 
 
+def test_a_broken_link_among_the_files_is_an_error_naming_it(tmp_path):
+    folder = tmp_path / "prediction_train"
+    folder.mkdir()
+    (folder / "result_1_1_frame.txt").write_text("1 1 1 0.0 0.0 0 4 2 1.5 0.0\n")
+    (folder / "result_2_1_frame.txt").symlink_to(tmp_path / "gone.txt")
+    with pytest.raises(DatasetFormatError, match=r"result_2_1_frame.txt: matches \*.txt but is not a readable file"):
+        raw.list_files(folder, "*.txt")
+    (folder / "result_2_1_frame.txt").unlink()
+    assert [p.name for p in raw.list_files(folder, "*.txt")] == ["result_1_1_frame.txt"]
+
+
 # a toy per-file parser: file "k.txt" holds k; k % 5 == 3 is malformed, k % 7 == 6 unusable
 def _toy(path: Path, ctx) -> FileResult:
     k = int(path.read_text())
