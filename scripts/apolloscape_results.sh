@@ -111,4 +111,7 @@ if [ "$grid_rc" -ne 0 ] || [ "$trajectron" -ne 0 ]; then
   fi
   exit 1
 fi
+for arg in "$@"; do
+  [ "$arg" = "--plan" ] && exit 0  # the matrices only printed their plans: there is nothing to tabulate
+done
 bench tables --out "$out" --dataset apolloscape --preset real --export-runs

@@ -85,6 +85,9 @@ def test_options_the_tables_would_not_follow_are_refused_before_any_work(tmp_pat
     assert res.returncode == 2 and "MLFLOW_TRACKING_URI" in res.stderr and not calls
     res, calls = _run(tmp_path, str(root), out, "--jobs", "2", "--quiet")  # allowed: they reach both calls
     assert res.returncode == 0 and sum("--jobs 2 --quiet" in c for c in calls) == 2
+    (tmp_path / "calls.log").unlink()
+    res, calls = _run(tmp_path, str(root), out, "--plan")  # plans only: no tables of an empty store
+    assert res.returncode == 0 and len(calls) == 2 and not any(c.startswith("tables") for c in calls)
 
 
 def test_no_root_an_empty_out_or_a_foreign_out_folder_is_refused(tmp_path):
