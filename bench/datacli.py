@@ -99,8 +99,9 @@ def print_inspect(info: dict[str, Any], stream=None) -> None:
     w = lambda s="": print(s, file=out)  # noqa: E731
     w(f"{info['dataset']} / {info['split']}  (root {info.get('root')})")
     f = info["files"]
+    skipped = info["skipped"]["count"]  # files_read counts every file parsed, skipped ones too
     w(f"  scenarios        {info['scenarios']} ({info['with_future']} with a future) from "
-      f"{f.get('read')} of {f.get('total')} files")
+      f"{(f.get('read') or 0) - skipped} of {f.get('total')} files" + (f" ({skipped} skipped)" if skipped else ""))
     samp = info.get("sampling")
     if samp:
         w(f"  drawn            cap {samp['cap']}, stratified by file: scenarios from {samp['files_with_scenarios']} "

@@ -179,6 +179,7 @@ def test_cli_inspect_export_perf(tmp_path, capsys, monkeypatch):
     args.func(args)
     text = capsys.readouterr().out
     assert scs[0].parquet.name in text and "physical limits" in text and "lateral labels" in text
+    assert "from 2 of 3 files (1 skipped)" in text  # the skipped file is not counted among those read
     # raise mode stops on the malformed file
     args = ap.parse_args(["data", "export", "--dataset", "argoverse2", "--root", str(root), "--out",
                           str(tmp_path / "x.npz")])
