@@ -35,8 +35,10 @@ esac
 # Options that would make the matrices compute other cells than the tables read (another preset,
 # store or cache), or override the Trajectron++ call's own models and defenses, are refused: the
 # store and cache come from MLFLOW_TRACKING_URI and TRAJROBUST_CACHE, which every call reads.
+plan_only=0
 for arg in "$@"; do
   case "${arg%%=*}" in
+    --plan) plan_only=1 ;;  # the matrices only print their plans: nothing to tabulate after them
     --dataset|--root|--models|--defenses|--train-attacks|--test-attacks|--preset|--set|--label-fraction|--tau|--splits|--on-error)
       echo "$arg: this script sets that itself (it reproduces results/apolloscape); run bench matrix and bench tables yourself for another grid" >&2
       exit 2 ;;
@@ -111,7 +113,5 @@ if [ "$grid_rc" -ne 0 ] || [ "$trajectron" -ne 0 ]; then
   fi
   exit 1
 fi
-for arg in "$@"; do
-  [ "$arg" = "--plan" ] && exit 0  # the matrices only printed their plans: there is nothing to tabulate
-done
+[ "$plan_only" -eq 0 ] || exit 0
 bench tables --out "$out" --dataset apolloscape --preset real --export-runs

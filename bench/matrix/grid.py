@@ -38,12 +38,19 @@ class Cell:
         return store.run_name_of(self.defense, self.train_attack, self.seed)
 
 
+def _comma_items(value: str, empty_item: str) -> list[str]:
+    """The non-empty items of a comma list. An empty item among several ("a,,b", "a,") is a typo,
+    not a shorter list: ValueError(``empty_item``). A lone empty string gives []."""
+    items = [v.strip() for v in value.split(",")]
+    if len(items) > 1 and not all(items):
+        raise ValueError(empty_item)
+    return [v for v in items if v]
+
+
 def parse_list(value: str | list[str], everything: tuple[str, ...], kind: str, valid: list[str]) -> list[str]:
     """``all`` -> ``everything``; else a comma list, each checked against ``valid`` (order kept)."""
-    names = value if isinstance(value, list) else [v.strip() for v in value.split(",")]
-    if any(not n for n in names) and len(names) > 1:  # "a,,b" or "a,": a typo, not a list of two
-        raise ValueError(f"empty {kind} name in {value!r}: give NAME[,NAME...] without empty items")
-    names = [n for n in names if n]
+    names = value if isinstance(value, list) else _comma_items(
+        value, f"empty {kind} name in {value!r}: give NAME[,NAME...] without empty items")
     out: list[str] = []
     for n in names:
         for m in (everything if n == "all" else (n,)):
@@ -61,12 +68,8 @@ def parse_seeds(value: str | list[int]) -> list[int]:
     if isinstance(value, list):
         return sorted(set(int(v) for v in value))
     seeds: set[int] = set()
-    parts = [p.strip() for p in str(value).split(",")]
-    if len(parts) > 1 and any(not p for p in parts):  # "0,,1" or "0,": a typo, not a list of two
-        raise ValueError(f"--seeds: empty item in {value!r}: give 0 | 0,1,2 | 0-4 without empty items")
+    parts = _comma_items(str(value), f"--seeds: empty item in {value!r}: give 0 | 0,1,2 | 0-4 without empty items")
     for part in parts:
-        if not part:
-            continue
         try:
             a, _, b = part.partition("-")
             seeds.update(range(int(a), int(b) + 1) if b else [int(a)])
