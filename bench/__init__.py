@@ -5,3 +5,8 @@ Import names: ``trajrobust`` (this folder, ``bench/`` in the repository), ``traj
 """
 
 __version__ = "0.1.0"
+
+# before anything imports torch or numpy: their kernels held to one instruction set (kernels.py)
+from trajrobust import kernels as _kernels  # noqa: E402
+
+_kernels.pin()

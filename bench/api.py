@@ -137,6 +137,17 @@ class Defense(ABC):
     # (seed, model_kind), so two defenses with one kind start from the same weights
     model_kind: ClassVar[str] = DEFAULT_PREDICTOR
     requires: ClassVar[tuple[str, ...]] = ()  # defenses whose trained models fit() starts from
+    # the preset's TrainConfig fields fit() reads, its own and those of the models it starts from
+    # (None: all of them). Only these enter its model key, so e.g. an adversarial-stage field never
+    # retrains Original (trajrobust.presets.BENIGN_TRAIN_FIELDS, AAE_TRAIN_FIELDS)
+    train_fields: ClassVar[tuple[str, ...] | None] = None
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        # not inherited: a subclass of Original that adds a stage reads more than Original does, so
+        # unless its own body declares its fields, its key holds them all
+        if "train_fields" not in cls.__dict__:
+            cls.train_fields = None
     # the inference path draws random numbers (the audit then adds an expectation-over-transformation
     # attack); such a defense must draw them from a generator it seeds, so that results repeat
     randomized: ClassVar[bool] = False

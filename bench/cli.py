@@ -208,12 +208,15 @@ def format_result(result) -> str:
                                              "theta<1", "mean |theta*delta|", "s/scenario"]))
     adversarial = [r for r in result.training if "train_success_rate" in r]
     if adversarial:
-        rows = [[r["stage"], r["epoch"] + 1, f"{r['train_success_rate']:.2f}", f"{r.get('train_attack_deviation_m', float('nan')):.3f}",
-                 f"{r.get('train_total', float('nan')):.3f}", f"{r.get('val_ade', float('nan')):.3f}"] for r in adversarial]
+        nan = float("nan")
+        rows = [[r["stage"], r["epoch"] + 1, f"{r['train_success_rate']:.2f}", f"{r.get('train_attack_deviation_m', nan):.3f}",
+                 f"{r.get('train_attack_added_ade_m', nan):.3f}", f"{r.get('train_attack_objective_gain', nan):.3f}",
+                 f"{r.get('train_total', nan):.3f}", f"{r.get('val_ade', nan):.3f}"] for r in adversarial]
         lines.append("\nTrain-time attack (per epoch of this model's adversarial stages; success = share of the "
-                     "training batch the attack moved by more than tau)")
-        lines.append(tabulate(rows, headers=["stage", "epoch", "success", "mean |theta*delta|", "train loss",
-                                             "val ADE"]))
+                     "training batch the attack moved by more than tau; added ADE = top-1 ADE attacked minus benign; "
+                     "gain = the attack's own objective attacked minus benign, in its direction)")
+        lines.append(tabulate(rows, headers=["stage", "epoch", "success", "mean |theta*delta|", "added ADE (m)",
+                                             "gain (m)", "train loss", "val ADE"]))
     lines.append(f"\nwall time {result.wall_seconds:.1f}s (training/loading {result.train_seconds:.1f}s)")
     return "\n".join(lines)
 

@@ -74,6 +74,25 @@ MODEL_FIELD_DEFAULTS: dict[str, Any] = {"frame_frames": 5, "score_dist_m": 2.0, 
                                         "kinematics_input": False}
 #: the same for TrainConfig's later fields
 TRAIN_FIELD_DEFAULTS: dict[str, Any] = {"grad_clip_norm": 10.0}
+#: every field a train block may leave out (the above, and aae_lr_scale where it equals
+#: finetune_lr_scale: the AAE stage's rate was that field's until it got its own)
+OMITTABLE_TRAIN_FIELDS: frozenset[str] = frozenset({*TRAIN_FIELD_DEFAULTS, "aae_lr_scale"})
+
+
+def compact_train_json(train: dict[str, Any]) -> dict[str, Any]:
+    """A train block as resolved presets and run keys hold it: later-added fields left out at the
+    values that reproduce what came before them, so every earlier key holds."""
+    out = {k: v for k, v in train.items() if not (k in TRAIN_FIELD_DEFAULTS and v == TRAIN_FIELD_DEFAULTS[k])}
+    if "aae_lr_scale" in out and out["aae_lr_scale"] == out.get("finetune_lr_scale"):
+        del out["aae_lr_scale"]
+    return out
+
+#: the TrainConfig fields benign training from scratch reads (Original and every defense trained
+#: like it): a stage's model key holds only the fields it reads (trajrobust.runkey.keyed_train)
+BENIGN_TRAIN_FIELDS: tuple[str, ...] = ("epochs", "batch_size", "lr", "lr_steps", "weight_decay", "grad_clip_norm")
+#: ... and SSAT's benign AAE stage, which starts from Original
+AAE_TRAIN_FIELDS: tuple[str, ...] = BENIGN_TRAIN_FIELDS + ("aae_benign_epochs", "aae_warmup_epochs", "aae_lr_scale",
+                                                           "finetune_decay")
 
 OPTIMIZERS = ("projected", "zhang")
 FEASIBILITY = ("joined", "history")
@@ -180,6 +199,10 @@ class TrainConfig:
     aae_warmup_epochs: int = 1
     # (ours) every training stage clips the gradient's global norm to this (LaneGCN's code: none)
     grad_clip_norm: float = 10.0
+    # (ours) SSAT's AAE stage: the pretrained extractor's start rate is final_lr times this. Its own
+    # field, so tuning the adversarial stages' finetune_lr_scale never retrains the AAE stage (each
+    # preset sets it to its finetune_lr_scale, the rate the stage had when the two were one field)
+    aae_lr_scale: float = 0.25
 
     def __post_init__(self) -> None:
         if not (self.grad_clip_norm > 0):
@@ -188,6 +211,8 @@ class TrainConfig:
             raise ValueError(f"train.finetune_decay must be 'cosine' or 'constant', not {self.finetune_decay!r}")
         if not (self.finetune_lr_scale > 0):
             raise ValueError(f"train.finetune_lr_scale must be > 0, got {self.finetune_lr_scale!r}")
+        if not (self.aae_lr_scale > 0):
+            raise ValueError(f"train.aae_lr_scale must be > 0, got {self.aae_lr_scale!r}")
 
     @property
     def final_lr(self) -> float:
@@ -198,6 +223,11 @@ class TrainConfig:
     def finetune_lr(self) -> float:
         """Start rate of every fine-tuning stage: ``final_lr * finetune_lr_scale``."""
         return self.final_lr * float(self.finetune_lr_scale)
+
+    @property
+    def aae_lr(self) -> float:
+        """Start rate of the pretrained extractor in SSAT's AAE stage: ``final_lr * aae_lr_scale``."""
+        return self.final_lr * float(self.aae_lr_scale)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -231,6 +261,11 @@ class Preset:
     # attack's optimiser"): dataset -> AttackBudget fields, applied to eval_attack and train_attack
     # before any --set override (trajrobust.settings.for_dataset)
     dataset_attack: dict[str, dict[str, Any]] = field(default_factory=lambda: dict(DATASET_ATTACK))
+    # every trained stage must end with a validation ADE at most constant velocity's, or the run
+    # fails (trajrobust.train.check_beats_cv). smoke opts out: its models are seconds of training,
+    # not meant to be good. Not keyed (it decides whether a run may finish, not its weights); left
+    # out of the resolved preset at True
+    beat_constant_velocity: bool = True
 
     def __post_init__(self) -> None:
         parse_limits_rule(self.limits)  # a bad rule fails when the preset is made, naming the forms
@@ -245,11 +280,11 @@ class Preset:
         for name, default in MODEL_FIELD_DEFAULTS.items():  # fields added later: earlier keys unchanged
             if d["model"].get(name) == default:
                 del d["model"][name]
-        for name, default in TRAIN_FIELD_DEFAULTS.items():
-            if d["train"].get(name) == default:
-                del d["train"][name]
+        d["train"] = compact_train_json(d["train"])
         # the default rule stays out of the resolved preset (and so out of every run key and logged
         # spec): runs made before the rule existed keep their keys; a changed rule gets new ones
+        if self.beat_constant_velocity:
+            d.pop("beat_constant_velocity")
         if self.planning == PlanningRule():
             d.pop("planning")
         else:
@@ -271,8 +306,13 @@ DATASET_ATTACK: dict[str, dict[str, Any]] = {"apolloscape": {"smooth_frames": 0.
 #: synthetic samples unperturbed
 TRAIN_OVER_LIMITS = "raise"
 
-#: chosen on the quick validation split (README, "Fine-tuning schedules")
-FINETUNE_SCALE_QUICK = 0.25
+#: chosen on the quick validation split (README, "Fine-tuning schedules") as x 0.25 of the 2e-3
+#: schedule's end: a 5e-6 start. quick's benign rate is 1e-3 now, so x 0.5 keeps that start
+FINETUNE_SCALE_QUICK = 0.5
+#: the benign schedule real keeps (chosen with ApolloScape's predictor settings; quick's until its
+#: rate was chosen on the synthetic validation split)
+TRAIN_REAL = TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=1, aae_benign_epochs=10,
+                         finetune_lr_scale=0.25, aae_lr_scale=0.25)
 #: SSAT's benign AAE stage at quick: 5 epochs left the new latent layers short of trained on some
 #: seeds (validation ADE 3.7 m vs 1.2 for original on seed 1); 10 brought every seed within 1.15x
 #: (README, "SSAT's AAE stage")
@@ -293,15 +333,20 @@ SMOKE = Preset(
     train_attack=AttackBudget(iterations=2, restarts=1, over_limits=TRAIN_OVER_LIMITS),
     eval_batch_size=32, torch_threads=1,
     dataset_options={"lane_radius_m": 40.0, "segment_m": 4.0, "max_neighbours": 8},
+    beat_constant_velocity=False,  # seconds of training: not meant to beat constant velocity
 )
 
 QUICK = Preset(
     name="quick",
     sizes={"train": 2400, "val": 200, "test": 300},
+    # top1_weight 1 (as at real) and lr 1e-3: the lowest 3-seed mean validation ADE of the
+    # configurations tried (results/quick/tuning_predictor.md: 1.004 +- 0.005 m against 1.869 +- 0.332
+    # for LaneGCN's loss at 2e-3, whose scores picked a wrong mode; docs/DETERMINISM.md §4)
     model=ModelConfig(width=32, num_scales=4, actor_blocks=(16, 32), map_layers=2, fusion_layers=1,
-                      z_gauss_dim=16, aae_hidden=64),
-    train=TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=ADV_EPOCHS_QUICK,
-                      aae_benign_epochs=AAE_EPOCHS_QUICK, finetune_lr_scale=FINETUNE_SCALE_QUICK),
+                      z_gauss_dim=16, aae_hidden=64, top1_weight=1.0),
+    train=TrainConfig(epochs=16, batch_size=32, lr=1e-3, lr_steps=(10, 14), adv_epochs=ADV_EPOCHS_QUICK,
+                      aae_benign_epochs=AAE_EPOCHS_QUICK, finetune_lr_scale=FINETUNE_SCALE_QUICK,
+                      aae_lr_scale=FINETUNE_SCALE_QUICK),
     eval_attack=AttackBudget(iterations=20, restarts=2, subset=80),
     train_attack=AttackBudget(iterations=3, restarts=1, over_limits=TRAIN_OVER_LIMITS),
     # one thread: bit-identical weights in any process under any load (two threads trained three
@@ -316,7 +361,7 @@ PAPER = Preset(
     sizes={"train": None, "val": None, "test": None},
     model=ModelConfig(),  # LaneGCN's published widths
     train=TrainConfig(epochs=36, batch_size=32, lr=1e-3, lr_steps=(32,), adv_epochs=6, aae_benign_epochs=6,
-                      finetune_lr_scale=1.0),  # starts at 1e-4, the rate its benign schedule ends at
+                      finetune_lr_scale=1.0, aae_lr_scale=1.0),  # starts at 1e-4, the rate its benign schedule ends at
     eval_attack=AttackBudget(iterations=100, restarts=10, subset=2000),  # Zhang et al.'s settings
     train_attack=AttackBudget(iterations=10, restarts=1, over_limits=TRAIN_OVER_LIMITS),
     eval_batch_size=64, torch_threads=8,
@@ -333,7 +378,7 @@ REAL = Preset(
     # validation ADE over three seeds of the configurations tried on ApolloScape (2.28 m against
     # score weight 10 alone 2.43, whose seeds spread 2.23-2.63; docs/REAL_DATA.md, "The predictor")
     model=replace(QUICK.model, score_weight=10.0, top1_weight=1.0),
-    train=QUICK.train,
+    train=TRAIN_REAL,
     eval_attack=replace(QUICK.eval_attack, subset=400),
     train_attack=QUICK.train_attack,
     eval_batch_size=200, torch_threads=1,

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from trajrobust.hashing import stable_hash
+from trajrobust.presets import OMITTABLE_TRAIN_FIELDS, compact_train_json
 from trajrobust.registry import DEFAULT_PREDICTOR
 
 KEY_SCHEMA = 2  # 2: the limits enter rounded (key_limits)
@@ -28,6 +29,40 @@ LIMIT_DIGITS = 6
 def key_limits(limits: dict[str, float]) -> dict[str, float]:
     """The limits as a key holds them: each rounded to :data:`LIMIT_DIGITS` significant digits."""
     return {k: float(f"{float(v):.{LIMIT_DIGITS}g}") for k, v in sorted(limits.items())}
+
+
+def at_key_precision(value: Any) -> Any:
+    """``value`` with every float in it (nested in dicts and lists) rounded as a key rounds limits, so
+    two CPUs' last-bit differences compare equal and a real difference does not (cards.incomparable)."""
+    if isinstance(value, bool) or value is None:
+        return value
+    if isinstance(value, float):
+        return float(f"{value:.{LIMIT_DIGITS}g}")
+    if isinstance(value, dict):
+        return {k: at_key_precision(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [at_key_precision(v) for v in value]
+    return value
+
+
+def keyed_train(train: dict[str, Any], base: dict[str, Any], reads: tuple[str, ...] | None) -> dict[str, Any]:
+    """The train block a stage's model key holds: the fields it ``reads`` as they are in ``train``
+    (the resolved preset's, overrides included), every other field as in ``base`` (the named preset
+    before any --set), so a field a stage does not read never changes its key, and without
+    overrides the block is ``train`` itself (every key made before stages were keyed this way holds).
+    ``reads`` None: all of ``train``. A field left out of a JSON (at its later-added default) stays out."""
+    if reads is None:
+        return dict(train)
+    unknown = sorted(set(reads) - set(train) - set(base) - OMITTABLE_TRAIN_FIELDS)
+    if unknown:
+        raise ValueError(f"train_fields names no TrainConfig field: {', '.join(unknown)}")
+    full = {**base, **({"aae_lr_scale": base["finetune_lr_scale"]} if "aae_lr_scale" not in base else {})}
+    given = {**train, **({"aae_lr_scale": train["finetune_lr_scale"]} if "aae_lr_scale" not in train else {})}
+    out = {k: v for k, v in full.items() if k not in reads}
+    out.update({k: v for k, v in given.items() if k in reads})
+    return compact_train_json({k: out[k] for k in sorted(out)})
+
+
 
 
 @dataclass(frozen=True)
@@ -52,6 +87,8 @@ class RunSpec:
     model: str = DEFAULT_PREDICTOR  # the registered predictor (its code version is model_code_version)
     # where the limits come from (PhysicalLimits.source); reported, not keyed (the values are)
     limits_source: str = ""
+    # the preset's train block as the model key holds it (:func:`keyed_train`); None = all of it
+    keyed_train: dict[str, Any] | None = None
 
 
 def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None) -> str:
@@ -65,6 +102,8 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
         "train_budget": spec.train_budget if spec.train_attack != "none" else None,
         "limits": key_limits(spec.limits), "label_fraction": spec.label_fraction,
     }
+    if spec.keyed_train is not None:
+        model_part["preset"]["train"] = spec.keyed_train
     if spec.model != DEFAULT_PREDICTOR:  # keeps every LaneGCN key as it was
         model_part["model"] = spec.model
     if spec.precision != "fp32":  # keeps every fp32 key as it was

@@ -31,10 +31,10 @@ from trajrobust.model.lanegcn import init_seed_everything, num_parameters
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.presets import Preset, get_preset
 from trajrobust.registry import ATTACKS, DATASETS, DEFAULT_PREDICTOR, DEFENSES, MODELS, REFERENCE_DEFENSE
-from trajrobust.runkey import RunSpec, run_key
+from trajrobust.runkey import RunSpec, keyed_train, run_key
 from trajrobust.settings import for_dataset, scoped, setting_budget
-from trajrobust.train import FitContext, read_epoch_logs
-from trajrobust import cachepaths
+from trajrobust.train import FitContext, check_beats_cv, read_epoch_logs, validation_metrics
+from trajrobust import cachepaths, kernels
 
 PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
 DATASET_SPLITS = {"synthetic": ("train", "val", "test")}
@@ -117,6 +117,8 @@ class Runner:
         self.threads = int(cfg.threads or self.preset.torch_threads)
         torch.set_num_threads(self.threads)
         self.device = torch.device(cfg.device)
+        if self.device.type == "cpu":
+            kernels.warn_once()  # why this run's keys are apart, if they are (also under --quiet)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise RuntimeError("--device cuda was asked for, but torch sees no CUDA device")
         if self.device.type == "cpu":
@@ -175,17 +177,29 @@ class Runner:
         ta = self.effective_train_attack(defense, train_attack)
         d = self.defense(defense, options)
         test = self.split("test")
+        resolved = self.preset.to_json()
         return RunSpec(
             dataset=self.cfg.dataset,
             dataset_cache_keys={r: self.split(r).cache_key for r in ("train", "val", "test")},
-            preset=self.preset.to_json(), seed=self.cfg.seed, model=self.cfg.model,
+            preset=resolved, seed=self.cfg.seed, model=self.cfg.model,
             model_code_version=MODELS.get(self.cfg.model).code_version,
             defense=defense, defense_config=d.config(), train_attack=ta,
             train_budget=self.preset.train_attack.to_json() if ta != "none" else None,
             limits=test.limits.as_dict(), limits_source=test.limits.source, label_fraction=self.label_fraction,
             eval_budget=self.preset.eval_attack.to_json(), success_tau_m=self.cfg.success_tau_m,
             precision="bf16-autocast" if self.cfg.amp and self.device.type == "cuda" else "fp32",
-            compute=f"cpu-{self.threads}t" if self.device.type == "cpu" else self.device.type)
+            compute=kernels.compute_tag(self.threads) if self.device.type == "cpu" else self.device.type,
+            keyed_train=self._keyed_train(defense, resolved))
+
+    def _keyed_train(self, defense: str, resolved: dict[str, Any]) -> dict[str, Any] | None:
+        """The train block of ``defense``'s model key (runkey.keyed_train): None where it reads every
+        field or nothing is overridden (the key is then the whole block, as it always was)."""
+        reads = DEFENSES.get(defense).train_fields
+        if reads is None or not self.cfg.overrides:
+            return None
+        base = for_dataset(get_preset(self.cfg.preset), self.cfg.dataset).to_json()["train"]
+        block = keyed_train(resolved["train"], base, reads)
+        return None if block == resolved["train"] else block
 
     def _defense_options(self, defense: str) -> dict[str, Any]:
         return self.cfg.defense_options if defense == self.cfg.defense else {}
@@ -231,8 +245,20 @@ class Runner:
                                         "spec": spec.__dict__})
             self.trained_now[key] = final
         model.eval()
+        self._judge(defense, options, key, model, cached=None if key in self.trained_now else final)
         self._models[key] = model
         return model
+
+    def _judge(self, defense: str, options: dict[str, Any] | None, key: str, model: torch.nn.Module,
+               cached: Path | None) -> None:
+        """Every model a run uses, trained now or loaded from the cache, must beat constant velocity
+        on validation (the preset's ``beat_constant_velocity``): a model cached by a run that opted
+        out, or by a plugin whose stages log no validation, is judged here all the same."""
+        if not self.preset.beat_constant_velocity:
+            return
+        metrics = validation_metrics(DefendedPredictor(model, self.defense(defense, options)), self.split("val"),
+                                     self.preset.eval_batch_size, self.preset.model.num_scales, self.device)
+        check_beats_cv(self.preset, f"{defense} (model {key})", metrics, cached=cached)
 
     def _fresh_network(self, defense: Defense) -> torch.nn.Module:
         """A new network of ``defense`` whose initial weights depend only on (seed, its model_kind),

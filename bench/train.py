@@ -27,8 +27,9 @@ StepFn = Callable[[torch.nn.Module, Batch, int], dict[str, torch.Tensor]]
 #: Per-epoch metrics of a stage, one JSON object a line, beside its checkpoints.
 EPOCH_LOG = "epochs.jsonl"
 #: The per-epoch figures printed after each epoch (all are logged): metric -> printed name.
-SHOWN = {"train_total": "train_total", "val_ade": "val_ade", "val_min_ade": "val_min_ade",
-         "train_success_rate": "attack_success", "train_attack_deviation_m": "attack_deviation_m"}
+SHOWN = {"train_total": "train_total", "val_ade": "val_ade", "val_min_ade": "val_min_ade", "val_cv_ade": "val_cv_ade",
+         "train_success_rate": "attack_success", "train_attack_deviation_m": "attack_deviation_m",
+         "train_attack_added_ade_m": "attack_added_ade_m", "train_attack_objective_gain": "attack_objective_gain"}
 
 
 @dataclass
@@ -144,6 +145,7 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
                 held = epoch < frozen.get(name, [0] * len(base_lrs[name]))[i]
                 g["lr"] = 0.0 if held else base * factor
 
+    metrics: dict[str, float] = {}
     for epoch in range(start, epochs):
         set_rates(epoch, 0)
         model.train()
@@ -189,6 +191,12 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
             tqdm.write(f"[{stage}] epoch {epoch + 1}/{epochs}: {shown} ({metrics['epoch_seconds']:.0f}s)")
         save_state(last, {"model": model.state_dict(), "optim": {k: o.state_dict() for k, o in optimizers.items()},
                           "epoch": epoch})
+    if eval_fn is not None:  # the stage's end, judged before it is saved as done
+        if "val_ade" not in metrics:  # resumed after its last epoch: judged again, not retrained
+            model.eval()
+            with torch.no_grad():
+                metrics = eval_fn(model)
+        check_beats_cv(ctx.preset, stage, metrics, stage_dir / EPOCH_LOG)
     save_weights(model, final, {"stage": stage, "epochs": epochs})
     return model
 
@@ -210,18 +218,59 @@ def read_epoch_logs(work_dir: Path) -> list[dict[str, Any]]:
     return list(rows.values())
 
 
+def validation_metrics(pred_fn: Callable, val_set: ScenarioSet, batch_size: int, num_scales: int,
+                       device: torch.device | str) -> dict[str, float]:
+    """Benign validation ADE / minADE_6 of the top mode of ``pred_fn(batch, hist)``, constant
+    velocity's ADE on the same scenarios (``val_cv_ade``: the bar a stage must beat,
+    :func:`check_beats_cv`) and how many scenarios they average (``val_n``: those with a future)."""
+    from trajrobust.metrics import constant_velocity, multimodal
+
+    ades, mins, cvs = [], [], []
+    with torch.no_grad():
+        for _, b in batches(val_set, batch_size, num_scales, device=device):
+            p = pred_fn(b, b.hist)
+            ok = b.has_fut
+            ades.append((p.top() - b.fut).norm(dim=-1).mean(-1)[ok])
+            mins.append(multimodal(p.traj, b.fut)["min_ade"][ok])
+            cv = constant_velocity(b.hist.double(), b.fut.shape[1], b.dt.double())
+            cvs.append((cv - b.fut.double()).norm(dim=-1).mean(-1)[ok])
+    n = int(sum(x.numel() for x in ades))
+    mean = (lambda xs: float(torch.cat(xs).double().mean()) if n else float("nan"))
+    return {"val_ade": mean(ades), "val_min_ade": mean(mins), "val_cv_ade": mean(cvs), "val_n": float(n)}
+
+
 def val_metrics_fn(ctx: FitContext, predictor_of: Callable[[torch.nn.Module], Any]) -> Callable:
-    """Benign validation ADE / minADE_6 of the top mode, for the per-epoch log."""
-    from trajrobust.metrics import multimodal
+    """:func:`validation_metrics` of a stage's model, for the per-epoch log."""
 
     def run(model: torch.nn.Module) -> dict[str, float]:
-        pred_fn = predictor_of(model)
-        ades, mins = [], []
-        for _, b in batches(ctx.val_set, ctx.preset.eval_batch_size, ctx.num_scales, device=ctx.device):
-            p = pred_fn(b, b.hist)
-            top = p.top()
-            ok = b.has_fut
-            ades.append((top - b.fut).norm(dim=-1).mean(-1)[ok])
-            mins.append(multimodal(p.traj, b.fut)["min_ade"][ok])
-        return {"val_ade": float(torch.cat(ades).mean()), "val_min_ade": float(torch.cat(mins).mean())}
+        return validation_metrics(predictor_of(model), ctx.val_set, ctx.preset.eval_batch_size, ctx.num_scales,
+                                  ctx.device)
     return run
+
+
+class DivergedStageError(RuntimeError):
+    """A trained stage ends worse than constant velocity on validation: not a model to publish."""
+
+
+def check_beats_cv(preset: Preset, stage: str, metrics: dict[str, float], log: str | Path = "",
+                   warn: Callable[[str], None] = tqdm.write, cached: Path | None = None) -> None:
+    """Raise :class:`DivergedStageError` when ``stage`` ends with a validation ADE above constant
+    velocity's on the same scenarios, unless the preset opts out (``beat_constant_velocity``). A
+    validation split with no future to compare against cannot be judged: that is said, not hidden."""
+    ade, cv, n = metrics.get("val_ade"), metrics.get("val_cv_ade"), int(metrics.get("val_n") or 0)
+    if ade is None or cv is None or not getattr(preset, "beat_constant_velocity", True):
+        return
+    if not n or not math.isfinite(cv):
+        warn(f"warning: training stage {stage!r} cannot be judged against constant velocity: no validation scenario "
+             f"has a future (check the dataset's splits, --splits)")
+        return
+    if not (ade <= cv):  # NaN fails too
+        ratio = f"{ade / cv:.2f}x" if cv > 0 else "constant velocity is exact here"
+        raise DivergedStageError(
+            f"training stage {stage!r} ended with validation ADE {ade:.3f} m, worse than constant velocity's "
+            f"{cv:.3f} m on the same {n} validation scenarios ({ratio}): the model did not learn, and nothing of it "
+            + (f"is published (the cached model {cached} is not used; the run fails; delete it to train it again). "
+               if cached else "is published (its final weights were not saved; the run fails). ")
+            + f"Try more epochs or another learning "
+            f"rate (--set train.epochs=N, --set train.lr=X), check the data (bench data inspect)"
+            + (f", or look at the stage's per-epoch log ({log})" if log else ""))

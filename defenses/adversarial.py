@@ -23,6 +23,10 @@ class AttackedBatch:
     success: torch.Tensor  # (B,) bool
     pred_adv: Prediction  # prediction on adv_hist in eval mode (no grad)
     deviation_m: torch.Tensor  # (B,) mean over frames of ||adv_hist - hist|| (the effective deviation)
+    # (B,) what the attack did to each forecast: top-1 ADE attacked minus benign (m), and the train
+    # attack's own objective attacked minus benign (its metric: ADE, lateral or longitudinal, m)
+    added_ade_m: torch.Tensor | None = None
+    objective_gain: torch.Tensor | None = None
 
     @property
     def success_rate(self) -> float:
@@ -30,9 +34,16 @@ class AttackedBatch:
 
     def logged(self) -> dict[str, torch.Tensor]:
         """The train-time attack's per-batch figures every adversarial step returns (averaged per
-        epoch by ``fit_stage``, logged to MLflow and printed): success rate, mean effective deviation."""
-        return {"success_rate": torch.tensor(self.success_rate),
-                "attack_deviation_m": self.deviation_m.double().mean().float()}
+        epoch by ``fit_stage``, logged to MLflow and printed): success rate, mean effective
+        deviation, and what it did to the batch's forecasts (the success share alone saturates: a
+        0.5 m bar is cleared by 90 % of attacks whatever the model)."""
+        out = {"success_rate": torch.tensor(self.success_rate),
+               "attack_deviation_m": self.deviation_m.double().mean().float()}
+        if self.added_ade_m is not None and self.added_ade_m.numel():
+            out["attack_added_ade_m"] = self.added_ade_m.double().mean().float()
+        if self.objective_gain is not None and self.objective_gain.numel():
+            out["attack_objective_gain"] = self.objective_gain.double().mean().float()
+        return out
 
 
 def step_seed(seed: int, epoch: int, batch: Batch, salt: str = "") -> int:
@@ -60,6 +71,13 @@ def attack_training_batch(ctx: FitContext, model: torch.nn.Module, defense: Defe
         mb = ctx.train_attack.metric(pb.top().double(), truth)
         ma = ctx.train_attack.metric(pa.top().double(), truth)
         success = attack_success(ctx.train_attack, mb, ma, tau=tau_m) & batch.has_fut
+        ok = batch.has_fut
+        ade_b = (pb.top().double() - batch.fut.double()).norm(dim=-1).mean(-1)
+        ade_a = (pa.top().double() - batch.fut.double()).norm(dim=-1).mean(-1)
+        added = (ade_a - ade_b)[ok]
+        gain = float(ctx.train_attack.metric_sign) * (ma - mb)  # in the attacked direction, as success
+        gain = gain[ok & torch.isfinite(gain)]
     model.train(was_training)
     deviation = torch.linalg.vector_norm(res.delta, dim=-1).mean(-1)
-    return AttackedBatch(adv_hist=res.adv_hist.detach(), success=success, pred_adv=pa, deviation_m=deviation)
+    return AttackedBatch(adv_hist=res.adv_hist.detach(), success=success, pred_adv=pa, deviation_m=deviation,
+                         added_ade_m=added, objective_gain=gain)

@@ -15,6 +15,7 @@ from trajrobust.api import Defense, register_defense
 from trajrobust.defenses import papers as PAPERS
 from trajrobust.model.factory import model_loss
 from trajrobust.predictor import DefendedPredictor
+from trajrobust.presets import BENIGN_TRAIN_FIELDS
 from trajrobust.train import FitContext, fit_stage, val_metrics_fn
 
 
@@ -38,6 +39,7 @@ class Original(Defense):
     label = "Original"
     paper = PAPERS.LANEGCN
     paper_order = 0
+    train_fields = BENIGN_TRAIN_FIELDS
 
     def fit(self, ctx: FitContext) -> torch.nn.Module:
         return train_benign(self, ctx)

@@ -7,7 +7,7 @@ attack (model in eval mode), keep the samples whose attack succeeded, weight L_s
 differs from the label, and update with L_D, L_G, L_semi and L_traj.
 
 Options (``--option KEY=VALUE``): ``tau`` 0.5, ``flip_weight`` 5, ``lambda_g`` 0.1,
-``lambda_semi`` 1.0, ``lon_prior`` refit|paper.
+``lambda_semi`` 1.0, ``lon_prior`` refit|paper, ``top1_weight`` 1.0 (the decoder's top-1 term, ours).
 """
 
 from __future__ import annotations
@@ -41,12 +41,14 @@ class SSAT(SSATNetwork, Defense):
 
     def __init__(self, tau: float = 0.5, flip_weight: float = 5.0, lambda_g: float = 0.1, lambda_semi: float = 1.0,
                  lon_prior: str = "refit", mixup_ratio: float = 2.0, mixup: str | None = None,
-                 label_free_benign: bool = False, benign_weight: float = 0.0, decoder_rate: str = "new"):
+                 label_free_benign: bool = False, benign_weight: float = 0.0, decoder_rate: str = "new",
+                 top1_weight: float | None = 1.0):
         if float(benign_weight) < 0:
             raise ValueError(f"benign_weight must be >= 0, got {benign_weight!r}")
         self.opts = SSATOptions(tau=tau, flip_weight=flip_weight, lambda_g=lambda_g, lambda_semi=lambda_semi,
                                 lon_prior=lon_prior, semi=self.semi, mixup=mixup or self.mixup,
-                                mixup_ratio=mixup_ratio, benign_weight=float(benign_weight), decoder_rate=decoder_rate)
+                                mixup_ratio=mixup_ratio, benign_weight=float(benign_weight), decoder_rate=decoder_rate,
+                                top1_weight=None if top1_weight is None else float(top1_weight))
         self.label_free_benign = bool(label_free_benign)
 
     def config(self) -> dict[str, Any]:
@@ -56,7 +58,7 @@ class SSAT(SSATNetwork, Defense):
         """Options of the shared `ssat-benign` model this defense starts from."""
         return {"label_free": self.label_free_benign, "lon_prior": self.opts.lon_prior,
                 "lambda_g": self.opts.lambda_g, "lambda_semi": self.opts.lambda_semi,
-                "decoder_rate": self.opts.decoder_rate}
+                "decoder_rate": self.opts.decoder_rate, "top1_weight": self.opts.top1_weight}
 
     def fit(self, ctx: FitContext) -> torch.nn.Module:
         model = ctx.trained("ssat-benign", self.benign_options())

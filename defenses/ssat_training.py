@@ -39,9 +39,27 @@ class SSATOptions:
     # (ours) AAE stage: the decoder, started from the trained head, learns at the new layers' rate
     # ("new": its input, the latent, is new) or at the fine-tuning rate with the extractor ("finetune")
     decoder_rate: str = "new"
+    # (ours) weight of the smooth-L1 term on the decoder's highest-scored mode (trajectory_loss's
+    # top1_weight; None = the predictor's own, LaneGCN: 0). The decoder R starts from the trained
+    # head but is fed a new input, the latent: under winner-takes-all some modes lose every
+    # scenario, drift tens of metres off, and keep scores that make them the top-1 (quick, AVX-512
+    # kernels: validation ADE 4.6 m against minADE6 0.95 and Original's 1.69). This term trains the
+    # mode the scores pick, so the top-1 is never an untrained mode (docs/METHOD.md §5)
+    top1_weight: float | None = 1.0
+
+    def __post_init__(self) -> None:
+        if self.top1_weight is not None and not (float(self.top1_weight) >= 0):
+            raise ValueError(f"top1_weight must be >= 0 or null (the predictor's own), got {self.top1_weight!r}")
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
+
+    def loss_options(self, cfg: Any) -> dict[str, float]:
+        """``trajectory_loss``'s options for the decoder R: the model's, with :attr:`top1_weight`."""
+        out = loss_options(cfg)
+        if self.top1_weight is not None:
+            out["top1_weight"] = float(self.top1_weight)
+        return out
 
 
 def fit_priors(model: SSATModel, train: ScenarioSet, lon_prior: str) -> dict[str, float]:
@@ -70,7 +88,7 @@ def ssat_update(model: SSATModel, d_opt: torch.optim.Optimizer, batch: Batch, hi
     d_opt.zero_grad(set_to_none=True)
     ld.backward()
     d_opt.step()
-    lt = trajectory_loss(pred, batch.fut, batch.has_fut, **loss_options(model.cfg))
+    lt = trajectory_loss(pred, batch.fut, batch.has_fut, **opts.loss_options(model.cfg))
     lg = generator_loss(model, pred)
     total = lt["total"] + opts.lambda_g * lg
     out = {"traj": lt["total"].detach(), "gen": lg.detach(), "disc": ld.detach(),
@@ -119,7 +137,7 @@ def fit_benign_aae(ctx: FitContext, defense: Defense, opts: SSATOptions) -> SSAT
         raise ValueError(f"decoder_rate must be 'new' or 'finetune', not {opts.decoder_rate!r}")
     fast = [*model.new_parameters(), *(model.decoder.parameters() if opts.decoder_rate == "new" else [])]
     slow = [*model.extractor.parameters(), *(model.decoder.parameters() if opts.decoder_rate == "finetune" else [])]
-    groups = [ParamGroup(fast, tc.lr * 0.5), ParamGroup(slow, tc.finetune_lr, frozen_epochs=tc.aae_warmup_epochs)]
+    groups = [ParamGroup(fast, tc.lr * 0.5), ParamGroup(slow, tc.aae_lr, frozen_epochs=tc.aae_warmup_epochs)]
 
     def step(m, batch, epoch):
         gen = torch.Generator().manual_seed(step_seed(ctx.seed, epoch, batch, "prior"))
@@ -143,7 +161,7 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
         if idx.numel() == 0:
             out = {"total": zero, "flip_rate": zero, **adv.logged()}
             if opts.benign_weight:  # as standard-at: the benign term does not need a successful attack
-                benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, **loss_options(m.cfg))
+                benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, **opts.loss_options(m.cfg))
                 out["total"] = opts.benign_weight * benign["total"]
             return out
         gen = torch.Generator().manual_seed(step_seed(ctx.seed, epoch, batch, "prior"))
@@ -171,7 +189,7 @@ def fit_adversarial_ssat(ctx: FitContext, defense: Defense, model: SSATModel, op
                                   torch.ones_like(hist[:, 0, 0]))
         out = ssat_update(m, d_opt, sub, hist, opts, weights, gen)
         if opts.benign_weight:
-            benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, **loss_options(m.cfg))
+            benign = trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut, **opts.loss_options(m.cfg))
             out["total"] = out["total"] + opts.benign_weight * benign["total"]
             out["benign"] = benign["total"].detach()
         n_lab = int(labelled.sum())

@@ -11,6 +11,7 @@ import torch
 from trajrobust.api import Defense, register_defense
 from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.transforms import smooth3
+from trajrobust.presets import BENIGN_TRAIN_FIELDS
 from trajrobust.train import FitContext
 
 
@@ -23,6 +24,7 @@ class TestSmoothing(Defense):
     paper = PAPERS.ZHANG
     paper_order = 2
     requires = ("original",)  # defenses whose trained models this one starts from
+    train_fields = BENIGN_TRAIN_FIELDS  # Original's model as it is
     __test__ = False  # not a pytest test class despite the name
 
     def preprocess(self, hist: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,7 @@ from trajrobust.defenses import papers as PAPERS
 from trajrobust.defenses.original import train_benign
 from trajrobust.defenses.transforms import smooth3
 from trajrobust.model.factory import model_loss
+from trajrobust.presets import BENIGN_TRAIN_FIELDS
 from trajrobust.train import FitContext
 
 
@@ -26,6 +27,7 @@ class TrainSmoothing(Defense):
     label = "Train-time Smo."
     paper = PAPERS.ZHANG
     paper_order = 1
+    train_fields = BENIGN_TRAIN_FIELDS
 
     def preprocess(self, hist: torch.Tensor) -> torch.Tensor:
         return smooth3(hist)

@@ -15,6 +15,7 @@ import statistics
 import time
 from pathlib import Path
 
+import trajrobust  # noqa: F401  (first: it holds the CPU kernels to AVX2 before numpy and torch load)
 import torch
 
 from trajrobust.model.factory import build_predictor

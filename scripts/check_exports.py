@@ -15,6 +15,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import trajrobust  # noqa: F401  (first: it holds the CPU kernels to AVX2 before numpy and torch load)
 import numpy as np
 
 from trajrobust.attacks.reference_check import violations

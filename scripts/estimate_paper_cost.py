@@ -17,6 +17,7 @@ import math
 import statistics
 import time
 
+import trajrobust  # noqa: F401  (first: it holds the CPU kernels to AVX2 before numpy and torch load)
 import torch
 
 from trajrobust.api import DatasetOptions

@@ -37,6 +37,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import trajrobust  # noqa: F401  (first: it holds the CPU kernels to AVX2 before numpy and torch load)
 import numpy as np
 import torch
 

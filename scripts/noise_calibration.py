@@ -28,6 +28,7 @@ import argparse
 from collections import Counter
 from pathlib import Path
 
+import trajrobust  # noqa: F401  (first: it holds the CPU kernels to AVX2 before numpy and torch load)
 import numpy as np
 
 from trajrobust.datasets import apolloscape, argoverse1

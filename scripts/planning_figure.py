@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import trajrobust  # noqa: F401  (first: it holds the CPU kernels to AVX2 before numpy and torch load)
 import matplotlib
 
 matplotlib.use("Agg")

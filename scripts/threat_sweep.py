@@ -23,6 +23,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import trajrobust  # noqa: F401  (first: it holds the CPU kernels to AVX2 before numpy and torch load)
 import numpy as np
 
 from trajrobust.datasets.limits import DEFAULT_PERCENTILE, PhysicalLimits

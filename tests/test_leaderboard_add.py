@@ -180,3 +180,22 @@ def test_another_dataset_version_split_size_predictor_code_or_audit_budget_is_no
     weak = copy.deepcopy(base)
     weak["audit"]["budget"] = {"iterations": 1}
     assert incomparable(weak, base) == ["audit budget"]
+
+
+def test_limits_from_another_cpu_are_comparable_and_other_limits_are_not():
+    """An AVX-512 machine computed the synthetic lat_acc limit as 24.734438184747614 against the
+    committed cards' ...713: the 14th digit. Cards compare floats at the key's precision, so that
+    honest entry is admitted; a limit that really differs, or a real budget change, is still refused."""
+    from trajrobust.report.cards import incomparable
+
+    def entry(lat_acc: float, **tm) -> dict:
+        return {"card": {"threat_model": {"eps_m": 1.0, "limits": {"lat_acc": lat_acc, "speed": 23.6},
+                                          "optimizer_settings": {"step_m": 1.0}, **tm}}, "seeds": [0, 1, 2]}
+
+    committed = entry(24.734438184747713)
+    assert incomparable(entry(24.734438184747614), committed) == []
+    assert incomparable(entry(24.7345), committed) == ["limits"]
+    assert incomparable(entry(24.734438184747614, eps_m=1.001), committed) == ["eps_m"]
+    other = entry(24.734438184747614)
+    other["card"]["threat_model"]["optimizer_settings"]["step_m"] = 0.999
+    assert incomparable(other, committed) == ["optimizer_settings.step_m"]

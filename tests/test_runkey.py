@@ -50,6 +50,7 @@ def test_limits_computed_on_another_cpu_give_the_same_key():
 
 PROBE = """
 import json, sys
+import trajrobust  # first, as the bench command: it pins the kernels before numpy and torch load
 import numpy, torch
 from trajrobust.runner import RunConfig, Runner
 from trajrobust.runkey import run_key
@@ -71,8 +72,8 @@ EMULATED = {
 
 def test_one_configuration_has_one_key_under_every_emulated_cpu(tmp_path):
     """Each emulated CPU computes the smoke split's limits afresh (its own cache) and the model key
-    from them: the key is the same. (The limits themselves agree here; key_limits absorbs the
-    last-bit differences a real AVX-512 machine showed.)"""
+    from them: the key is the same on every CPU with AVX2 kernels. (The limits themselves agree
+    here; key_limits absorbs the last-bit differences a real AVX-512 machine showed.)"""
     import json
     import os
     import subprocess
@@ -89,6 +90,10 @@ def test_one_configuration_has_one_key_under_every_emulated_cpu(tmp_path):
         stdout, stderr = p.communicate(timeout=600)
         assert p.returncode == 0, f"{name}: {stderr[-2000:]}"
         out[name] = json.loads(stdout.strip().splitlines()[-1])
-    assert out["no AVX2 (torch default kernels, numpy baseline, OpenBLAS Sandybridge)"]["torch_cpu"] == "DEFAULT"
-    keys = {name: o["key"] for name, o in out.items()}
-    assert len(set(keys.values())) == 1, keys
+    no_avx2 = "no AVX2 (torch default kernels, numpy baseline, OpenBLAS Sandybridge)"
+    assert out[no_avx2]["torch_cpu"] == "DEFAULT"
+    assert out["this machine"]["torch_cpu"] == "AVX2"  # pinned (trajrobust.kernels), whatever this CPU has
+    # every CPU with AVX2 or later runs the pinned kernels: one key; a CPU without AVX2 trains
+    # another model, so its runs are keyed apart (the compute tag names its kernels)
+    assert out["this machine"]["key"] == out["AVX2 (torch avx2 kernels, OpenBLAS Haswell)"]["key"]
+    assert out[no_avx2]["key"] != out["this machine"]["key"]

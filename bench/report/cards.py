@@ -19,6 +19,7 @@ from typing import Any
 
 from trajrobust.registry import DEFAULT_PREDICTOR, DEFENSES, MODELS
 from trajrobust.report.data import predictor_label
+from trajrobust.runkey import at_key_precision
 from trajrobust.store import schema as S
 
 CARD_FORMAT = "trajrobust-card/1"
@@ -83,7 +84,8 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
                      # the dataset's version and split as the cache keys them (adapter, files, sizes)
                      "dataset_version": spec.get("dataset_cache_keys"),
                      "extra_data": False, "semantic_labels": bool(facts["uses_labels"]),
-                     "label_fraction": label_fraction if facts["uses_labels"] else None},
+                     "label_fraction": label_fraction if facts["uses_labels"] else None,
+                     **_compute(spec, cells)},
         "threat_model": {"eps_m": budget.get("eps_m"), "feasibility": budget.get("feasibility"),
                          "limits": spec.get("limits"), "optimizer": budget.get("optimizer"),
                          "iterations": budget.get("iterations"), "restarts": budget.get("restarts"),
@@ -103,6 +105,14 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
         "experiment_id": _one(cells.get("experiment_id")),
         "commits": sorted({str(c) for c in cells.get(S.tag("git_commit"), []) if str(c)}),
     }
+
+
+def _compute(spec: dict[str, Any], cells: Any) -> dict[str, Any]:
+    """Where the weights were computed (part of the model key) and the CPU kernels' instruction set
+    (trajrobust.kernels), where the runs recorded it: a card rebuilt from runs made before the
+    kernels were recorded stays as it was made."""
+    kernels = _one(cells.get(S.tag("kernels")))
+    return {"compute": spec.get("compute"), "kernels": kernels} if kernels else {}
 
 
 def _models(data: Any, cells: Any) -> list[dict[str, Any]]:
@@ -221,7 +231,8 @@ def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
     """What differs between two entries that must be ranked together: threat-model fields
     (:data:`COMPARABLE`; within ``optimizer_settings``, each differing setting), the seeds, and the
     audit (its members, or an audit on one side only: ranking by the worst case needs it on all)."""
-    a, b = entry["card"]["threat_model"], card["card"]["threat_model"]
+    # floats at the precision a run key holds them (limits computed on two CPUs differ in the last bits)
+    a, b = at_key_precision(entry["card"]["threat_model"]), at_key_precision(card["card"]["threat_model"])
     out = []
     for k in COMPARABLE:
         if k == "optimizer_settings" and isinstance(a.get(k), dict) and isinstance(b.get(k), dict):

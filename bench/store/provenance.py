@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from trajrobust import kernels
 from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
 from trajrobust.store import schema as S
 
@@ -56,6 +57,8 @@ def environment_tags(device: str) -> dict[str, str]:
     tags.update({"mlflow.source.name": "bench", "mlflow.source.type": "LOCAL"})
     if git_info().get("git_commit"):
         tags["mlflow.source.git.commit"] = git_info()["git_commit"]
+    # the CPU kernels' instruction set (pinned "avx2", or e.g. "native-AVX512"): part of a CPU run's key
+    tags[S.tag("kernels")] = kernels.describe()
     tags.update({S.tag("device"): str(device), S.tag("host"): socket.gethostname(), S.tag("pid"): str(os.getpid()),
                  S.tag("metric_schema"): S.SCHEMA})
     return tags
