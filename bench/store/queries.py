@@ -149,7 +149,8 @@ def load_cells(uri: str, datasets: list[str] | None = None, preset: str | None =
     if f"tags.{S.tag(FACTS_COLUMN)}" in runs:  # runs since the tag existed (trajrobust.store.facts)
         df[FACTS_COLUMN] = _column(runs, f"tags.{S.tag(FACTS_COLUMN)}").fillna("")
     df["start_time"], df["end_time"] = runs["start_time"], runs["end_time"]
-    for k in ("git_commit", "git_dirty", "version", "torch_version", "mlflow_version", "python_version", "device"):
+    for k in ("git_commit", "git_dirty", "version", "torch_version", "mlflow_version", "python_version", "device",
+              "kernels"):
         df[S.tag(k)] = _column(runs, f"tags.{S.tag(k)}").fillna("")
     metrics = sorted(c for c in runs.columns if c.startswith("metrics."))
     df = pd.concat([df, runs[metrics].rename(columns=lambda c: c[len("metrics."):])], axis=1)

@@ -57,7 +57,8 @@ Tags: ``trajrobust.kind`` (``cell`` for a trained model evaluated on its test at
 for one ``bench matrix`` invocation), ``trajrobust.metric_schema``, ``trajrobust.result_key``,
 ``trajrobust.model_key``, ``trajrobust.git_commit`` (and ``trajrobust.git_dirty``) when the code
 is a git checkout, ``trajrobust.version``, ``trajrobust.torch_version``, ``trajrobust.mlflow_version``,
-``trajrobust.python_version``, ``trajrobust.device``, ``trajrobust.host``, ``trajrobust.pid``,
+``trajrobust.python_version``, ``trajrobust.device``, ``trajrobust.kernels`` (the CPU kernels' instruction set,
+trajrobust.kernels.describe), ``trajrobust.host``, ``trajrobust.pid``,
 ``trajrobust.heartbeat`` (unix time, refreshed while a cell runs), ``trajrobust.lock`` (the cell's
 lock file), ``trajrobust.plugin.<kind>.<name>`` (the registry's source of each dataset, defense and
 attack the run used: ``built-in`` or ``<distribution> <version>``), ``trajrobust.error`` on failure.
