@@ -81,8 +81,10 @@ def test_one_configuration_has_one_key_under_every_emulated_cpu(tmp_path):
 
     procs = {}
     for i, (name, env) in enumerate(EMULATED.items()):
-        full = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "NPY_DISABLE_CPU_FEATURES",
-                                                                   "OPENBLAS_CORETYPE")}
+        from trajrobust import kernels
+
+        # every kernel variable cleared first: this test may itself run under an emulated CPU
+        full = {k: v for k, v in os.environ.items() if k not in kernels.PINNED and k != kernels.SWITCH}
         procs[name] = subprocess.Popen([sys.executable, "-c", PROBE, str(tmp_path / f"cache{i}")], env={**full, **env},
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out = {}

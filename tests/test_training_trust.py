@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from trajrobust import kernels
 from trajrobust.api import Model, Prediction
 from trajrobust.registry import MODELS
 from trajrobust.runkey import run_key
@@ -127,6 +128,8 @@ def test_adversarial_stage_fields_never_change_original_or_the_aae_stage(tmp_pat
     assert aae["ssat-benign"] != base["ssat-benign"] and aae["ssat"] != base["ssat"]
 
 
+@pytest.mark.skipif(not kernels.state()["pinned"], reason="this process does not run the pinned AVX2 kernels "
+                    "(an emulated or non-AVX2 CPU): its keys are apart by design (docs/DETERMINISM.md)")
 def test_keys_of_untouched_stages_are_the_committed_ones(tmp_path):
     """Original's and Standard AT's keys of the committed smoke cards, computed by today's code."""
     cards = ROOT / "results" / "smoke" / "leaderboard" / "synthetic" / "smoke"
