@@ -261,10 +261,9 @@ class Preset:
     # attack's optimiser"): dataset -> AttackBudget fields, applied to eval_attack and train_attack
     # before any --set override (trajrobust.settings.for_dataset)
     dataset_attack: dict[str, dict[str, Any]] = field(default_factory=lambda: dict(DATASET_ATTACK))
-    # every trained stage must end with a validation ADE at most constant velocity's, or the run
-    # fails (trajrobust.train.check_beats_cv). smoke opts out: its models are seconds of training,
-    # not meant to be good. Not keyed (it decides whether a run may finish, not its weights); left
-    # out of the resolved preset at True
+    # every trained stage (and every model a run uses) must end with a validation ADE at most
+    # constant velocity's, or the run fails (trajrobust.train.check_beats_cv; smoke opts out). Not in
+    # the model key; in the result key where it differs from the named preset's own
     beat_constant_velocity: bool = True
 
     def __post_init__(self) -> None:
@@ -283,8 +282,9 @@ class Preset:
         d["train"] = compact_train_json(d["train"])
         # the default rule stays out of the resolved preset (and so out of every run key and logged
         # spec): runs made before the rule existed keep their keys; a changed rule gets new ones
-        if self.beat_constant_velocity:
-            d.pop("beat_constant_velocity")
+        named = PRESETS.get(self.name)
+        if self.beat_constant_velocity == (named.beat_constant_velocity if named else True):
+            d.pop("beat_constant_velocity")  # kept only where it differs from the named preset's (keyed then)
         if self.planning == PlanningRule():
             d.pop("planning")
         else:
@@ -306,11 +306,9 @@ DATASET_ATTACK: dict[str, dict[str, Any]] = {"apolloscape": {"smooth_frames": 0.
 #: synthetic samples unperturbed
 TRAIN_OVER_LIMITS = "raise"
 
-#: chosen on the quick validation split (README, "Fine-tuning schedules") as x 0.25 of the 2e-3
-#: schedule's end: a 5e-6 start. quick's benign rate is 1e-3 now, so x 0.5 keeps that start
+#: chosen on validation (README, "Fine-tuning schedules") as a 5e-6 start: x 0.5 of lr 1e-3's end
 FINETUNE_SCALE_QUICK = 0.5
-#: the benign schedule real keeps (chosen with ApolloScape's predictor settings; quick's until its
-#: rate was chosen on the synthetic validation split)
+#: real keeps the benign schedule its predictor settings were chosen with (quick's, before lr 1e-3)
 TRAIN_REAL = TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=1, aae_benign_epochs=10,
                          finetune_lr_scale=0.25, aae_lr_scale=0.25)
 #: SSAT's benign AAE stage at quick: 5 epochs left the new latent layers short of trained on some

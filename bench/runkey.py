@@ -116,6 +116,10 @@ def run_key(spec: RunSpec, scope: str = "result", test_attack: str | None = None
         raise ValueError(f"scope must be 'model' or 'result', not {scope!r}")
     result = {"model": model_part, "eval_budget": spec.eval_budget, "test_attack": test_attack,
               "success_tau_m": spec.success_tau_m, "eval_batch_size": None}
+    if spec.keyed_train is not None:  # a result is of the preset as asked (its tables' label): the whole block
+        result["train"] = preset.get("train")
+    if "beat_constant_velocity" in preset:  # a cell made without the guard never stands for one made with it
+        result["beat_constant_velocity"] = preset["beat_constant_velocity"]
     if "planning" in preset:  # a non-default lane rule (Preset.to_json leaves the default out)
         result["planning"] = preset["planning"]
     if "eval_settings" in preset:  # the settings every test attack is evaluated under

@@ -195,10 +195,11 @@ class Runner:
         """The train block of ``defense``'s model key (runkey.keyed_train): None where it reads every
         field or nothing is overridden (the key is then the whole block, as it always was)."""
         reads = DEFENSES.get(defense).train_fields
-        if reads is None or not self.cfg.overrides:
+        if reads is None:
             return None
-        base = for_dataset(get_preset(self.cfg.preset), self.cfg.dataset).to_json()["train"]
-        block = keyed_train(resolved["train"], base, reads)
+        base = for_dataset(get_preset(self.cfg.preset), self.cfg.dataset).to_json()["train"] \
+            if self.cfg.overrides else resolved["train"]
+        block = keyed_train(resolved["train"], base, reads)  # also checks the names, overrides or not
         return None if block == resolved["train"] else block
 
     def _defense_options(self, defense: str) -> dict[str, Any]:
@@ -241,11 +242,14 @@ class Runner:
                 progress=self.cfg.progress, log=self._log, amp=self.cfg.amp)
             trained = d.fit(ctx)
             model.load_state_dict(trained.state_dict())
+            model.eval()
+            self._judge(defense, options, key, model, cached=None)  # before it is saved as done
             save_weights(model, final, {"model_key": key, "defense": defense, "train_attack": spec.train_attack,
                                         "spec": spec.__dict__})
             self.trained_now[key] = final
-        model.eval()
-        self._judge(defense, options, key, model, cached=None if key in self.trained_now else final)
+        else:
+            model.eval()
+            self._judge(defense, options, key, model, cached=final)
         self._models[key] = model
         return model
 
@@ -258,7 +262,7 @@ class Runner:
             return
         metrics = validation_metrics(DefendedPredictor(model, self.defense(defense, options)), self.split("val"),
                                      self.preset.eval_batch_size, self.preset.model.num_scales, self.device)
-        check_beats_cv(self.preset, f"{defense} (model {key})", metrics, cached=cached)
+        check_beats_cv(self.preset, f"{defense} (model {key})", metrics, cached=cached, what="model")
 
     def _fresh_network(self, defense: Defense) -> torch.nn.Module:
         """A new network of ``defense`` whose initial weights depend only on (seed, its model_kind),

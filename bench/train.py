@@ -253,23 +253,31 @@ class DivergedStageError(RuntimeError):
 
 
 def check_beats_cv(preset: Preset, stage: str, metrics: dict[str, float], log: str | Path = "",
-                   warn: Callable[[str], None] = tqdm.write, cached: Path | None = None) -> None:
+                   warn: Callable[[str], None] = tqdm.write, cached: Path | None = None,
+                   what: str = "training stage") -> None:
     """Raise :class:`DivergedStageError` when ``stage`` ends with a validation ADE above constant
     velocity's on the same scenarios, unless the preset opts out (``beat_constant_velocity``). A
     validation split with no future to compare against cannot be judged: that is said, not hidden."""
     ade, cv, n = metrics.get("val_ade"), metrics.get("val_cv_ade"), int(metrics.get("val_n") or 0)
     if ade is None or cv is None or not getattr(preset, "beat_constant_velocity", True):
         return
-    if not n or not math.isfinite(cv):
-        warn(f"warning: training stage {stage!r} cannot be judged against constant velocity: no validation scenario "
-             f"has a future (check the dataset's splits, --splits)")
+    if not n:
+        warn(f"warning: {what} {stage!r} cannot be judged against constant velocity: no validation scenario has a "
+             f"future (check the dataset's splits, --splits)")
         return
+    if not math.isfinite(cv):
+        raise DivergedStageError(f"{what} {stage!r}: constant velocity's validation ADE is {cv} on {n} scenarios, so "
+                                 f"nothing can be judged: the validation split's histories or futures are broken "
+                                 f"(bench data inspect)")
     if not (ade <= cv):  # NaN fails too
         ratio = f"{ade / cv:.2f}x" if cv > 0 else "constant velocity is exact here"
+        ended = "has" if cached else "ended with"
         raise DivergedStageError(
-            f"training stage {stage!r} ended with validation ADE {ade:.3f} m, worse than constant velocity's "
+            f"{what} {stage!r} {ended} validation ADE {ade:.3f} m, worse than constant velocity's "
             f"{cv:.3f} m on the same {n} validation scenarios ({ratio}): the model did not learn, and nothing of it "
-            + (f"is published (the cached model {cached} is not used; the run fails; delete it to train it again). "
+            + (f"is published: the cached model {cached} was trained by a run that did not require this (a preset "
+               f"with beat_constant_velocity=false, or code from before the check) and is not used; the run fails. "
+               f"Delete it and run again to see which stage fails, or "
                if cached else "is published (its final weights were not saved; the run fails). ")
             + f"Try more epochs or another learning "
             f"rate (--set train.epochs=N, --set train.lr=X), check the data (bench data inspect)"

@@ -267,7 +267,13 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, rec
         here = runner.split(role).cache_key
         out.append(Check(f"{label}: dataset version ({role} split)", declared.get(role), here, "exact",
                          declared.get(role) == here))
-    key = run_key(runner.spec(entry["defense"], m["train_attack"]), scope="model")
+    # the card's own compute (its kernels and threads): evaluation is portable, so a verifier on other
+    # kernels (native, no AVX2, ARM) re-creates the card's key rather than its own machine's
+    spec = runner.spec(entry["defense"], m["train_attack"])
+    declared = (entry["card"].get("training") or {}).get("compute")
+    if spec.compute is not None and spec.compute.startswith("cpu-"):
+        spec = dataclasses.replace(spec, compute=declared or f"cpu-{runner.threads}t")
+    key = run_key(spec, scope="model")
     out.append(Check(f"{label}: model key of the re-created configuration", m["model_key"], key, "exact",
                      key == m["model_key"]))
     if not all(c.ok for c in out):

@@ -48,7 +48,7 @@ class SSAT(SSATNetwork, Defense):
         self.opts = SSATOptions(tau=tau, flip_weight=flip_weight, lambda_g=lambda_g, lambda_semi=lambda_semi,
                                 lon_prior=lon_prior, semi=self.semi, mixup=mixup or self.mixup,
                                 mixup_ratio=mixup_ratio, benign_weight=float(benign_weight), decoder_rate=decoder_rate,
-                                top1_weight=None if top1_weight is None else float(top1_weight))
+                                top1_weight=top1_weight)
         self.label_free_benign = bool(label_free_benign)
 
     def config(self) -> dict[str, Any]:

@@ -40,7 +40,7 @@ class SSATBenign(SSATNetwork, Defense):
                  top1_weight: float | None = 1.0):
         self.opts = SSATOptions(semi=not label_free, lon_prior=lon_prior, lambda_g=lambda_g, lambda_semi=lambda_semi,
                                 decoder_rate=decoder_rate,
-                                top1_weight=None if top1_weight is None else float(top1_weight))
+                                top1_weight=top1_weight)
 
     def config(self) -> dict[str, Any]:
         o = self.opts

@@ -48,8 +48,12 @@ class SSATOptions:
     top1_weight: float | None = 1.0
 
     def __post_init__(self) -> None:
-        if self.top1_weight is not None and not (float(self.top1_weight) >= 0):
-            raise ValueError(f"top1_weight must be >= 0 or null (the predictor's own), got {self.top1_weight!r}")
+        w = self.top1_weight
+        if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0):
+            raise ValueError(f"SSAT option top1_weight must be a finite number >= 0 or null (the predictor's own), "
+                             f"got {w!r}")
+        if w is not None:
+            object.__setattr__(self, "top1_weight", float(w))  # 1 and 1.0 are one configuration (one key)
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)

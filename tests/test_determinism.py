@@ -16,7 +16,9 @@ import sys
 from pathlib import Path
 
 REPRO = ["--preset", "quick", "--set", "sizes.train=300", "--set", "sizes.val=40", "--set", "sizes.test=40",
-         "--set", "train.epochs=3", "--set", "train.lr_steps=[2]", "--test-attack", "none", "--no-track", "--quiet", "--threads", "2"]
+         "--set", "train.epochs=3", "--set", "train.lr_steps=[2]",
+         "--set", "beat_constant_velocity=false",  # 3 epochs on 300 scenarios: bits compared, not quality
+         "--test-attack", "none", "--no-track", "--quiet", "--threads", "2"]
 
 
 def _weights_hashes(cache: Path) -> list[str]:

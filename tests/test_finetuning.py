@@ -18,8 +18,11 @@ from test_defenses import _ctx  # noqa: E402
 
 def test_finetune_rate_starts_where_the_benign_schedule_ended():
     quick = PRESETS["quick"].train
-    assert quick.final_lr == pytest.approx(2e-3 / 100)  # 2e-3, divided at epochs 10 and 14 of 16
+    assert quick.final_lr == pytest.approx(1e-3 / 100)  # 1e-3, divided at epochs 10 and 14 of 16
     assert quick.finetune_lr == pytest.approx(quick.final_lr * quick.finetune_lr_scale)
+    # the 5e-6 start chosen on validation (as x 0.25 of the earlier 2e-3 schedule) is kept, at real too
+    assert quick.finetune_lr == pytest.approx(5e-6) == PRESETS["real"].train.finetune_lr
+    assert quick.aae_lr == pytest.approx(5e-6) == PRESETS["real"].train.aae_lr
     assert PRESETS["paper"].train.finetune_lr == pytest.approx(1e-4)  # 1e-3 / 10 at epoch 32 of 36
     # a step at or after the last epoch never happens
     assert TrainConfig(epochs=4, batch_size=8, lr=1e-3, lr_steps=(4,)).final_lr == pytest.approx(1e-3)

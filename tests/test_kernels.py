@@ -83,3 +83,14 @@ def test_numpy_first_in_a_child_that_inherited_the_pinned_environment_is_pinned(
     environment was already the pinned one when numpy loaded, so it is not keyed apart."""
     got = _probe(dict(kernels.PINNED), order="numpy-first")
     assert got["state"]["loaded_before_pin"] == [] and got["state"]["pinned"] and got["tag"] == "cpu-1t"
+
+
+def test_bench_verify_re_creates_the_cards_key_on_other_kernels(tmp_path):
+    """Evaluation is portable: a verifier on native kernels checks a pinned card against the card's
+    own compute, not its machine's, and passes."""
+    card = Path(__file__).resolve().parents[1] / "results" / "smoke" / "leaderboard" / "synthetic" / "smoke" / "original.json"
+    clean = {k: v for k, v in os.environ.items() if k not in kernels.PINNED}
+    out = subprocess.run([sys.executable, "-m", "trajrobust.cli", "verify", str(card), "--sample", "2", "--quiet",
+                          "--cache-dir", str(tmp_path / "cache")], env={**clean, kernels.SWITCH: "native"},
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, (out.stdout[-2000:], out.stderr[-2000:])

@@ -198,5 +198,20 @@ def test_no_preset_gains_a_train_field_in_its_key_and_a_bad_top1_weight_fails_at
         assert get_preset(name).train.aae_lr == get_preset(name).train.finetune_lr, name
     from trajrobust.defenses.ssat_benign import SSATBenign
 
-    with pytest.raises(ValueError, match="top1_weight must be >= 0"):
-        SSATBenign(top1_weight=-1)
+    for bad in (-1, float("inf"), True, "abc"):
+        with pytest.raises(ValueError, match="top1_weight must be a finite number >= 0"):
+            SSATBenign(top1_weight=bad)
+    assert SSATBenign(top1_weight=1).config()["top1_weight"] == 1.0 == SSATBenign().config()["top1_weight"]
+
+
+def test_a_result_is_of_the_preset_as_asked_while_its_model_is_shared(tmp_path):
+    """Original's model is reused under an adversarial-stage override, but its result (a cell of the
+    override's tables) is its own; a cell made without the guard never stands for one made with it."""
+    plain, over = _runner(tmp_path, preset="smoke"), _runner(tmp_path, preset="smoke", overrides=["train.adv_epochs=3"])
+    a, b = plain.spec("original", "none"), over.spec("original", "none")
+    assert run_key(a, "model") == run_key(b, "model") and run_key(a, "result", "ade") != run_key(b, "result", "ade")
+    for preset, flip in (("smoke", "true"), ("quick", "false")):
+        base = _runner(tmp_path, preset=preset).spec("original", "none")
+        other = _runner(tmp_path, preset=preset, overrides=[f"beat_constant_velocity={flip}"]).spec("original", "none")
+        assert run_key(base, "model") == run_key(other, "model"), preset
+        assert run_key(base, "result", "ade") != run_key(other, "result", "ade"), preset

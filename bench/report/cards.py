@@ -111,8 +111,12 @@ def _compute(spec: dict[str, Any], cells: Any) -> dict[str, Any]:
     """Where the weights were computed (part of the model key) and the CPU kernels' instruction set
     (trajrobust.kernels), where the runs recorded it: a card rebuilt from runs made before the
     kernels were recorded stays as it was made."""
-    kernels = _one(cells.get(S.tag("kernels")))
-    return {"compute": spec.get("compute"), "kernels": kernels} if kernels else {}
+    found = sorted({str(v) for v in (cells.get(S.tag("kernels")) if S.tag("kernels") in cells else [])
+                    if v is not None and str(v) not in ("", "nan")})
+    if not found:
+        return {}
+    # one value, or every kernel set its cells were trained under (a card of mixed machines says so)
+    return {"compute": spec.get("compute"), "kernels": found[0] if len(found) == 1 else "mixed: " + ", ".join(found)}
 
 
 def _models(data: Any, cells: Any) -> list[dict[str, Any]]:
