@@ -126,11 +126,12 @@ def compare_leaderboard(expected: Path, actual: Path, tol: float) -> list[str]:
 
 
 #: committed beside the tables but not written by bench tables: the folder's notes, and the
-#: studies of scripts/threat_sweep.py and scripts/tune_predictor.py (they train and attack models
-#: under many settings, which are not cells of the matrix)
+#: studies of scripts/threat_sweep.py, scripts/tune_predictor.py and scripts/seed_spread.py (they
+#: train models under many settings, or read another export: not cells of the matrix)
 MADE_ELSEWHERE = ("README.md", "machine.txt", "threat_sweep.md", "threat_sweep.csv", "threat_sweep.png",
                   "threat_sweep_apolloscape.md", "threat_sweep_apolloscape.csv", "threat_sweep_apolloscape.png",
-                  "tuning_lanegcn.md", "tuning_lanegcn.json", "tuning_trajectron.md", "tuning_trajectron.json")
+                  "tuning_lanegcn.md", "tuning_lanegcn.json", "tuning_trajectron.md", "tuning_trajectron.json",
+                  "tuning_predictor.md", "tuning_predictor.json", "seed_spread.md", "seed_spread.json")
 
 _STAMP = re.compile(rb"generated \d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ")
 VOLATILE_META = ("generated_at", "tables_code")
