@@ -349,7 +349,7 @@ QUICK = Preset(
     train_attack=AttackBudget(iterations=3, restarts=1, over_limits=TRAIN_OVER_LIMITS),
     # one thread: bit-identical weights in any process under any load (two threads trained three
     # different models when the cores were busy) and, with one matrix worker per core, 1.6x the
-    # throughput (README, "Determinism")
+    # throughput (docs/DETERMINISM.md)
     eval_batch_size=80, torch_threads=1,
     dataset_options={"lane_radius_m": 40.0, "segment_m": 4.0, "max_neighbours": 10},
 )

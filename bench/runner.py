@@ -123,7 +123,7 @@ class Runner:
             raise RuntimeError("--device cuda was asked for, but torch sees no CUDA device")
         if self.device.type == "cpu":
             # CPU kernels PyTorch marks non-deterministic (indexing backward, index_put accumulate)
-            # take their ordered versions, for plugin models too (README, "Determinism")
+            # take their ordered versions, for plugin models too (docs/DETERMINISM.md)
             torch.use_deterministic_algorithms(True, warn_only=True)
         self.cache_dir = Path(cfg.cache_dir)
         check_writable_dir(self.cache_dir, "--cache-dir")

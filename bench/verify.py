@@ -38,10 +38,10 @@ TOLERANCES: dict[str, tuple[float, str]] = {
     "card": (1e-6, "the card is rebuilt from its export by the same code: only the 6-decimal rounding may differ"),
     "retrain": (5.0, "five of the entry's own seed-to-seed standard deviations: a model trained again on another CPU "
                      "is another draw; regenerated under an emulated CPU without AVX2, quick seed 0's numbers moved "
-                     "by a median 1.4 and at most 4.2 seed standard deviations (README, Determinism)"),
+                     "by a median 1.4 and at most 4.2 seed standard deviations (docs/DETERMINISM.md)"),
     "scenario": (1e-3, "one scenario's metric (m) from the same weights, the same attack and its seeded starts, in "
                        "another batch (a sample, not the whole subset): 0 here; at most 1.2e-5 m under an emulated "
-                       "CPU without AVX2 (README, Determinism)"),
+                       "CPU without AVX2 (docs/DETERMINISM.md)"),
 }
 SAMPLE = 8  # attacked scenarios per cell and attack by default
 PAPER_ATTACKS = ("ade", "lateral", "longitudinal")

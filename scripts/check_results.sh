@@ -37,14 +37,14 @@ if [ "$regenerate" = "--regenerate" ]; then
   # the cells of a working tree with uncommitted changes are allowed here: only numbers are compared
   bench tables --out "$tmp/out" --dataset synthetic --preset "$preset" --allow-dirty > /dev/null
   # exact to 1e-3 on the kind of machine that made the committed numbers; on another CPU a trained
-  # model is another draw (README, Determinism: quick seed 0 moved by a median 1.4 seed standard
+  # model is another draw (docs/DETERMINISM.md: quick seed 0 moved by a median 1.4 seed standard
   # deviations), so there only the structure, keys and labels are compared, not the numbers
   here=$(python3 -c "import trajrobust, platform, torch; print(platform.machine(), torch.backends.cpu.get_cpu_capability())")  # trajrobust first: the kernels it pins
   made=$(cat "results/$name/machine.txt" 2>/dev/null || echo unknown)
   if [ "$here" = "$made" ]; then
     python3 -m trajrobust.report.compare "results/$name" "$tmp/out" --tol 1e-3
   else
-    echo "results/$name was made on '$made', this machine is '$here': numbers not compared (README, Determinism)"
+    echo "results/$name was made on '$made', this machine is '$here': numbers not compared (docs/DETERMINISM.md)"
     python3 -m trajrobust.report.compare "results/$name" "$tmp/out" --tol inf
   fi
 fi

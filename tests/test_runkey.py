@@ -60,7 +60,7 @@ spec = r.spec("original", "none")
 print(json.dumps({"key": run_key(spec, "model"), "torch_cpu": torch.backends.cpu.get_cpu_capability()}))
 """
 #: other CPUs, emulated: torch's kernels without AVX2 / AVX-512, numpy without its AVX2-level
-#: dispatch, OpenBLAS's kernels of an older core (README, "Determinism")
+#: dispatch, OpenBLAS's kernels of an older core (docs/DETERMINISM.md)
 EMULATED = {
     "this machine": {},
     "no AVX2 (torch default kernels, numpy baseline, OpenBLAS Sandybridge)":
