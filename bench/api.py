@@ -4,7 +4,7 @@ Stable across releases (additions only). A plugin package declares an entry poin
 groups ``trajrobust.datasets``, ``trajrobust.attacks``, ``trajrobust.defenses`` that loads either a
 subclass of :class:`Dataset`, :class:`Attack` or :class:`Defense` (registered under its ``name``)
 or a module that registers its classes with :func:`register_dataset`, :func:`register_attack`,
-:func:`register_defense` on import. See README "Writing a plugin" and ``tests/plugins/``.
+:func:`register_defense` on import. See docs/PLUGINS.md "Writing a plugin" and ``tests/plugins/``.
 """
 
 from __future__ import annotations

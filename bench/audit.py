@@ -5,7 +5,7 @@ overestimates robustness, and defenses win by hiding gradients. For each objecti
 ADE, lateral and longitudinal attacks) the audit runs every member on the same scenarios (the
 evaluation budget's seeded subset) and keeps, per scenario, the worst case: the largest attacked
 metric (in the attack's direction) among the members' perturbations that pass the bound and the
-limits as they are. Members (``MEMBERS``; README "The audit"):
+limits as they are. Members (``MEMBERS``; docs/THREAT_MODEL.md "The audit"):
 
 - ``pgd``: the default evaluation attack (projected optimiser, ours; trajrobust.attacks.pgd).
 - ``zhang``: Zhang et al.'s literal optimiser (CVPR 2022, ``prediction/attack/gradient.py``).
@@ -92,7 +92,7 @@ MEMBERS: tuple[Member, ...] = (
 
 @dataclass(frozen=True)
 class AuditSettings:
-    """The audit's own options (all ours; README "The audit")."""
+    """The audit's own options (all ours; docs/THREAT_MODEL.md "The audit")."""
 
     members: tuple[str, ...] = tuple(m.name for m in MEMBERS)
     objectives: tuple[str, ...] = OBJECTIVES

@@ -33,7 +33,7 @@ class ModelConfig:
     score_weight: float = 3.0
     # (ours as an option; LaneGCN's cls_th = 2.0) the score loss trains on scenarios whose best
     # mode ends within this many metres of the truth: LaneGCN's 2 m suits 3 s at Argoverse's errors;
-    # on ApolloScape most scenarios' best mode ends farther (README, "The predictor on real data").
+    # on ApolloScape most scenarios' best mode ends farther (docs/DATA.md, "The predictor on real data").
     # Left out of the JSON (and every run key) at 2.0
     score_dist_m: float = 2.0
     # (ours as an option; LaneGCN: 0) weight of a smooth-L1 term on the highest-scored mode (the one
@@ -128,7 +128,7 @@ class AttackBudget:
     # a rule of the evaluation's draw: for a train-time attack (a batch has no draw) it acts as "strict"
     over_limits: str = "exclude"
     # projected: first step, metres moved by the most-moved frame (chosen on the synthetic validation
-    # split under the p98.7 limits, README "The attack's optimiser"; per dataset: DATASET_ATTACK)
+    # split under the p98.7 limits, docs/THREAT_MODEL.md "The attack's optimiser"; per dataset: DATASET_ATTACK)
     step_m: float = 1.0
     halve_after: int = 2  # projected: halve the step after this many iterations without improvement
     smooth_frames: float = 1.875  # projected: length scale (frames) of the step's smoothing; 0 = none
@@ -297,27 +297,27 @@ class Preset:
 
 #: the projected optimiser's settings per dataset where they differ from AttackBudget's defaults
 #: (which were chosen on the synthetic world's validation split); chosen on the dataset's own
-#: validation split with scripts/tune_attack.py (README, "The attack's optimiser")
+#: validation split with scripts/tune_attack.py (docs/THREAT_MODEL.md, "The attack's optimiser")
 DATASET_ATTACK: dict[str, dict[str, Any]] = {"apolloscape": {"smooth_frames": 0.625, "step_m": 0.5}}
 
 #: the train-time attack perturbs every training sample: a sample whose benign trace breaks the
 #: limits is attacked under limits raised to its own maxima, where the evaluation leaves it out
-#: (README, "Physical limits"); under fixed limits adversarial training would see 70 % of the
+#: (docs/THREAT_MODEL.md, "Physical limits"); under fixed limits adversarial training would see 70 % of the
 #: synthetic samples unperturbed
 TRAIN_OVER_LIMITS = "raise"
 
-#: chosen on validation (README, "Fine-tuning schedules") as a 5e-6 start: x 0.5 of lr 1e-3's end
+#: chosen on validation (docs/FINETUNING.md, "Fine-tuning schedules") as a 5e-6 start: x 0.5 of lr 1e-3's end
 FINETUNE_SCALE_QUICK = 0.5
 #: real keeps the benign schedule its predictor settings were chosen with (quick's, before lr 1e-3)
 TRAIN_REAL = TrainConfig(epochs=16, batch_size=32, lr=2e-3, lr_steps=(10, 14), adv_epochs=1, aae_benign_epochs=10,
                          finetune_lr_scale=0.25, aae_lr_scale=0.25)
 #: SSAT's benign AAE stage at quick: 5 epochs left the new latent layers short of trained on some
 #: seeds (validation ADE 3.7 m vs 1.2 for original on seed 1); 10 brought every seed within 1.15x
-#: (README, "SSAT's AAE stage")
+#: (docs/FINETUNING.md, "SSAT's AAE stage")
 AAE_EPOCHS_QUICK = 10
 #: adversarial fine-tuning epochs at quick: the largest of {1, 2} that keeps every adversarially
 #: trained model within 1.25x Original's benign ADE on validation (2 epochs of longitudinal
-#: training cost the SSAT family 1.6-1.8x; README, "Adversarial fine-tuning epochs")
+#: training cost the SSAT family 1.6-1.8x; docs/FINETUNING.md, "Adversarial fine-tuning epochs")
 ADV_EPOCHS_QUICK = 1
 
 SMOKE = Preset(
@@ -366,7 +366,7 @@ PAPER = Preset(
     extra={"synthetic_sizes": {"train": 40000, "val": 4000, "test": 4000}},
 )
 
-#: real data on two cores (ApolloScape: README, "The benchmark on real data"): quick's widths and
+#: real data on two cores (ApolloScape: docs/DATA.md, "The benchmark on real data"): quick's widths and
 #: schedules, the whole splits, 400 attacked test scenarios per seed; the model's settings were
 #: chosen on ApolloScape's validation split (scripts/tune_predictor.py, results/apolloscape/README.md)
 REAL = Preset(

@@ -1,4 +1,4 @@
-"""The two named evaluation settings of every test attack (README, "Evaluation settings").
+"""The two named evaluation settings of every test attack (docs/THREAT_MODEL.md, "Evaluation settings").
 
 - ``default``: the benchmark's attack, ``Preset.eval_attack`` as it is: the projected optimiser
   (ours), its settings chosen on validation per dataset, under the dataset's limits and the

@@ -15,7 +15,7 @@ each giving rows of number / card / re-run / difference / tolerance / pass:
    re-evaluated on a seeded sample of each attack's attacked scenarios (``--full``: all of them),
    and each scenario's attacked metric and benign ADE are compared with the export's records.
 
-The tolerances are in :data:`TOLERANCES`, each with its reason (README, "Determinism: what holds
+The tolerances are in :data:`TOLERANCES`, each with its reason (docs/DETERMINISM.md, "Determinism: what holds
 where").
 """
 

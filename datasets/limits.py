@@ -1,4 +1,4 @@
-"""Physical limits of vehicle motion, per dataset (docs/METHOD.md §3; README, "Physical limits").
+"""Physical limits of vehicle motion, per dataset (docs/METHOD.md §3; docs/THREAT_MODEL.md, "Physical limits").
 
 Where a dataset adapter declares published reference limits (``Dataset.reference_limits``:
 ApolloScape declares Zhang et al.'s five constants, exactly), those are the limits. Every other
@@ -22,7 +22,7 @@ LIMIT_NAMES = ("speed", "lon_acc", "lat_acc", "lon_jerk", "lat_jerk")
 ZHANG_NAMES = ("scalar_v", "linear_a", "rotate_a", "linear_aa", "rotate_aa")
 #: The per-frame percentile of the computed rule: over ApolloScape's training split (32 files,
 #: 14-16 k frames per quantity) p98.7 puts every quantity within 0.81x-1.23x of Zhang's constant,
-#: the smallest largest deviation of the 0.1-steps from p97 to p99.5 (README, "Physical limits")
+#: the smallest largest deviation of the 0.1-steps from p97 to p99.5 (docs/THREAT_MODEL.md, "Physical limits")
 DEFAULT_PERCENTILE = 98.7
 #: ``Preset.limits`` values: "reference" (a dataset's published limits where it declares them,
 #: else the percentile rule), "p<N>" (the N-th percentile, computed, even where a reference

@@ -3,7 +3,7 @@
 #
 #     bash scripts/apolloscape_results.sh /path/to/apolloscape [OUT]
 #
-# /path/to/apolloscape holds prediction_train/result_*_frame.txt (README, "Datasets"). It runs the
+# /path/to/apolloscape holds prediction_train/result_*_frame.txt (docs/DATA.md, "Datasets"). It runs the
 # real preset's matrix (LaneGCN's nine defenses and ssat-benign, three train attacks, seeds 0-2, both
 # evaluation settings; resumable: an interrupted run continues where it stopped), the
 # Trajectron++-style predictor's original model for Table 1, and writes the tables, figures, claims,

@@ -3,7 +3,7 @@ the same time while a third process keeps a core busy, and their weights must be
 
 Two torch threads, as the quick preset had: before the model's gathers became ``index_select`` (whose
 backward adds in index order) this set-up trained different weights in every process (validation ADE
-3.15 to 4.32 m across four processes, README "Determinism"). A smoke-sized model did not show it, so
+3.15 to 4.32 m across four processes, docs/DETERMINISM.md "Determinism"). A smoke-sized model did not show it, so
 the model here is quick's, on fewer scenarios and epochs.
 """
 
