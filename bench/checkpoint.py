@@ -20,9 +20,26 @@ from safetensors.torch import save as st_save
 from trajrobust.io import atomic_write_bytes, atomic_write_json
 
 
-def save_weights(model: torch.nn.Module, path: Path, meta: dict[str, Any] | None = None) -> None:
-    """``path`` (safetensors) and, with ``meta``, ``path.json`` holding it and the file's sha256."""
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+def round_weights(model: torch.nn.Module, dtype: str) -> torch.nn.Module:
+    """Round every floating parameter and buffer to ``dtype``'s precision, in place (the tensors
+    keep their own dtype): the model that is then evaluated is exactly the one a file in
+    ``dtype`` holds (ModelConfig.weights_dtype)."""
+    target = getattr(torch, dtype)
+    with torch.no_grad():
+        for t in model.state_dict().values():
+            if t.is_floating_point() and t.dtype != target:
+                t.copy_(t.to(target).to(t.dtype))
+    return model
+
+
+def save_weights(model: torch.nn.Module, path: Path, meta: dict[str, Any] | None = None,
+                 dtype: str | None = None) -> None:
+    """``path`` (safetensors; floating tensors stored as ``dtype`` where given, which the caller
+    rounded them to: no information is lost) and, with ``meta``, ``path.json`` holding it and the
+    file's sha256."""
+    target = getattr(torch, dtype) if dtype else None
+    state = {k: (v.to(target) if target is not None and v.is_floating_point() else v).detach().cpu().contiguous()
+             for k, v in model.state_dict().items()}
     data = st_save(state)
     atomic_write_bytes(path, data)
     if meta is not None:

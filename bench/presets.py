@@ -11,6 +11,15 @@ from typing import Any
 
 from trajrobust.datasets.limits import parse_limits_rule
 from trajrobust.planning import PlanningRule
+from trajrobust.presetfields import (  # noqa: F401 - re-exported: callers import them from here
+    AAE_TRAIN_FIELDS,
+    BENIGN_TRAIN_FIELDS,
+    MODEL_FIELD_DEFAULTS,
+    OMITTABLE_TRAIN_FIELDS,
+    TRAIN_FIELD_DEFAULTS,
+    WEIGHTS_DTYPES,
+    compact_train_json,
+)
 
 
 @dataclass(frozen=True)
@@ -49,6 +58,10 @@ class ModelConfig:
     # ApolloScape's validation split, no better over three seeds (docs/REAL_DATA.md). Left out of
     # the JSON (and every run key) at False
     kinematics_input: bool = False
+    # (ours) the precision a trained model's weights are rounded to before they are judged, saved,
+    # evaluated and shipped: "float16" halves the shipped weights, and the shipped file is then
+    # exactly the model every number measured. Left out of the JSON at float32
+    weights_dtype: str = "float32"
     # SSAT head
     z_gauss_dim: int = 16  # (ours) docs/METHOD.md §5
     aae_hidden: int = 128
@@ -63,36 +76,12 @@ class ModelConfig:
                              f"got {self.frame_frames!r}")
         if not isinstance(self.kinematics_input, bool):
             raise ValueError(f"model.kinematics_input must be true or false, got {self.kinematics_input!r}")
+        if self.weights_dtype not in WEIGHTS_DTYPES:
+            raise ValueError(f"model.weights_dtype must be one of {', '.join(WEIGHTS_DTYPES)}, got {self.weights_dtype!r}")
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
-
-#: model fields added after runs were published: left out of the resolved preset (and so of every
-#: run key) while at these values
-MODEL_FIELD_DEFAULTS: dict[str, Any] = {"frame_frames": 5, "score_dist_m": 2.0, "top1_weight": 0.0,
-                                        "kinematics_input": False}
-#: the same for TrainConfig's later fields
-TRAIN_FIELD_DEFAULTS: dict[str, Any] = {"grad_clip_norm": 10.0}
-#: every field a train block may leave out (the above, and aae_lr_scale where it equals
-#: finetune_lr_scale: the AAE stage's rate was that field's until it got its own)
-OMITTABLE_TRAIN_FIELDS: frozenset[str] = frozenset({*TRAIN_FIELD_DEFAULTS, "aae_lr_scale"})
-
-
-def compact_train_json(train: dict[str, Any]) -> dict[str, Any]:
-    """A train block as resolved presets and run keys hold it: later-added fields left out at the
-    values that reproduce what came before them, so every earlier key holds."""
-    out = {k: v for k, v in train.items() if not (k in TRAIN_FIELD_DEFAULTS and v == TRAIN_FIELD_DEFAULTS[k])}
-    if "aae_lr_scale" in out and out["aae_lr_scale"] == out.get("finetune_lr_scale"):
-        del out["aae_lr_scale"]
-    return out
-
-#: the TrainConfig fields benign training from scratch reads (Original and every defense trained
-#: like it): a stage's model key holds only the fields it reads (trajrobust.runkey.keyed_train)
-BENIGN_TRAIN_FIELDS: tuple[str, ...] = ("epochs", "batch_size", "lr", "lr_steps", "weight_decay", "grad_clip_norm")
-#: ... and SSAT's benign AAE stage, which starts from Original
-AAE_TRAIN_FIELDS: tuple[str, ...] = BENIGN_TRAIN_FIELDS + ("aae_benign_epochs", "aae_warmup_epochs", "aae_lr_scale",
-                                                           "finetune_decay")
 
 OPTIMIZERS = ("projected", "zhang")
 FEASIBILITY = ("joined", "history")
@@ -324,7 +313,7 @@ SMOKE = Preset(
     name="smoke",
     sizes={"train": 96, "val": 24, "test": 24},
     model=ModelConfig(width=16, num_scales=3, actor_blocks=(8, 16), map_layers=1, fusion_layers=1,
-                      z_gauss_dim=4, aae_hidden=16),
+                      z_gauss_dim=4, aae_hidden=16, weights_dtype="float16"),
     train=TrainConfig(epochs=2, batch_size=16, lr=2e-3, adv_epochs=1, aae_benign_epochs=1, finetune_lr_scale=0.25,
                       aae_warmup_epochs=0),
     eval_attack=AttackBudget(iterations=5, restarts=2, subset=16),
@@ -341,7 +330,7 @@ QUICK = Preset(
     # configurations tried (results/quick/tuning_predictor.md: 1.004 +- 0.005 m against 1.869 +- 0.332
     # for LaneGCN's loss at 2e-3, whose scores picked a wrong mode; docs/DETERMINISM.md §4)
     model=ModelConfig(width=32, num_scales=4, actor_blocks=(16, 32), map_layers=2, fusion_layers=1,
-                      z_gauss_dim=16, aae_hidden=64, top1_weight=1.0),
+                      z_gauss_dim=16, aae_hidden=64, top1_weight=1.0, weights_dtype="float16"),
     train=TrainConfig(epochs=16, batch_size=32, lr=1e-3, lr_steps=(10, 14), adv_epochs=ADV_EPOCHS_QUICK,
                       aae_benign_epochs=AAE_EPOCHS_QUICK, finetune_lr_scale=FINETUNE_SCALE_QUICK,
                       aae_lr_scale=FINETUNE_SCALE_QUICK),

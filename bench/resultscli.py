@@ -68,11 +68,14 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
                         "to merge a submission's export into a folder's (the first wins for a cell in both)")
     p.add_argument("--export-runs", action="store_true",
                    help="also write OUT/runs/: the runs behind the tables, for bench tables --from")
-    p.add_argument("--ship-weights", default=None, metavar="SEEDS",
+    p.add_argument("--ship-weights", default=None, metavar="SEEDS|all|none",
                    help="also write OUT/weights/<model key>.safetensors for the cells of these seeds (comma "
-                        "list), from the store: the weights the cards reference and bench verify re-evaluates")
+                        "list), from the store: the weights the cards reference and bench verify re-evaluates "
+                        "(default with --export-runs from a store: all, since every seed's numbers are verified)")
     p.add_argument("--where", action="append", default=[], metavar="PARAM=VALUE",
                    help="keep only runs with this logged parameter (repeatable), e.g. --where result_key=KEY")
+    p.add_argument("--exclude-run", action="append", default=[], metavar="RUN_ID",
+                   help="leave this run out (repeatable): a cell with two runs is an error until one is left out")
     p.add_argument("--allow-dirty", action="store_true",
                    help="accept cells or tables code with uncommitted changes (the tables say so)")
     p.add_argument("--allow-mixed", action="store_true",
@@ -103,6 +106,9 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p.add_argument("--replace", action="store_true",
                    help="with --add: replace a card of the same defense that is already there (refused otherwise: "
                         "adding 'original' would silently overwrite the reference every mitigation is measured from)")
+    p.add_argument("--rebuilt", type=Path, default=None, metavar="FILE",
+                   help="with --site (CI): publish only cards of the results folders listed in FILE (those "
+                        "scripts/ci_results.sh rebuilt), each with a verification record that still holds")
     p.add_argument("--include-fixtures", action="store_true",
                    help="with --site: also show the smoke preset's cards (CI fixtures, labelled so)")
     p.add_argument("--mlflow-url", default=None, metavar="URL",
@@ -236,6 +242,15 @@ def _seeds(value: str) -> list[int]:
     return parse_seeds(value)
 
 
+def _ship_seeds(args: argparse.Namespace, source: Any) -> list[int] | str | None:
+    """The seeds whose weights ``bench tables`` ships: ``all`` (every seed of the report; the default
+    when a store's runs are exported), a list, or none."""
+    value = args.ship_weights or ("all" if args.export_runs and source is None else "none")
+    if value == "none":
+        return None
+    return "all" if value == "all" else _seeds(value)
+
+
 def _export_source(folders: list[Path] | None) -> Any:
     """None (the store), one export, or several merged (trajrobust.store.merged)."""
     from trajrobust.store.merged import MergedSource
@@ -254,7 +269,7 @@ def cmd_tables(args: argparse.Namespace) -> int:
                       bootstrap=args.bootstrap, source=source, where=_where(args.where),
                       allow_dirty=args.allow_dirty, allow_mixed=args.allow_mixed, export_runs=args.export_runs,
                       force=args.force, model=args.model,
-                      ship_weights=_seeds(args.ship_weights) if args.ship_weights else None)
+                      ship_weights=_ship_seeds(args, source), exclude_runs=args.exclude_run)
     for p in paths:
         print(f"wrote {p}")
     if source is None and not args.no_track:
@@ -277,16 +292,24 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     from trajrobust.store.source import ExportSource
 
     if args.site is not None:
-        from trajrobust.report.site import load_cards, publishable, write_site
+        from trajrobust.report.site import ci_publishable, load_cards, publishable, write_site
 
         folder = args.cards or Path("results")
-        every = load_cards(folder)
+        every = load_cards(folder, keep_paths=True)
         cards = publishable(every, args.include_fixtures)
-        if not cards:
+        left = [f"{len(every) - len(cards)} CI-fixture entries (--include-fixtures shows them)"] \
+            if len(every) > len(cards) else []
+        if args.rebuilt is not None:  # CI: only what it rebuilt and what is verified
+            listed = [Path(x) for x in args.rebuilt.read_text().split("\n") if x.strip()]
+            cards, why = ci_publishable(cards, listed)
+            left += why
+        elif not cards:
             raise ValueError(f"{folder}: only CI-fixture cards (preset smoke); pass --include-fixtures to show them")
-        left = len(every) - len(cards)
-        print(f"wrote {write_site(cards, args.site, args.mlflow_url)} ({len(cards)} entries from {folder}"
-              + (f"; {left} CI-fixture entries left out, --include-fixtures shows them" if left else "") + ")")
+        for c in every:
+            c.pop("_path", None)
+        page = write_site(cards, args.site, args.mlflow_url,
+                          note="; ".join(f"left out: {x}" for x in left) if args.rebuilt is not None else "")
+        print(f"wrote {page} ({len(cards)} entries from {folder})" + "".join(f"\n  left out: {x}" for x in left))
         return 0
     source = ExportSource(args.from_dir) if args.from_dir is not None else None
     data = load_report_data(args.tracking_uri, _datasets(args.dataset), args.preset, source=source)

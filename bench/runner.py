@@ -20,7 +20,7 @@ import torch
 from tqdm.auto import tqdm
 
 from trajrobust.api import DatasetOptions, Defense, ScenarioSet
-from trajrobust.checkpoint import load_or_discard, save_weights
+from trajrobust.checkpoint import load_or_discard, round_weights, save_weights
 from trajrobust.datasets.cache import load_split
 from trajrobust.datasets.limits import parse_limits_rule
 from trajrobust.evaluate import evaluate_attack, evaluate_benign, summarise_attack, summarise_benign
@@ -242,10 +242,11 @@ class Runner:
                 progress=self.cfg.progress, log=self._log, amp=self.cfg.amp)
             trained = d.fit(ctx)
             model.load_state_dict(trained.state_dict())
-            model.eval()
+            dtype = self.preset.model.weights_dtype  # judged, evaluated and shipped as that file holds it
+            round_weights(model, dtype).eval()
             self._judge(defense, options, key, model, cached=None)  # before it is saved as done
             save_weights(model, final, {"model_key": key, "defense": defense, "train_attack": spec.train_attack,
-                                        "spec": spec.__dict__})
+                                        "spec": spec.__dict__, "weights_dtype": dtype}, dtype=dtype)
             self.trained_now[key] = final
         else:
             model.eval()

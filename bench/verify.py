@@ -6,14 +6,18 @@ each giving rows of number / card / re-run / difference / tolerance / pass:
 1. **What it declares can be had here**: the defense's plugin distribution and version and the
    predictor are installed; each re-created split has the card's dataset version (fingerprint);
    each cell's configuration, re-created from the card (dataset, preset, seed, predictor, defense,
-   train attack), gives the cell's model key, so the threat model, limits and budgets are the
-   card's; each shipped weights file has the card's SHA-256.
+   train attack), gives the cell's model key, and its threat model (budget, limits, optimiser,
+   settings) is the one the card declares and the run logged; each shipped weights file has the
+   card's SHA-256, and every seed ships its weights.
 2. **Its numbers are its runs'**: the card's entry is rebuilt from the run export beside it
-   (``results/<name>/runs``) by the code that wrote it, and every number must match (a doctored
-   card fails here, naming the number).
-3. **Its runs' numbers come from its models**: the shipped weights (``results/<name>/weights``) are
-   re-evaluated on a seeded sample of each attack's attacked scenarios (``--full``: all of them),
-   and each scenario's attacked metric and benign ADE are compared with the export's records.
+   (``results/<name>/runs``, one run per cell) by the code that wrote it, and every number must
+   match (a doctored card fails here, naming the number); each run's logged numbers (benign,
+   attacked, planning) are the means of its records.
+3. **Its runs' numbers come from its models** (:mod:`trajrobust.reevaluate`): every model's shipped
+   weights (``results/<name>/weights``) are re-evaluated on a keyed sample of every population of
+   records the card averages (benign; each attack under each setting; ``--full``: all of them), and
+   each scenario's metrics, success, perturbation size and planning columns are compared with the
+   export's records.
 
 The tolerances are in :data:`TOLERANCES`, each with its reason (docs/DETERMINISM.md, "Determinism: what holds
 where").
@@ -21,8 +25,6 @@ where").
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import math
 from dataclasses import dataclass
 from importlib import metadata
@@ -31,7 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from trajrobust.hashing import stable_hash
+from trajrobust.reevaluate import reevaluate, sample_ids, sha256  # noqa: F401 - step 3, bench verify's API
 
 #: name -> (tolerance, why); ``bench verify --help`` and the README print them
 TOLERANCES: dict[str, tuple[float, str]] = {
@@ -136,8 +138,11 @@ def check_card_numbers(entry: dict[str, Any], export: Path) -> list[Check]:
     key = (str(export.resolve()), entry["dataset"], entry["preset"], entry["card"]["predictor"]["name"],
            int(entry["bootstrap"]["resamples"]))
     if key not in _ENTRIES:  # one rebuild per export, however many of its cards are verified
-        data = load_report_data(None, [key[1]], key[2], source=ExportSource(export), model=key[3])
-        _ENTRIES[key] = build_entries(data, bootstrap=key[4])
+        try:
+            data = load_report_data(None, [key[1]], key[2], source=ExportSource(export), model=key[3])
+            _ENTRIES[key] = build_entries(data, bootstrap=key[4])
+        except ValueError as exc:  # two runs of a cell, a bad file: the export is not one entry's source
+            return [Check(f"the entry rebuilt from {export}", "rebuildable", str(exc), "exact", False)]
     rebuilt = [e for e in _ENTRIES[key] if e["defense"] == entry["defense"]]
     if not rebuilt:
         return [Check(f"entry {entry['defense']} in {export}", "present", "absent", "exact", False)]
@@ -150,13 +155,16 @@ def check_card_numbers(entry: dict[str, Any], export: Path) -> list[Check]:
 
 
 def check_runs_against_records(entry: dict[str, Any], export: Path) -> list[Check]:
-    """Each of the card's runs: its logged numbers (what the card averages: the benign ADE and each
-    attack's own metric, attacked and benign, under every setting) are the means of its records
-    (what the re-evaluation checks scenario by scenario), so neither can be changed alone."""
+    """Each of the card's runs: its logged numbers (what the card averages: the benign ADE, each
+    attack's own metric, attacked and benign, and its planning rates, under every setting) are the
+    means of its records (what the re-evaluation checks scenario by scenario), so neither can be
+    changed alone."""
+    from trajrobust.planning import PlanningRule, record_columns
     from trajrobust.settings import split_scoped
     from trajrobust.store import schema as S
     from trajrobust.store.source import ExportSource
 
+    planning_columns = record_columns(PlanningRule())
     source = ExportSource(export)
     runs = source.cells([entry["dataset"]]).set_index("run_id")
     out, n = [], 0
@@ -172,9 +180,18 @@ def check_runs_against_records(entry: dict[str, Any], export: Path) -> list[Chec
             rows = rec[rec["attack"] == key]
             pairs += [(S.attack_metric(key, metric), rows[f"adv_{metric}"]),
                       (S.attack_metric(key, metric, benign=True), rows[metric])]
+            # the planning rates the card shows, where the run logged them (runs from before the rule did not)
+            pairs += [(S.attack_metric(key, c), rows[c] if c in rows.columns else None)
+                      for c in planning_columns if S.attack_metric(key, c) in row.index
+                      and row[S.attack_metric(key, c)] == row[S.attack_metric(key, c)]]
         for name, values in pairs:
             logged = float(row[name]) if name in row.index and row[name] == row[name] else float("nan")
-            mean = float(np.nanmean(values.astype(float))) if len(values) else float("nan")
+            if values is None:  # a logged planning rate without its records column (an older export)
+                out.append(Check(f"{label}: {name}: its records column in the export", "present", "missing",
+                                 "exact", False))
+                continue
+            finite = values.astype(float)
+            mean = float(np.nanmean(finite)) if finite.notna().any() else float("nan")
             n += 1
             if not close(logged, mean, TOLERANCES["card"][0]):
                 out.append(Check(f"{label}: {name} = mean of its records", round(logged, 6), round(mean, 6),
@@ -182,129 +199,6 @@ def check_runs_against_records(entry: dict[str, Any], export: Path) -> list[Chec
     if not [c for c in out if not c.ok]:
         out.append(Check(f"{n} logged numbers of {len(entry['card']['run_ids'])} runs = the means of their records",
                          "all", "all equal", "card", True))
-    return out
-
-
-def sample_ids(ids: list[str], n: int | None, key: dict[str, Any]) -> list[str]:
-    """``n`` of ``ids`` by keyed hash (all when ``n`` is None), in their order."""
-    if n is None or n >= len(ids):
-        return list(ids)
-    chosen = set(sorted(ids, key=lambda i: stable_hash({**key, "scenario": i}))[:n])
-    return [i for i in ids if i in chosen]
-
-
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def reevaluate(entry: dict[str, Any], layout: Layout, *, seeds: list[int] | None, sample: int | None,
-               cache_dir: Path, device: str, progress: bool, draw: int = 0,
-               say: Callable[[str], None] = lambda _: None) -> list[Check]:
-    """Step 1's configuration checks and step 3, for every model of the card whose weights are
-    shipped (of ``seeds``, default all shipped ones)."""
-    from trajrobust.checkpoint import CorruptCheckpoint  # torch: imported when a model is loaded
-    from trajrobust.store.source import ExportSource
-
-    models = entry["card"].get("models") or []
-    if not models:
-        return [Check("the card's models (weights by SHA-256)", "none listed", "-", "exact", False)]
-    shipped = [m for m in models if m["weights_sha256"] and (layout.weights / f"{m['model_key']}.safetensors").is_file()]
-    card_seeds = sorted({m["seed"] for m in models})
-    foreign = [s_ for s_ in seeds or [] if s_ not in card_seeds]
-    if foreign:
-        return [Check(f"--seeds {foreign[0]}", f"the card's seeds {card_seeds}", "not a seed of the card", "exact", False)]
-    if seeds is None:
-        seeds = sorted({m["seed"] for m in shipped})
-    todo = [m for m in models if m["seed"] in seeds]
-    if not todo:
-        return [Check(f"shipped weights in {layout.weights}", "at least one seed", "none", "exact", False)]
-    source = ExportSource(layout.export)
-    runs = source.cells([entry["dataset"]])
-    out: list[Check] = []
-    for m in todo:
-        path = layout.weights / f"{m['model_key']}.safetensors"
-        label = f"seed {m['seed']}, {m['train_attack']}"
-        if not path.is_file():
-            out.append(Check(f"{label}: weights {path.name}", m["weights_sha256"], "missing", "exact", False))
-            continue
-        digest = sha256(path)
-        out.append(Check(f"{label}: weights SHA-256", m["weights_sha256"], digest, "exact", digest == m["weights_sha256"]))
-        if digest != m["weights_sha256"]:
-            continue
-        row = runs[(runs["model_key"].astype(str) == m["model_key"]) & (runs["defense"] == entry["defense"])]
-        if row.empty:
-            out.append(Check(f"{label}: its run in {layout.export}", m["model_key"], "absent", "exact", False))
-            continue
-        say(f"{label}: re-evaluating")
-        try:
-            out += _reevaluate_one(entry, m, path, source.records(str(row["run_id"].iloc[0])), sample=sample,
-                                   cache_dir=cache_dir, device=device, progress=progress, draw=draw)
-        except CorruptCheckpoint as exc:  # weights of another network, or garbled: a failed check
-            out.append(Check(f"{label}: weights load into the card's network", "loadable", str(exc), "exact", False))
-    return out
-
-
-def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, records: Any, *, sample: int | None,
-                    cache_dir: Path, device: str, progress: bool, draw: int = 0) -> list[Check]:
-    from trajrobust.api import ScenarioSet
-    from trajrobust.checkpoint import load_weights
-    from trajrobust.evaluate import evaluate_attack
-    from trajrobust.predictor import DefendedPredictor
-    from trajrobust.runkey import run_key
-    from trajrobust.runner import RunConfig, Runner
-    from trajrobust.settings import setting_budget
-    from trajrobust.store.schema import TABLE_METRIC
-
-    label = f"seed {m['seed']}, {m['train_attack']}"
-    preset, overrides = split_preset(entry["preset"])
-    runner = Runner(RunConfig(dataset=entry["dataset"], preset=preset, overrides=overrides, seed=m["seed"],
-                              model=entry["card"]["predictor"]["name"], defense=entry["defense"],
-                              train_attack=m["train_attack"] if m["train_attack"] != "none" else "ade",
-                              test_attacks=[], cache_dir=cache_dir, device=device, progress=progress))
-    out = []
-    declared = entry["card"]["training"]["dataset_version"] or {}
-    for role in ("train", "val", "test"):
-        here = runner.split(role).cache_key
-        out.append(Check(f"{label}: dataset version ({role} split)", declared.get(role), here, "exact",
-                         declared.get(role) == here))
-    # the card's own compute (its kernels and threads): evaluation is portable, so a verifier on other
-    # kernels (native, no AVX2, ARM) re-creates the card's key rather than its own machine's
-    spec = runner.spec(entry["defense"], m["train_attack"])
-    declared = (entry["card"].get("training") or {}).get("compute")
-    if spec.compute is not None and spec.compute.startswith("cpu-"):
-        spec = dataclasses.replace(spec, compute=declared or f"cpu-{runner.threads}t")
-    key = run_key(spec, scope="model")
-    out.append(Check(f"{label}: model key of the re-created configuration", m["model_key"], key, "exact",
-                     key == m["model_key"]))
-    if not all(c.ok for c in out):
-        return out
-    defense = runner.defense(entry["defense"])
-    net = load_weights(runner._network(defense), weights, runner.device).eval()
-    predictor = DefendedPredictor(net, defense)
-    test, p = runner.split("test"), runner.preset
-    by_id = {s.scenario_id: s for s in test.scenarios}
-    budget = setting_budget(p.eval_attack, p.eval_settings[0])
-    for attack in PAPER_ATTACKS:
-        mine = records[records["attack"] == attack]
-        ids = sample_ids([str(i) for i in mine["scenario_id"]], sample,
-                         {"verify": entry["defense"], "seed": m["seed"], "train_attack": m["train_attack"], "attack": attack,
-                          "draw": draw})
-        if not ids:
-            continue
-        sub = ScenarioSet(**{**test.__dict__, "scenarios": [by_id[i] for i in ids]})
-        got = evaluate_attack(predictor, sub, attack, dataclasses.replace(budget, subset=None), seed=m["seed"],
-                              batch_size=p.eval_batch_size, num_scales=p.model.num_scales, device=runner.device,
-                              tau_m=float(entry["card"]["threat_model"]["success_tau_m"]), progress=False,
-                              planning=p.planning).records.set_index("scenario_id")
-        want = mine.set_index("scenario_id").loc[ids]
-        metric = TABLE_METRIC[attack]
-        for column, name in ((f"adv_{metric}", f"{attack} attack: {metric}"), ("ade", "benign ADE")):
-            a, b = want[column].astype(float).to_numpy(), got.loc[ids, column].astype(float).to_numpy()
-            worst = int(np.argmax(np.abs(a - b)))
-            ok = bool(np.all(np.abs(a - b) <= TOLERANCES["scenario"][0]))
-            out.append(Check(f"{label}: {name}, {len(ids)} scenarios (mean; worst {ids[worst]})",
-                             round(float(a.mean()), 6), round(float(b.mean()), 6), "scenario", ok,
-                             worst=float(np.abs(a - b).max())))
     return out
 
 

@@ -73,10 +73,13 @@ def cmd_verify(args: argparse.Namespace) -> int:
             else:
                 checks += V.reevaluate(entry, layout, seeds=args.seeds, sample=None if args.full else args.sample,
                                        cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
-                                       draw=draw, say=say)
+                                       draw=draw, say=say, root=args.root)
         ok = all(c.ok for c in checks)
         print(render(path, checks, time.time() - t0))
-        if ok and args.record:
+        if ok and args.record and args.seeds and sorted(args.seeds) != sorted(int(s) for s in entry["seeds"]):
+            print(f"no record written: --seeds {','.join(map(str, args.seeds))} checks part of the card (a record "
+                  "covers every seed)")
+        elif ok and args.record:
             print(f"wrote {record(path, layout, checks, args, draw)}")
         failed.extend([] if ok else [str(path)])
     if len(cards) > 1:
@@ -155,6 +158,8 @@ def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None
                    help="train the cells of --seeds (default the card's first seed) again from scratch and judge "
                         "each number against the entry's seed spread (minutes per model at quick)")
     p.add_argument("--record", action="store_true", help="on a pass, write <card>.verified.json beside the card")
+    p.add_argument("--root", type=Path, default=None,
+                   help="a real dataset's folder (its cards' splits are re-created from it, or from --cache-dir)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     common(p)
     p.set_defaults(func=cmd_verify)

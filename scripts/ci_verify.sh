@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# CI step: bench verify on the leaderboard entries a pull request adds or changes.
+# CI step: bench verify on the leaderboard entries a pull request puts in question.
 #   bash scripts/ci_verify.sh BASE_REF        # the cards changed since BASE_REF (a pull request)
 #   bash scripts/ci_verify.sh CARD [CARD...]  # these cards (.ci/run verifies one committed card)
 #   BASE_REF=main bash scripts/ci_verify.sh   # the workflow's form: the cards changed since origin/main
-# A change to a defense, a plugin or the report code verifies every committed card that ships
-# weights, since any of their numbers may move. Exits non-zero on any failed check.
+# Which cards: python -m trajrobust.cichanges (git's names read NUL-separated, renames split; any
+# change under a results folder verifies all its cards; a change to code that computes numbers,
+# datasets/ included, verifies every committed card; a path under results/ outside a results
+# folder fails). Exits non-zero on any failed check.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -eq 0 ] && [ -n "${BASE_REF:-}" ]; then
@@ -21,26 +23,16 @@ if [ $# -eq 1 ] && [ ! -f "$1" ]; then
     echo "$base: not a git revision here (fetch it first: git fetch origin $base)" >&2
     exit 2
   fi
-  changed=$(git diff --name-only "$base"...HEAD)
-  while IFS= read -r f; do
-    case "$f" in
-      results/*/leaderboard/*/*/*.verified.json) ;;
-      results/*/leaderboard/*/*/*.json) [ -f "$f" ] && cards+=("$f") ;;
-    esac
-  done <<< "$changed"
-  if grep -qE '^(defenses/|attacks/|bench/|tests/plugins/|pyproject.toml)' <<< "$changed"; then
-    for dir in results/*/; do  # every committed card that ships weights
-      [ -d "$dir/weights" ] || continue
-      while IFS= read -r f; do cards+=("$f"); done < <(find "$dir/leaderboard" -name '*.json' ! -name '*.verified.json' | sort)
-    done
-  fi
+  list=$(mktemp)
+  trap 'rm -f "$list"' EXIT
+  python3 -m trajrobust.cichanges "$base" > "$list"
+  mapfile -d '' -t cards < "$list"
 else
   cards=("$@")
 fi
 if [ ${#cards[@]} -eq 0 ]; then
-  echo "no card or plugin changed: nothing to verify"
+  echo "no results folder and no code that computes numbers changed: nothing to verify"
   exit 0
 fi
-mapfile -t cards < <(printf '%s\n' "${cards[@]}" | sort -u)
 echo "verifying ${#cards[@]} card(s)"
-bench verify --quiet "${cards[@]}"
+bench verify --quiet -- "${cards[@]}"

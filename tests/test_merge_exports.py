@@ -23,7 +23,7 @@ def _export(tmp, name, cells):
         store.log_run(fake_result(*cell), tracking_uri=uri)
     out = tmp / name / "out"
     assert main(["tables", "--out", str(out), "--preset", "smoke", "--bootstrap", "50", "--allow-dirty",
-                 "--allow-mixed", "--tracking-uri", uri, "--export-runs", "--no-track"]) == 0
+                 "--allow-mixed", "--tracking-uri", uri, "--export-runs", "--ship-weights", "none", "--no-track"]) == 0
     return out
 
 

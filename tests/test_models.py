@@ -117,7 +117,7 @@ def test_the_smoke_matrix_with_both_predictors_and_their_tables(tmp_path):
     assert main(["matrix", "--dataset", "synthetic", "--preset", "smoke", "--models", "lanegcn,trajectron",
                  "--quiet", *where]) == 0
     assert main(["tables", "--out", str(tmp_path / "lanegcn"), "--preset", "smoke", "--allow-dirty",
-                 "--no-track", "--export-runs", *where]) == 0
+                 "--no-track", "--export-runs", "--ship-weights", "none", *where]) == 0
     # the committed-export path: Table 1's Trajectron++ row comes back from the export alone
     assert main(["tables", "--from", str(tmp_path / "lanegcn" / "runs"), "--out", str(tmp_path / "rebuilt"),
                  "--preset", "smoke", "--allow-dirty"]) == 0

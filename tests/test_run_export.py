@@ -58,7 +58,9 @@ def test_records_are_split_into_files_under_the_size_limit_and_rebuild_the_same(
     import pandas as pd
 
     cols = set(pd.read_parquet(published / "runs" / "records-0.parquet").columns)
-    assert cols <= set(SRC.REPORT_RECORD_COLUMNS) | {"run_id"} and {"adv_ade", "ade", "scenario_id"} <= cols
+    planning = {c for c in cols if SRC.PLANNING_RECORD_COLUMN.match(c)}
+    assert cols - planning <= set(SRC.REPORT_RECORD_COLUMNS) | {"run_id"}
+    assert {"adv_ade", "ade", "scenario_id"} <= cols  # (a real run's planning columns: tests/test_verify.py)
     limit = max(p.stat().st_size for p in (published / "runs").glob("records-*.parquet")) // 3
     monkeypatch.setattr(SRC, "RECORDS_FILE_BYTES", limit)
     monkeypatch.setattr(SRC._records_chunks, "__defaults__", (limit,))
@@ -109,11 +111,14 @@ def test_two_configurations_of_one_cell_are_an_error_naming_the_difference(tmp_p
         RL.load_report_data(uri, preset="smoke")
     data = RL.load_report_data(uri, preset="smoke", where={"result_key": a.result_key})
     assert list(data.cells["run_id"]) == [run_a]
-    # the same configuration tested on fewer attacks (another result key) merges, it is no conflict
+    # the same configuration run again (here on fewer attacks): two runs of one cell are an error
+    # naming both, never "the latest wins"; one is left out by name
     c = fake_result("original", "none", 0)
-    store.log_run(replace(c, result_key="r-fewer-attacks"), tracking_uri=uri)
-    data = RL.load_report_data(uri, preset="smoke", where={"model_key": a.model_key})
-    assert len(data.cells) == 1
+    run_c = store.log_run(replace(c, result_key="r-fewer-attacks"), tracking_uri=uri)
+    with pytest.raises(RL.DuplicateCellError, match=rf"original/none/0 has 2 runs \(.*{run_c[:8]}"):
+        RL.load_report_data(uri, preset="smoke", where={"model_key": a.model_key})
+    data = RL.load_report_data(uri, preset="smoke", where={"model_key": a.model_key}, exclude_runs=[run_c])
+    assert list(data.cells["run_id"]) == [run_a]
     with pytest.raises(ValueError, match="no such logged parameter"):
         RL.load_report_data(uri, preset="smoke", where={"colour": "red"})
 

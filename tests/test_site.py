@@ -152,7 +152,7 @@ def test_bench_leaderboard_site_builds_from_the_committed_cards(tmp_path, capsys
     assert "http://" not in page.replace("http://www.w3.org", "") and "https://cdn" not in page  # no network
     assert len(load_cards(ROOT / "results")) == len(committed_cards())
     out = capsys.readouterr().out
-    assert "entries from" in out and "CI-fixture entries left out" in out
+    assert "entries from" in out and "CI-fixture entries" in out
     # the smoke preset's cards are CI fixtures: left out of the published page unless asked for, then labelled
     assert '"preset": "smoke"' not in page and '"preset": "quick"' in page
     assert main(["leaderboard", "--site", str(tmp_path / "all"), "--cards", str(ROOT / "results"),

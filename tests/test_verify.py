@@ -61,7 +61,14 @@ def test_the_honest_plugin_entry_passes_with_its_shipped_weights(entry):
     out = bench("verify", "--defense", "gauss-smoothing", "--cards", str(tmp / "res"), "--quiet").stdout
     assert "PASS" in out and "FAIL" not in out
     assert "every number of the card, rebuilt from runs/" in out
-    assert "ade attack: ade, 8 scenarios" in out and "weights SHA-256" in out
+    assert "weights SHA-256" in out
+    # every population of records the card averages is re-evaluated: benign, each attack under each
+    # setting, with each scenario's success, perturbation size and planning columns
+    for row in (": benign: ade, 8 scenarios", ": ade: adv_ade, 8 scenarios", ": paper.ade: adv_ade, 8 scenarios",
+                ": paper.longitudinal: adv_longitudinal", ": ade: success", ": ade: max_deviation_m",
+                ": lateral: lane_invasion_1s", "declared threat model is the configuration's",
+                "logged threat model is the configuration's"):
+        assert row in out, row
 
 
 def test_one_number_changed_by_a_hundredth_fails_naming_it(entry):
@@ -101,7 +108,7 @@ def test_changed_weights_and_missing_weights_fail(entry):
     assert res.returncode == 1 and any("weights SHA-256" in ln and "FAIL" in ln for ln in res.stdout.splitlines())
     shutil.rmtree(res_dir / "weights")
     res = bench("verify", str(res_dir / CARD), "--quiet", ok=False)
-    assert res.returncode == 1 and "shipped weights in" in res.stdout
+    assert res.returncode == 1 and "(every seed ships its weights)" in res.stdout and "missing" in res.stdout
 
 
 def test_record_writes_who_verified_and_the_site_shows_it(entry):

@@ -17,6 +17,9 @@ jobs:
   test-and-rebuild:
     runs-on: ubuntu-latest
     timeout-minutes: 90
+    env:
+      # the results folders ci_results.sh rebuilt: build_site.sh publishes only their verified cards
+      TRAJROBUST_REBUILT: ${{ github.workspace }}/../rebuilt.txt
     steps:
       - uses: actions/checkout@v5
       - uses: actions/setup-python@v6

@@ -62,7 +62,7 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
     cells = data.cells[(data.cells["dataset"] == dataset) & (data.cells["defense"] == defense)]
     cells = cells.sort_values(["seed", "train_attack", "run_id"], kind="mergesort")
     spec = (data.source.config(str(cells["run_id"].iloc[0])) or {}).get("spec") or {} if len(cells) else {}
-    budget, preset = spec.get("eval_budget") or {}, spec.get("preset") or {}
+    preset = spec.get("preset") or {}
     params = S.run_metric("num_parameters")
     n_params = cells[params].dropna() if params in cells else []
     kind = DEFENSES.get(defense).model_kind if defense in DEFENSES else None
@@ -86,18 +86,7 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
                      "extra_data": False, "semantic_labels": bool(facts["uses_labels"]),
                      "label_fraction": label_fraction if facts["uses_labels"] else None,
                      **_compute(spec, cells)},
-        "threat_model": {"eps_m": budget.get("eps_m"), "feasibility": budget.get("feasibility"),
-                         "limits": spec.get("limits"), "optimizer": budget.get("optimizer"),
-                         "iterations": budget.get("iterations"), "restarts": budget.get("restarts"),
-                         "subset": budget.get("subset"), "success_tau_m": spec.get("success_tau_m"),
-                         # every optimiser setting the number depends on: a weaker step or an early stop
-                         # is a weaker attack (bench leaderboard --add compares them)
-                         "optimizer_settings": optimizer_settings(budget),
-                         # what runs from before the evaluation settings did not log is left out
-                         **({"setting": "default", "over_limits": budget["over_limits"],
-                             "limits_source": spec.get("limits_source") or None,
-                             "also_evaluated": [x for x in preset.get("eval_settings") or [] if x != "default"]}
-                            if "over_limits" in budget else {})},
+        "threat_model": threat_model(spec),
         "run_ids": [str(r) for r in cells["run_id"]],
         # each cell's trained model by content hash (bench verify re-evaluates the shipped ones)
         "models": _models(data, cells),
@@ -105,6 +94,24 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
         "experiment_id": _one(cells.get("experiment_id")),
         "commits": sorted({str(c) for c in cells.get(S.tag("git_commit"), []) if str(c)}),
     }
+
+
+def threat_model(spec: dict[str, Any]) -> dict[str, Any]:
+    """The threat model a card declares, from a cell's logged spec (bench verify re-creates it from
+    the card's configuration and compares)."""
+    budget, preset = spec.get("eval_budget") or {}, spec.get("preset") or {}
+    return {"eps_m": budget.get("eps_m"), "feasibility": budget.get("feasibility"),
+            "limits": spec.get("limits"), "optimizer": budget.get("optimizer"),
+            "iterations": budget.get("iterations"), "restarts": budget.get("restarts"),
+            "subset": budget.get("subset"), "success_tau_m": spec.get("success_tau_m"),
+            # every optimiser setting the number depends on: a weaker step or an early stop
+            # is a weaker attack (bench leaderboard --add compares them)
+            "optimizer_settings": optimizer_settings(budget),
+            # what runs from before the evaluation settings did not log is left out
+            **({"setting": "default", "over_limits": budget["over_limits"],
+                "limits_source": spec.get("limits_source") or None,
+                "also_evaluated": [x for x in preset.get("eval_settings") or [] if x != "default"]}
+               if "over_limits" in budget else {})}
 
 
 def _compute(spec: dict[str, Any], cells: Any) -> dict[str, Any]:

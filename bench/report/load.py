@@ -17,6 +17,26 @@ class MixedConfigurationError(ValueError):
     """Runs of one table cell under different configurations (result keys)."""
 
 
+class DuplicateCellError(ValueError):
+    """Two runs of one table cell: a report holds one run per cell, never "the latest"."""
+
+
+def check_one_run_per_cell(runs: pd.DataFrame, where: str, keys: list[str] = CELL_KEYS) -> None:
+    """Each (dataset, defense, train attack, seed) once in ``runs`` (one predictor, one option set),
+    else :class:`DuplicateCellError` naming every run of the first such cell: which of two runs is
+    the cell is the user's choice, made explicit, never the newer one by default."""
+    if runs.empty:
+        return
+    counts = runs.groupby(keys, sort=True, dropna=False)["run_id"].agg(list)
+    twice = counts[counts.map(len) > 1]
+    if len(twice):
+        key, ids = twice.index[0], sorted(map(str, twice.iloc[0]))
+        raise DuplicateCellError(
+            f"{where}: cell {'/'.join(map(str, key))} has {len(ids)} runs ({', '.join(ids)}); a report holds one "
+            f"run per cell and never picks the latest (and {len(twice) - 1} more such cell(s)). Leave the others out "
+            f"with --exclude-run RUN_ID, or delete them from the store (mlflow runs delete --run-id RUN_ID)")
+
+
 def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
     if not isinstance(d, dict):
         return {prefix: d}
@@ -59,17 +79,12 @@ def _check_one_configuration(runs: pd.DataFrame, source: Any) -> None:
 
 
 def _select(runs: pd.DataFrame, source: Any = None) -> pd.DataFrame:
-    """Per (dataset, defense, train attack, seed): its one configuration's latest run, metrics
-    completed by older runs of it (e.g. a ``bench run`` that tested one more attack)."""
+    """Per (dataset, defense, train attack, seed): its one run (of one configuration)."""
     if runs.empty:
         return runs
     _check_one_configuration(runs, source)
-    keys = CELL_KEYS
-    runs = runs.sort_values(["end_time", "run_id"], ascending=False, kind="mergesort")
-    chosen = runs.drop_duplicates(keys, keep="first")[keys + ["model_key"]]
-    same = runs.merge(chosen, on=keys + ["model_key"], how="inner")
-    merged = same.groupby(keys, sort=True, dropna=False).first().reset_index()  # first non-null per column
-    return merged.sort_values(keys, kind="mergesort").reset_index(drop=True)
+    check_one_run_per_cell(runs, getattr(source, "folder", None) or getattr(source, "uri", "the store"))
+    return runs.sort_values(CELL_KEYS, kind="mergesort").reset_index(drop=True)
 
 
 def apply_filters(runs: pd.DataFrame, where: dict[str, str] | None) -> pd.DataFrame:
@@ -92,7 +107,8 @@ def _model_column(runs: pd.DataFrame) -> pd.Series:
 
 def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None,
                      preset: str | None = None, *, source: Any = None,
-                     where: dict[str, str] | None = None, model: str = DEFAULT_PREDICTOR) -> ReportData:
+                     where: dict[str, str] | None = None, model: str = DEFAULT_PREDICTOR,
+                     exclude_runs: list[str] | None = None) -> ReportData:
     """Read the finished cells of ``preset`` (default: the only preset present) and predictor
     ``model`` from the store at ``tracking_uri``, or from ``source`` (a
     :mod:`trajrobust.store.source` run source, e.g. a committed export); ``where`` keeps the
@@ -101,6 +117,10 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
     source = StoreSource(tracking_uri) if source is None else source
     where_txt = getattr(source, "folder", None) or source.uri
     runs = source.cells(datasets)
+    unknown_ids = sorted(set(exclude_runs or []) - set(map(str, runs["run_id"])))
+    if unknown_ids:
+        raise ValueError(f"--exclude-run {unknown_ids[0]}: no such finished run in {where_txt}")
+    runs = runs[~runs["run_id"].astype(str).isin(exclude_runs or [])].reset_index(drop=True)
     if len(runs):
         have = models_in(runs)
         if model not in have:
@@ -127,6 +147,8 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
         default = runs["defense_options"].fillna("{}").isin(["{}", ""])
         runs, option_runs = runs[default].reset_index(drop=True), runs[~default].reset_index(drop=True)
     cells = _select(runs, source)
+    if len(option_runs):  # a defense run with options is its own cell, once too
+        check_one_run_per_cell(option_runs, where_txt, CELL_KEYS + ["defense_options"])
     audits = source.audits(datasets, preset) if hasattr(source, "audits") else []
     # an audit counts for an entry only if it audited that entry's model (its model key): never
     # another predictor's audit of the same defense

@@ -61,7 +61,7 @@ def card_paths(folder: str | Path) -> list[Path]:
     return paths
 
 
-def load_cards(folder: str | Path, check: bool = True) -> list[dict[str, Any]]:
+def load_cards(folder: str | Path, check: bool = True, keep_paths: bool = False) -> list[dict[str, Any]]:
     """The cards under ``folder`` (:func:`card_paths`), each with its picture's bytes, base64, under
     ``_figure`` where a ``<defense>.png`` lies beside it (the site embeds it; not part of the card)."""
     cards = []
@@ -77,16 +77,49 @@ def load_cards(folder: str | Path, check: bool = True) -> list[dict[str, Any]]:
         verified = p.with_name(p.stem + VERIFIED_SUFFIX)
         if verified.is_symlink() or verified.exists():
             doc = read_verified(verified)
-            # a record counts for the card it verified, not for one edited (or copied in) since
-            if doc.get("card_sha256") == hashlib.sha256(read_regular(p, MAX_CARD_BYTES, "card")).hexdigest():
+            # a record counts for the card and the export it verified, not for either edited since
+            if record_holds(doc, p):
                 card["_verified"] = doc
-        card["_path"] = str(p)  # for errors below; not part of the card
+        card["_path"] = str(p)  # for errors below and the folder filter; not part of the card
         cards.append(card)
     if check:  # a published site ranks only cards that measure the same thing
         check_groups(cards)
-    for c in cards:
-        c.pop("_path")
+    if not keep_paths:
+        for c in cards:
+            c.pop("_path")
     return cards
+
+
+def record_holds(doc: dict[str, Any], card: Path) -> bool:
+    """Whether a ``bench verify --record`` file still speaks for ``card``: the card's SHA-256 and its
+    export's manifest's (``results/<folder>/runs/manifest.json``) are the ones it verified."""
+    if doc.get("card_sha256") != hashlib.sha256(read_regular(card, MAX_CARD_BYTES, "card")).hexdigest():
+        return False
+    manifest = card.resolve().parents[3] / "runs" / "manifest.json" if len(card.resolve().parents) > 3 else None
+    if manifest is None or not manifest.is_file():
+        return False
+    return doc.get("export_manifest_sha256") == hashlib.sha256(manifest.read_bytes()).hexdigest()
+
+
+def results_folder_of(card_path: str | Path) -> Path:
+    """``results/<folder>`` of ``results/<folder>/leaderboard/<dataset>/<preset>/<defense>.json``."""
+    return Path(card_path).parents[3]
+
+
+def ci_publishable(cards: list[dict[str, Any]], rebuilt: list[Path]) -> tuple[list[dict[str, Any]], list[str]]:
+    """What CI publishes: cards of folders it rebuilt from their exports (``rebuilt``), each verified
+    by a record that still holds; (the cards, why each other card was left out)."""
+    folders = {Path(f).resolve() for f in rebuilt}
+    kept, left = [], []
+    for c in cards:
+        folder = results_folder_of(c["_path"])
+        if folder.resolve() not in folders:
+            left.append(f"{c['_path']}: its folder {folder} was not rebuilt by CI")
+        elif not c.get("_verified"):
+            left.append(f"{c['_path']}: no verification record that holds (bench verify --record)")
+        else:
+            kept.append(c)
+    return kept, left
 
 
 def read_verified(path: Path) -> dict[str, Any]:
@@ -167,7 +200,9 @@ def _row(card: dict[str, Any]) -> dict[str, Any]:
             "runs": (card.get("card") or {}).get("run_ids", []),
             # bench verify --record: re-run by a verifier (its date and commit), or never
             "verified": (f"yes, {card['_verified']['verified_at'][:10]} at "
-                         f"{str(card['_verified']['verifier'].get('trajrobust_commit') or '?')[:10]}"
+                         f"{str(card['_verified']['verifier'].get('trajrobust_commit') or '?')[:10]} on "
+                         f"{card['_verified']['verifier'].get('machine') or '?'} "
+                         f"({card['_verified'].get('scenarios_per_attack', '?')} scenarios per attack)"
                          if card.get("_verified") else "no")}
 
 
@@ -217,13 +252,14 @@ def render_site(cards: list[dict[str, Any]], title: str = "trajrobust leaderboar
         cards=_script_json(data), columns=_script_json(COLUMNS))
 
 
-def write_site(cards: list[dict[str, Any]], out_dir: str | Path, mlflow_url: str | None = None) -> Path:
+def write_site(cards: list[dict[str, Any]], out_dir: str | Path, mlflow_url: str | None = None,
+               note: str = "") -> Path:
     """``out_dir/index.html`` (and nothing else: the page needs no other file; other files there stay).
     The folder is swapped whole, so a reader or a kill sees the old page or the new one."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--site {out}: is a file, not a folder")
-    page = render_site(cards, mlflow_url=mlflow_base(mlflow_url))
+    page = render_site(cards, mlflow_url=mlflow_base(mlflow_url), provenance=note)
     with staged_output(out, keep=lambda rel: rel != "index.html") as stage:  # a kill leaves the old page
         atomic_write_text(stage / "index.html", page)
     return out / "index.html"

@@ -136,7 +136,7 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
               preset: str | None = None, bootstrap: int = 1000, source: Any = None,
               where: dict[str, str] | None = None, allow_dirty: bool = False, allow_mixed: bool = False,
               export_runs: bool = False, force: bool = False, model: str = DEFAULT_PREDICTOR,
-              ship_weights: list[int] | None = None) -> list[Path]:
+              ship_weights: list[int] | str | None = None, exclude_runs: list[str] | None = None) -> list[Path]:
     """Write the tables, figures, leaderboard, claims, reference tables and meta.json; returns the
     paths. ``source`` (default: the store at ``tracking_uri``) may be a committed run export;
     ``export_runs`` also writes ``out_dir/runs/`` (:mod:`trajrobust.store.source`), ``ship_weights``
@@ -148,13 +148,14 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     if out.is_dir() and any(out.iterdir()) and not (out / "meta.json").exists() and not force:
         raise ValueError(f"--out {out}: not empty and not an earlier bench tables output (no meta.json); "
                          f"its files could be replaced: choose another folder or pass --force")
-    data = load_report_data(tracking_uri, datasets, preset, source=source, where=where, model=model)
+    data = load_report_data(tracking_uri, datasets, preset, source=source, where=where, model=model,
+                            exclude_runs=exclude_runs)
     # Table 1 has a row per predictor: the other predictors' original cells of the same preset
     for other in models_in(data.source.cells(datasets)):
         if other != model:
             try:
                 data.other_models[other] = load_report_data(tracking_uri, datasets, data.preset, source=data.source,
-                                                            where=where, model=other)
+                                                            where=where, model=other, exclude_runs=exclude_runs)
             except ValueError:  # no finished cell of that predictor under this preset
                 continue
     prov = data.provenance()
@@ -173,12 +174,13 @@ def write_all(out_dir: str | Path, *, tracking_uri: str | None = None, datasets:
     return [out / p.relative_to(stage) for p in written]
 
 
-def write_weights(data: ReportData, folder: Path, seeds: list[int]) -> list[Path]:
-    """``folder/<model key>.safetensors``: the trained weights of the report's cells of ``seeds``,
-    from the store (each is the file whose SHA-256 the cards give)."""
+def write_weights(data: ReportData, folder: Path, seeds: list[int] | str) -> list[Path]:
+    """``folder/<model key>.safetensors``: the trained weights of the report's cells of ``seeds``
+    (``"all"``: every cell's), from the store (each is the file whose SHA-256 the cards give)."""
+    seeds = sorted({int(s) for s in data.cells["seed"]}) if seeds == "all" else seeds
     cells = data.cells[data.cells["seed"].astype(int).isin(seeds)]
     if cells.empty:
-        raise ValueError(f"--ship-weights {','.join(map(str, seeds))}: no cell of those seeds in this report")
+        raise ValueError(f"--ship-weights {','.join(map(str, seeds[:10]))}: no cell of those seeds in this report")
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for r in cells.sort_values("model_key").to_dict("records"):

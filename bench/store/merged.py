@@ -1,14 +1,23 @@
 """Several run exports read as one (``bench tables --from A --from B``): how a submission's runs join
-a committed results folder.
+a committed results folder. **A merge only adds.**
 
-The first export wins: a later export's cell of the same dataset, predictor, defense, train attack
-and seed (its ``original`` cells, say, run again for the submission) is left out, so the folder's
-own numbers stay what they were and only the new entries are added. Everything else (matrix runs,
-audits, transfers, the weights' digests) is the union.
+The first export is the folder; every later one is a submission, which may add cells of its own
+entries only:
+
+- a cell the folder (or an earlier export) already has is left out when it is the same cell (the
+  same model and result keys, the same records: a submitter's ``original`` run again as the
+  mitigation's reference) and refused, naming both runs, when anything differs;
+- a cell of an entry the folder already has (a fourth seed of Standard AT, say) is refused;
+- a new entry's cells must be of the folder's preset, seeds and threat model (evaluation budget,
+  limits, success threshold, settings); anything else is refused, naming the run and what differs;
+- audits and transfers the folder does not hold are accepted only for the submission's own models.
+
+A seed is compared as the whole number it is (0, 0.0 and "0" are one seed).
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -18,13 +27,63 @@ import pandas as pd
 from trajrobust.registry import DEFAULT_PREDICTOR
 from trajrobust.store.source import ExportSource
 
-#: what makes two runs the same cell (the report keeps one configuration of each)
-CELL = ["dataset", "model", "defense", "train_attack", "seed"]
+#: what makes two runs the same cell (the report holds one run of each)
+CELL = ["dataset", "model", "defense", "defense_options", "train_attack", "seed"]
+#: ... and the same entry (one card)
+ENTRY = ["dataset", "model", "defense", "defense_options"]
+
+
+class MergeRefused(ValueError):
+    """A submission's export would change what the folder holds."""
 
 
 def _cells_of(df: pd.DataFrame) -> pd.DataFrame:
     model = df["model"].fillna(DEFAULT_PREDICTOR) if "model" in df.columns else DEFAULT_PREDICTOR
-    return df.assign(model=model)[CELL].astype(str)
+    options = df["defense_options"].fillna("{}").replace("", "{}") if "defense_options" in df.columns else "{}"
+    out = df.assign(model=model, defense_options=options)[CELL]
+    return out.assign(seed=pd.to_numeric(out["seed"]).astype("int64")).astype(str)
+
+
+def _label(cell: tuple[str, ...]) -> str:
+    ds, model, defense, options, attack, seed = cell
+    return f"{ds}/{defense}{'' if options == '{}' else options}/{attack}/seed {seed}" + \
+        ("" if model == DEFAULT_PREDICTOR else f" ({model})")
+
+
+def threat_model_of(config: dict[str, Any]) -> dict[str, Any]:
+    """What a run's numbers were measured under: its evaluation budget, limits (at key precision),
+    success threshold and evaluation settings, from its logged config."""
+    from trajrobust.runkey import at_key_precision
+
+    spec = (config or {}).get("spec") or {}
+    return at_key_precision({"eval_budget": spec.get("eval_budget"), "limits": spec.get("limits"),
+                             "success_tau_m": spec.get("success_tau_m"),
+                             "eval_settings": (spec.get("preset") or {}).get("eval_settings")})
+
+
+def _differs(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in _differs(a.get(k), b.get(k), f"{prefix}{k}.")]
+    return [] if json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str) \
+        else [prefix.rstrip(".")]
+
+
+def _same_records(a: pd.DataFrame, b: pd.DataFrame) -> bool:
+    """The same per-scenario numbers (run ids aside), NaN equal to NaN."""
+    if len(a) != len(b) or (set(a.columns) ^ set(b.columns)) - {"run_id"}:
+        return False
+    cols = [c for c in a.columns if c != "run_id"]
+    key = [c for c in ("attack", "scenario_id") if c in cols]
+    x, y = (f[cols].sort_values(key, kind="mergesort").reset_index(drop=True) for f in (a, b))
+    for c in cols:
+        u, v = x[c].to_numpy(), y[c].to_numpy()
+        if u.dtype.kind == "f" or v.dtype.kind == "f":
+            u, v = u.astype(float), v.astype(float)
+            if not np.array_equal(u, v, equal_nan=True):
+                return False
+        elif not (u.astype(str) == v.astype(str)).all():
+            return False
+    return True
 
 
 def _once(docs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -51,20 +110,67 @@ class MergedSource:
             raise ValueError(f"--from {twice}: given twice (a merge reads each export once)")
         self.parts = [ExportSource(f) for f in folders]
         self.uri = " + ".join(str(p.folder) for p in self.parts)
-        kept, seen = [], set()
         self._owner: dict[str, ExportSource] = {}
-        for part in self.parts:
+        base = self.parts[0]
+        kept = [base.cells(None)]
+        self._owner.update({str(r): base for r in kept[0]["run_id"]})
+        cells = dict(zip(map(tuple, _cells_of(kept[0]).itertuples(index=False)), map(str, kept[0]["run_id"])))
+        entries = {c[:4] for c in cells}
+        presets = set(map(str, kept[0]["preset"]))
+        seeds = {ds: set(g.astype(int)) for ds, g in kept[0].groupby("dataset")["seed"]}
+        threat = {str(r["dataset"]): (str(r["run_id"]), threat_model_of(base.config(str(r["run_id"]))))
+                  for r in kept[0].drop_duplicates("dataset").to_dict("records")}
+        self._own_models: set[str] = set()  # the submissions' own models: their audits may join
+        for part in self.parts[1:]:
             runs = part.cells(None)
-            keys = [tuple(r) for r in _cells_of(runs).itertuples(index=False)] if len(runs) else []
-            mine = [k not in seen for k in keys]
-            seen |= set(keys)
-            runs = runs[np.array(mine, dtype=bool)] if len(runs) else runs
-            clash = set(map(str, runs["run_id"])) & set(self._owner)
-            if clash:
-                raise ValueError(f"{part.folder}: run {sorted(clash)[0]} is also in an earlier export")
-            self._owner.update({str(r): part for r in runs["run_id"]})
-            kept.append(runs)
+            keep = []
+            for r, cell in zip(runs.to_dict("records"), map(tuple, _cells_of(runs).itertuples(index=False))):
+                keep.append(self._admit(part, r, cell, cells, entries, presets, seeds, threat))
+                if keep[-1]:
+                    cells[cell] = str(r["run_id"])
+                    self._owner[str(r["run_id"])] = part
+                    self._own_models.add(str(r["model_key"]))
+            kept.append(runs[np.array(keep, dtype=bool)] if len(runs) else runs)
+            entries |= {c[:4] for c in cells}
         self._runs = pd.concat(kept, ignore_index=True)
+
+    def _admit(self, part: ExportSource, r: dict[str, Any], cell: tuple[str, ...], cells: dict[tuple[str, ...], str],
+               entries: set[tuple[str, ...]], presets: set[str], seeds: dict[str, set[int]],
+               threat: dict[str, tuple[str, dict[str, Any]]]) -> bool:
+        """Whether ``part``'s run ``r`` joins (True), is the folder's own cell again (False), or is
+        refused (:class:`MergeRefused`, naming it)."""
+        run_id, where = str(r["run_id"]), f"{part.folder}: run {r['run_id']} ({_label(cell)})"
+        if run_id in self._owner:
+            if cell in cells and cells[cell] == run_id:
+                return False  # the same run in both (two exports of one store)
+            raise MergeRefused(f"{where}: run id also in {self._owner[run_id].folder}, as another cell")
+        if cell in cells:
+            other = cells[cell]
+            owner = self._owner[other]
+            same = (str(owner.cells(None).set_index("run_id").loc[other, "model_key"]) == str(r["model_key"])
+                    and str(owner.cells(None).set_index("run_id").loc[other, "result_key"]) == str(r["result_key"])
+                    and _same_records(owner.records(other), part.records(run_id)))
+            if same:
+                return False  # the folder's cell again, the same numbers: the folder's run stays
+            raise MergeRefused(f"{where} would change the cell {owner.folder} already holds (run {other}): a "
+                               "submission only adds cells of its own entries. Its model, its records or both "
+                               "differ (another machine or torch version trains another model: docs/DETERMINISM.md); "
+                               "leave it out of your export (bench tables --export-runs --exclude-run "
+                               f"{run_id})")
+        if cell[:4] in entries:
+            raise MergeRefused(f"{where} adds a cell to the entry {cell[2]} that an earlier export holds: a "
+                               "submission adds cells of its own entries only")
+        if str(r["preset"]) not in presets:
+            raise MergeRefused(f"{where}: preset {r['preset']}, the folder's is {', '.join(sorted(presets))}")
+        if cell[0] not in seeds or int(cell[5]) not in seeds[cell[0]]:
+            raise MergeRefused(f"{where}: seed {cell[5]} is not one of the folder's seeds "
+                               f"{sorted(seeds.get(cell[0], []))} for {cell[0]}")
+        mine, (ref_id, ref) = threat_model_of(part.config(run_id)), threat[cell[0]]
+        fields = _differs(ref, mine)
+        if fields:
+            raise MergeRefused(f"{where}: another threat model than the folder's (run {ref_id}): it differs in "
+                               f"{', '.join(fields[:6])}")
+        return True
 
     def cells(self, datasets: list[str] | None) -> pd.DataFrame:
         df = self._runs.copy()
@@ -88,10 +194,28 @@ class MergedSource:
         return _once([m for p in self.parts for m in p.matrix_runs(datasets, preset)])
 
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        return _once([a for p in self.parts for a in p.audits(datasets, preset)])
+        return self._only_own(lambda p: p.audits(datasets, preset), "audit",
+                              lambda a: str(a.get("model_key")) in self._own_models)
 
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        return _once([t for p in self.parts for t in p.transfers(datasets, preset)])
+        # a transfer table is the folder's: a submission cannot add to it
+        return self._only_own(lambda p: p.transfers(datasets, preset), "transfer", lambda t: False)
+
+    def _only_own(self, read: Any, what: str, own: Any) -> list[dict[str, Any]]:
+        """The folder's documents, and a submission's only where ``own`` says they are of its models."""
+        base = read(self.parts[0])
+        have = {str(d.get("run_id")) for d in base}
+        out = list(base)
+        for part in self.parts[1:]:
+            for d in read(part):
+                if str(d.get("run_id")) in have:
+                    continue
+                if not own(d):
+                    raise MergeRefused(f"{part.folder}: {what} run {d.get('run_id')} is not of the submission's own "
+                                       f"models (model {d.get('model_key')}): a submission adds only its own entries")
+                have.add(str(d.get("run_id")))
+                out.append(d)
+        return out
 
     def weights_bytes(self, model_key: str) -> bytes | None:
         return None  # exports hold no weights

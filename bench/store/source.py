@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import re
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -37,6 +38,7 @@ import pandas as pd
 
 from trajrobust import cachepaths
 from trajrobust.io import atomic_write_bytes, atomic_write_json, npz_headers
+from trajrobust.planning import COLUMNS as PLANNING_COLUMNS
 from trajrobust.store.connection import resolve_uri, sqlite_path
 from trajrobust.store.export_checks import (
     REQUIRED_FILES,
@@ -69,7 +71,13 @@ MAX_EXPORT_BYTES = 4_000_000_000  # an array header claiming more is refused bef
 #: (trajrobust.report.stats, .leaderboard, .data); an export drops the others, which are not needed
 #: to rebuild a results folder and would triple its size (ApolloScape: 19.5 MB -> 7.2 MB)
 REPORT_RECORD_COLUMNS = ("scenario_id", "index", "attack", "setting", "ade", "lateral", "longitudinal",
-                         "adv_ade", "adv_lateral", "adv_longitudinal", "theta")
+                         "adv_ade", "adv_lateral", "adv_longitudinal", "theta",
+                         # what bench verify re-evaluates beside the metrics: each scenario's success
+                         # (the declared threshold) and its perturbation's size (the declared bound)
+                         "success", "max_deviation_m")
+#: ... and the planning columns (trajrobust.planning.COLUMNS at each horizon, ``lane_invasion_1s``):
+#: the cards' lane-invasion and off-road rates are their means, which bench verify re-evaluates
+PLANNING_RECORD_COLUMN = re.compile(r"^(%s)_[0-9.]+s$" % "|".join(PLANNING_COLUMNS))
 RECORDS_FILE_BYTES = 4_000_000  # GitHub warns at 50 MB; this project's repository refuses files over 5 MB
 
 
@@ -218,7 +226,8 @@ class ExportSource:
         except Exception as exc:  # not a parquet file: one line, not a traceback
             raise ValueError(f"{path}: not a parquet table ({type(exc).__name__})") from None
         check_runs(df, path, self.manifest)
-        return df
+        # a seed is a whole number whatever type it was stored as (0, 0.0, "0"): one cell, one identity
+        return df.assign(seed=pd.to_numeric(df["seed"]).astype("int64"))
 
     def cells(self, datasets: list[str] | None) -> pd.DataFrame:
         df = self._runs.copy()
@@ -341,7 +350,8 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     layouts: dict[tuple[str, ...], list[tuple[str, pd.DataFrame]]] = {}
     for run_id in map(str, runs["run_id"]):
         rec = data.source.records(run_id)  # every setting's rows, not the view's
-        rec = rec[[c for c in REPORT_RECORD_COLUMNS if c in rec.columns]]
+        rec = rec[[c for c in REPORT_RECORD_COLUMNS if c in rec.columns]
+                  + sorted(c for c in rec.columns if PLANNING_RECORD_COLUMN.match(str(c)))]
         layout = tuple(f"{c}:{rec[c].dtype}" for c in rec.columns)
         layouts.setdefault(layout, []).append((run_id, rec.assign(run_id=run_id)))
     record_files: dict[str, str] = {}
