@@ -86,6 +86,14 @@ def _same_records(a: pd.DataFrame, b: pd.DataFrame) -> bool:
     return True
 
 
+def _same_logged(a: pd.Series, b: dict[str, Any]) -> bool:
+    """The same logged metrics (``v1/...``), NaN equal to NaN."""
+    names = sorted({str(k) for k in a.index if str(k).startswith("v1/")} | {k for k in b if str(k).startswith("v1/")})
+    x = pd.to_numeric(pd.Series([a.get(k) for k in names]), errors="coerce").to_numpy(float)
+    y = pd.to_numeric(pd.Series([b.get(k) for k in names]), errors="coerce").to_numpy(float)
+    return bool(np.array_equal(x, y, equal_nan=True))
+
+
 def _once(docs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Each run once (two exports made from one store share their matrix, audit and transfer runs)."""
     seen: set[str] = set()
@@ -140,18 +148,17 @@ class MergedSource:
         """Whether ``part``'s run ``r`` joins (True), is the folder's own cell again (False), or is
         refused (:class:`MergeRefused`, naming it)."""
         run_id, where = str(r["run_id"]), f"{part.folder}: run {r['run_id']} ({_label(cell)})"
-        if run_id in self._owner:
-            if cell in cells and cells[cell] == run_id:
-                return False  # the same run in both (two exports of one store)
+        if run_id in self._owner and not (cell in cells and cells[cell] == run_id):
             raise MergeRefused(f"{where}: run id also in {self._owner[run_id].folder}, as another cell")
         if cell in cells:
             other = cells[cell]
             owner = self._owner[other]
-            same = (str(owner.cells(None).set_index("run_id").loc[other, "model_key"]) == str(r["model_key"])
-                    and str(owner.cells(None).set_index("run_id").loc[other, "result_key"]) == str(r["result_key"])
-                    and _same_records(owner.records(other), part.records(run_id)))
-            if same:
-                return False  # the folder's cell again, the same numbers: the folder's run stays
+            theirs = owner.cells(None).set_index("run_id").loc[other]
+            same = (str(theirs["model_key"]) == str(r["model_key"]) and str(theirs["result_key"]) == str(r["result_key"])
+                    and _same_records(owner.records(other), part.records(run_id))
+                    and _same_logged(theirs, r))
+            if same:  # the folder's cell again (or the same run: two exports of one store): the folder's run stays
+                return False
             raise MergeRefused(f"{where} would change the cell {owner.folder} already holds (run {other}): a "
                                "submission only adds cells of its own entries. Its model, its records or both "
                                "differ (another machine or torch version trains another model: docs/DETERMINISM.md); "
