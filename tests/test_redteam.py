@@ -19,12 +19,12 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from _bench_subprocess import bench_in
 
 from trajrobust.store import schema as S
 
@@ -39,12 +39,7 @@ def folder(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("redteam")
     env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp}/mlflow.db", "TRAJROBUST_CACHE": str(tmp / "cache")}
 
-    def bench(*args: str, ok: bool = True) -> subprocess.CompletedProcess:
-        out = subprocess.run([sys.executable, "-m", "trajrobust.cli", *args], capture_output=True, text=True,
-                             env=env, cwd=tmp, timeout=900)
-        if ok:
-            assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-        return out
+    bench = bench_in(env, tmp)
 
     bench("matrix", "--preset", "smoke", "--seeds", "0,1", "--defenses", "original,standard-at",
           "--executor", "sequential", "--quiet")

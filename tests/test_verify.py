@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _bench_subprocess import bench_in
 
 CARD = Path("leaderboard") / "synthetic" / "smoke" / "gauss-smoothing.json"
 
@@ -27,12 +28,7 @@ def entry(tmp_path_factory):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp / "site"), os.environ.get("PYTHONPATH", "")]),
            "MLFLOW_TRACKING_URI": f"sqlite:///{tmp}/mlflow.db", "TRAJROBUST_CACHE": str(tmp / "cache")}
 
-    def bench(*args: str, ok: bool = True) -> subprocess.CompletedProcess:
-        out = subprocess.run([sys.executable, "-m", "trajrobust.cli", *args], capture_output=True, text=True,
-                             env=env, cwd=tmp, timeout=900)
-        if ok:
-            assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-        return out
+    bench = bench_in(env, tmp)
 
     bench("matrix", "--preset", "smoke", "--seeds", "0", "--defenses", "original,gauss-smoothing", "--quiet")
     bench("tables", "--out", str(tmp / "res"), "--preset", "smoke", "--export-runs", "--ship-weights", "0",
