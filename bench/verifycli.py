@@ -75,7 +75,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
                                        cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
                                        draw=draw, say=say, root=args.root)
         ok = all(c.ok for c in checks)
-        print(render(path, checks, time.time() - t0))
+        print(render(path, checks, time.time() - t0, all_rows=args.all_rows))
         if ok and args.record and args.seeds and sorted(args.seeds) != sorted(int(s) for s in entry["seeds"]):
             print(f"no record written: --seeds {','.join(map(str, args.seeds))} checks part of the card (a record "
                   "covers every seed)")
@@ -88,16 +88,43 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def render(path: Path, checks: list[Any], seconds: float) -> str:
+def condensed(checks: list[Any]) -> list[Any]:
+    """Every failed check, and the passed ones of each model (``seed S, ATTACK: ...``) as one row:
+    how many passed and the largest difference among them (``--all-rows`` shows each)."""
+    from trajrobust.verify import Check
+
+    out, groups = [], {}
+    for c in checks:
+        model = c.number.split(":", 1)[0] if c.number.startswith("seed ") and ":" in c.number else None
+        if c.ok and model is not None and c.tolerance == "scenario":
+            groups.setdefault(model, []).append(c)
+            if len(groups[model]) == 1:
+                out.append(model)  # its place in the order
+        else:
+            out.append(c)
+    rows = []
+    for item in out:
+        if isinstance(item, str):
+            mine = groups[item]
+            worst = max((c.worst if c.worst is not None else c.difference or 0.0) for c in mine)
+            rows.append(Check(f"{item}: {len(mine)} re-evaluated numbers (benign, every attack and setting)",
+                              "-", "-", "scenario", True, worst=worst))
+        else:
+            rows.append(item)
+    return rows
+
+
+def render(path: Path, checks: list[Any], seconds: float, all_rows: bool = True) -> str:
     from tabulate import tabulate
 
     from trajrobust.verify import TOLERANCES
 
+    shown = checks if all_rows else condensed(checks)
     rows = [[c.number, _fmt(c.card), _fmt(c.rerun), _fmt(c.difference if c.worst is None else c.worst),
              "exact" if c.tolerance == "exact" else
              f"{c.allowed:.3g} ({c.tolerance})" if c.allowed is not None else
              f"{TOLERANCES[c.tolerance][0]:g} ({c.tolerance})",
-             "pass" if c.ok else "FAIL"] for c in checks]
+             "pass" if c.ok else "FAIL"] for c in shown]
     bad = sum(not c.ok for c in checks)
     head = f"\n{path}: {'PASS' if not bad else f'FAIL ({bad} of {len(checks)} checks)'} in {seconds:.0f} s"
     notes = "\n".join(f"  tolerance {k} = {v:g}: {why}" for k, (v, why) in TOLERANCES.items())
@@ -160,6 +187,9 @@ def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None
     p.add_argument("--record", action="store_true", help="on a pass, write <card>.verified.json beside the card")
     p.add_argument("--root", type=Path, default=None,
                    help="a real dataset's folder (its cards' splits are re-created from it, or from --cache-dir)")
+    p.add_argument("--all-rows", action="store_true",
+                   help="print every re-evaluated number's row (default: each model's passes as one row, every "
+                        "failure in full)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     common(p)
     p.set_defaults(func=cmd_verify)

@@ -110,8 +110,10 @@ def _failed(res: subprocess.CompletedProcess, *words: str) -> list[str]:
 
 def test_the_honest_folder_verifies_every_seed(folder):
     tmp, bench = folder
-    res = bench("verify", str(tmp / "res" / AT), "--quiet", "--sample", "3")
+    res = bench("verify", str(tmp / "res" / AT), "--quiet", "--sample", "3", "--all-rows")
     assert "PASS" in res.stdout and "seed 1, ade: paper.lateral: adv_lateral, 3 scenarios" in res.stdout
+    brief = bench("verify", str(tmp / "res" / AT), "--quiet", "--sample", "3").stdout
+    assert "seed 1, ade: 99 re-evaluated numbers" in brief and "paper.lateral" not in brief
     assert len(list((tmp / "res" / "weights").glob("*.safetensors"))) == 8  # 2 seeds x (original, 3 standard-at)
 
 

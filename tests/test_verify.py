@@ -54,7 +54,7 @@ def test_the_honest_plugin_entry_passes_with_its_shipped_weights(entry):
     models = card["card"]["models"]
     assert models and all(len(m["weights_sha256"]) == 64 for m in models)
     assert card["card"]["source"] == "trajrobust-example-defense 0.2.0"
-    out = bench("verify", "--defense", "gauss-smoothing", "--cards", str(tmp / "res"), "--quiet").stdout
+    out = bench("verify", "--defense", "gauss-smoothing", "--cards", str(tmp / "res"), "--quiet", "--all-rows").stdout
     assert "PASS" in out and "FAIL" not in out
     assert "every number of the card, rebuilt from runs/" in out
     assert "weights SHA-256" in out
