@@ -80,6 +80,21 @@ class AttackOutcome:
     counts: dict[str, int] = field(default_factory=dict)
 
 
+def attack_population(test_set: ScenarioSet, budget: AttackBudget,
+                      seed: int) -> tuple[np.ndarray, int, int, np.ndarray]:
+    """The positions of the scenarios an evaluation attack runs on (those with a future, less the
+    over-limits ones where the budget excludes them, then the seeded subset: what a run's records of
+    that attack must hold, each once), the counts of usable and over-limits scenarios, and each
+    scenario's over-limits flag."""
+    usable = np.array([i for i, s in enumerate(test_set.scenarios) if s.has_future], dtype=np.int64)
+    over = over_limits_flags(test_set, budget)
+    n_usable, n_over = len(usable), int(sum(over[int(i)] for i in usable))
+    if budget.over_limits == "exclude":  # never drawn, counted in the summary: nothing silently lost
+        usable = np.array([i for i in usable if not over[int(i)]], dtype=np.int64)
+    drawn = usable[attack_subset([test_set.scenarios[i].scenario_id for i in usable], budget, seed)]
+    return drawn, n_usable, n_over, over
+
+
 def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | Attack", budget: AttackBudget, *,
                     seed: int, batch_size: int, num_scales: int, device: torch.device | str,
                     tau_m: float = 0.5, progress: bool = True, audit: bool = False,
@@ -95,12 +110,7 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
     attack = ATTACKS.get(attack_name)() if isinstance(attack_name, str) else attack_name
     attack_name = attack.name
     planning = planning or PlanningRule()
-    usable = np.array([i for i, s in enumerate(test_set.scenarios) if s.has_future], dtype=np.int64)
-    over = over_limits_flags(test_set, budget)
-    n_usable, n_over = len(usable), int(sum(over[int(i)] for i in usable))
-    if budget.over_limits == "exclude":  # never drawn, counted in the summary: nothing silently lost
-        usable = np.array([i for i in usable if not over[int(i)]], dtype=np.int64)
-    idx_all = usable[attack_subset([test_set.scenarios[i].scenario_id for i in usable], budget, seed)]
+    idx_all, n_usable, n_over, over = attack_population(test_set, budget, seed)
     sub = ScenarioSet(**{**test_set.__dict__, "scenarios": [test_set.scenarios[i] for i in idx_all]})
     rows, arrays = [], {k: [] for k in ("scenario_id", "hist", "adv_hist", "fut", "pred_benign", "pred_adv", "theta",
                                         "metric_by_iteration", "metric_by_restarts")}
@@ -148,7 +158,8 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
     for k in ("hist", "adv_hist", "fut", "pred_benign", "pred_adv", "theta"):
         out[k] = np.concatenate(arrays[k]) if arrays[k] else np.zeros((0,))
     out["dt"] = np.array(test_set.dt_s)
-    counts = {"usable": n_usable, "over_limits": n_over, "unattacked": n_usable - len(usable)}
+    # the over-limits scenarios an "exclude" budget never draws
+    counts = {"usable": n_usable, "over_limits": n_over, "unattacked": n_over if budget.over_limits == "exclude" else 0}
     return AttackOutcome(records=pd.DataFrame(rows), arrays=out, seconds=seconds, counts=counts)
 
 

@@ -39,6 +39,51 @@ def sample_ids(ids: list[str], n: int | None, key: dict[str, Any]) -> list[str]:
     return [i for i in ids if i in chosen]
 
 
+def with_extremes(ids: list[str], values: Any, chosen: list[str], k: int = 2) -> list[str]:
+    """``chosen`` and the ``k`` rows of ``values`` (aligned with ``ids``) that pull the mean most
+    each way: one absurd row would otherwise escape most random draws."""
+    v = np.asarray(values, dtype=float)
+    order = [i for i in np.argsort(np.where(np.isnan(v), np.inf, v), kind="mergesort")]
+    ends = {ids[i] for i in order[:k]} | {ids[i] for i in order[::-1][:k]}
+    keep = set(chosen) | ends
+    return [i for i in ids if i in keep]
+
+
+def population_check(label: str, got: list[str], want: list[str]) -> Any:
+    """The records of one population hold exactly the scenarios the configuration produces, each once."""
+    from trajrobust.verify import Check
+
+    dup = sorted({i for i in got if got.count(i) > 1}) if len(set(got)) != len(got) else []
+    extra, missing = sorted(set(got) - set(want)), sorted(set(want) - set(got))
+    bad = ([f"{len(dup)} twice ({dup[0]})"] if dup else []) + ([f"{len(extra)} not drawn ({extra[0]})"] if extra else []) \
+        + ([f"{len(missing)} missing ({missing[0]})"] if missing else [])
+    return Check(f"{label}: its records are the configuration's {len(want)} scenarios, each once", len(want),
+                 "; ".join(bad) or len(got), "exact", not bad)
+
+
+#: what a record's values may be: a metric that cannot be negative, a share, a 0/1 outcome
+NON_NEGATIVE = ("ade", "fde", "adv_ade", "adv_fde", "max_deviation_m")
+
+
+def range_check(label: str, rows: Any, eps_m: float | None, shares: tuple[str, ...] = ()) -> Any:
+    """Every value of ``rows`` in its range: distances >= 0, success 0 or 1, the ``shares``
+    (planning columns) in [0, 1] or unmeasured, perturbations within the declared bound."""
+    from trajrobust.verify import Check
+
+    bad = []
+    for c in rows.columns:
+        v = rows[c].to_numpy(dtype=float)
+        if c in NON_NEGATIVE and (v < 0).any():
+            bad.append(f"{c} < 0")
+        elif c == "success" and not np.isin(v, (0.0, 1.0)).all():
+            bad.append("success not 0 or 1")
+        elif c in shares and ((v < 0) | (v > 1)).any():
+            bad.append(f"{c} outside [0, 1]")
+    if eps_m is not None and "max_deviation_m" in rows.columns and (rows["max_deviation_m"].astype(float) > eps_m + 1e-6).any():
+        bad.append(f"max_deviation_m > the bound {eps_m:g} m")
+    return Check(f"{label}: every record value in its range", "in range", "; ".join(bad) or "in range", "exact", not bad)
+
+
 def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -174,7 +219,7 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, rec
                     root: Path | None = None) -> list[Any]:
     from trajrobust.api import ScenarioSet
     from trajrobust.checkpoint import load_weights
-    from trajrobust.evaluate import evaluate_attack, evaluate_benign
+    from trajrobust.evaluate import attack_population, evaluate_attack, evaluate_benign
     from trajrobust.planning import record_columns
     from trajrobust.predictor import DefendedPredictor
     from trajrobust.settings import scoped, setting_budget
@@ -198,7 +243,12 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, rec
         return ScenarioSet(**{**test.__dict__, "scenarios": [by_id[i] for i in ids]})
 
     benign = records[records["attack"] == "none"]
-    ids = sample_ids([str(i) for i in benign["scenario_id"]], sample, {**key, "attack": "none"})
+    every = [str(i) for i in benign["scenario_id"]]
+    out.append(population_check(f"{label}: benign", every, [x.scenario_id for x in test.scenarios if x.has_future]))
+    out.append(range_check(f"{label}: benign", benign[[c for c in ("ade", "fde") if c in benign.columns]], None))
+    if not all(c.ok for c in out):
+        return out
+    ids = with_extremes(every, benign["ade"], sample_ids(every, sample, {**key, "attack": "none"}))
     if ids:
         got = evaluate_benign(predictor, subset(ids), progress=False, **ev).set_index("scenario_id")
         columns = [c for c in ("ade", "lateral", "longitudinal") if c in benign.columns]
@@ -211,14 +261,24 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, rec
     for attack_key in attacks:
         setting, attack = ("default", attack_key) if "." not in attack_key else attack_key.split(".", 1)
         mine = records[records["attack"] == attack_key]
-        ids = sample_ids([str(i) for i in mine["scenario_id"]], sample, {**key, "attack": attack_key})
+        every = [str(i) for i in mine["scenario_id"]]
+        drawn = attack_population(test, setting_budget(p.eval_attack, setting), int(m["seed"]))[0]
+        out.append(population_check(f"{label}: {attack_key}", every, [test.scenarios[i].scenario_id for i in drawn]))
+        metric = TABLE_METRIC[attack]
+        checked = [c for c in (f"adv_{metric}", metric, "ade", "adv_ade", "success", "max_deviation_m", *planning)
+                   if c in mine.columns]
+        out.append(range_check(f"{label}: {attack_key}", mine[list(dict.fromkeys(checked))],
+                               float(setting_budget(p.eval_attack, setting).eps_m), tuple(planning)))
+        if not (out[-1].ok and out[-2].ok):
+            continue
+        ids = with_extremes(every, mine[f"adv_{metric}"],
+                            sample_ids(every, sample, {**key, "attack": attack_key}))
         if not ids:
             continue
         budget = dataclasses.replace(setting_budget(p.eval_attack, setting), subset=None)
         got = evaluate_attack(predictor, subset(ids), attack, budget, seed=int(m["seed"]),
                               tau_m=float(runner.cfg.success_tau_m), progress=False, planning=p.planning,
                               **ev).records.set_index("scenario_id")
-        metric = TABLE_METRIC[attack]
         missing = [c for c in planning if c not in mine.columns]
         if missing:  # an export from before the planning columns were kept: its rates cannot be checked
             out.append(Check(f"{label}: {attack_key}: planning columns in the export's records", "present",

@@ -154,6 +154,16 @@ def check_card_numbers(entry: dict[str, Any], export: Path) -> list[Check]:
     return [Check(path, a, b, "card", False) for path, a, b in diffs]
 
 
+def check_audit(entry: dict[str, Any]) -> list[Check]:
+    """An audit's worst case is not re-evaluated from the weights (yet): a card that shows one, and
+    may be ranked by it, cannot pass, rather than pass with a number no check has seen."""
+    audit = entry.get("audit")
+    if not audit:
+        return []
+    return [Check("the card's audit (worst case, masking flags): re-evaluated from the weights",
+                  audit.get("worst_case_robust_error"), "not re-evaluated by bench verify", "exact", False)]
+
+
 def check_runs_against_records(entry: dict[str, Any], export: Path) -> list[Check]:
     """Each of the card's runs: its logged numbers (what the card averages: the benign ADE, each
     attack's own metric, attacked and benign, and its planning rates, under every setting) are the

@@ -52,6 +52,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from trajrobust.report.cards import read_card
 
     failed: list[str] = []
+    if args.record and args.retrain:
+        raise ValueError("--record with --retrain: a retrain judges a few numbers against the seed spread and "
+                         "re-evaluates no records; a record is written by the full check (without --retrain)")
     cards = find_cards(args)
     # the sample's key: unknown to whoever made the card, unless given (then the same scenarios again)
     draw = args.draw if args.draw is not None else secrets.randbelow(10**9)
@@ -66,6 +69,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         if all(c.ok for c in checks):
             checks += V.check_card_numbers(entry, layout.export)
             checks += V.check_runs_against_records(entry, layout.export)
+            checks += V.check_audit(entry)
             say = (lambda msg: None) if args.quiet else (lambda msg, stem=path.stem: tqdm.write(f"{stem}: {msg}"))
             if args.retrain:
                 checks += V.retrain(entry, seeds=args.seeds, cache_dir=args.cache_dir, device=args.device,

@@ -111,7 +111,8 @@ def _failed(res: subprocess.CompletedProcess, *words: str) -> list[str]:
 def test_the_honest_folder_verifies_every_seed(folder):
     tmp, bench = folder
     res = bench("verify", str(tmp / "res" / AT), "--quiet", "--sample", "3", "--all-rows")
-    assert "PASS" in res.stdout and "seed 1, ade: paper.lateral: adv_lateral, 3 scenarios" in res.stdout
+    # 3 drawn and the 2 extremes each way of a 9 or 16-scenario population
+    assert "PASS" in res.stdout and "seed 1, ade: paper.lateral: adv_lateral, 7 scenarios" in res.stdout
     brief = bench("verify", str(tmp / "res" / AT), "--quiet", "--sample", "3").stdout
     assert "seed 1, ade: 99 re-evaluated numbers" in brief and "paper.lateral" not in brief
     assert len(list((tmp / "res" / "weights").glob("*.safetensors"))) == 8  # 2 seeds x (original, 3 standard-at)
@@ -326,3 +327,78 @@ def test_6_ci_results_fails_on_a_folder_it_cannot_rebuild_and_the_site_leaves_it
     card = {"_path": str(tmp_path / "results" / "smoke" / CARDS / "a.json")}
     kept, left = ci_publishable([card], [tmp_path / "results" / "smoke"])
     assert kept == [] and "no verification record that holds" in left[0]
+
+
+# -- the second red team's findings ---------------------------------------------------------------
+
+def test_7_scenarios_dropped_or_repeated_fail_even_if_every_row_is_honest(folder):
+    """Keeping the attack's easiest half (or repeating rows) leaves every remaining row honest: each
+    population must be exactly the configuration's scenarios, each once."""
+    tmp, bench = folder
+    ids = _ids(tmp / "res", "original", 0)
+
+    def easiest_half(rec):
+        mine = rec["run_id"].isin(ids) & (rec["attack"] == "ade")
+        hard = rec[mine].sort_values("adv_ade").index[len(rec[mine]) // 2:]
+        return rec.drop(index=hard)
+
+    doctored = _doctor(tmp / "res", tmp / "case7", records=easiest_half,
+                       runs=lambda runs, m: _means_from_records(runs, tmp / "case7" / "runs", ids) or runs)
+    assert _rebuild(bench, doctored, tmp / "case7_out").returncode == 0
+    res = bench("verify", str(tmp / "case7_out" / CARDS / "original.json"), "--quiet", "--full", ok=False)
+    assert res.returncode == 1 and _failed(res, "seed 0, none: ade: its records are the configuration's", "missing")
+
+    def repeated(rec):
+        mine = rec[rec["run_id"].isin(ids) & (rec["attack"] == "lateral")]
+        return pd.concat([rec, mine.nsmallest(3, "adv_lateral")], ignore_index=True)
+
+    doctored = _doctor(tmp / "res", tmp / "case7b", records=repeated,
+                       runs=lambda runs, m: _means_from_records(runs, tmp / "case7b" / "runs", ids) or runs)
+    assert _rebuild(bench, doctored, tmp / "case7b_out").returncode == 0
+    res = bench("verify", str(tmp / "case7b_out" / CARDS / "original.json"), "--quiet", "--full", ok=False)
+    assert res.returncode == 1 and _failed(res, "seed 0, none: lateral: its records", "twice")
+
+
+def test_8_one_absurd_row_is_out_of_range_or_among_the_extremes_always_checked(folder):
+    tmp, bench = folder
+    ids = _ids(tmp / "res", "original", 0)
+    for name, value, words in (("case8", -1000.0, ("every record value in its range",)),
+                               ("case8b", 1000.0, ("seed 0, none: ade: adv_ade",))):
+        def one_row(rec, value=value):
+            first = rec.index[rec["run_id"].isin(ids) & (rec["attack"] == "ade")][0]
+            rec.loc[first, "adv_ade"] = value
+            return rec
+
+        doctored = _doctor(tmp / "res", tmp / name, records=one_row,
+                           runs=lambda runs, m, name=name: _means_from_records(runs, tmp / name / "runs", ids) or runs)
+        assert _rebuild(bench, doctored, tmp / f"{name}_out").returncode == 0
+        # a sample of one scenario, under any draw: the row that pulls the mean most is checked too
+        for draw in ("0", "1"):
+            res = bench("verify", str(tmp / f"{name}_out" / CARDS / "original.json"), "--quiet", "--sample", "1",
+                        "--draw", draw, ok=False)
+            assert res.returncode == 1 and _failed(res, *words), (name, draw)
+
+
+def test_9_an_audit_is_not_verified_and_counts_only_for_its_own_model():
+    from types import SimpleNamespace
+
+    from trajrobust.report.audit_report import _audit
+    from trajrobust.verify import check_audit
+
+    rows = check_audit({"audit": {"worst_case_robust_error": 0.01}})
+    assert len(rows) == 1 and not rows[0].ok and "not re-evaluated" in rows[0].rerun
+    assert check_audit({"audit": None}) == []
+    cells = pd.DataFrame([{"dataset": "d", "defense": "original", "train_attack": "none", "seed": 0,
+                           "model_key": "mine"}])
+    doc = {"dataset": "d", "defense": "original", "train_attack": "none", "seed": 0}
+    data = SimpleNamespace(cells=cells, audits=[{**doc, "model_key": "another"}])
+    assert _audit(data, "d", "original", "none", 0) is None  # names the cell, audits another model
+    data.audits.append({**doc, "model_key": "mine"})
+    assert _audit(data, "d", "original", "none", 0)["model_key"] == "mine"
+
+
+def test_10_a_retrain_writes_no_verification_record(folder):
+    tmp, bench = folder
+    res = bench("verify", str(tmp / "res" / AT), "--retrain", "--record", "--quiet", ok=False)
+    assert res.returncode == 2 and "--record with --retrain" in res.stderr
+    assert not (tmp / "res" / AT).with_suffix(".verified.json").exists()

@@ -60,7 +60,7 @@ def test_the_honest_plugin_entry_passes_with_its_shipped_weights(entry):
     assert "weights SHA-256" in out
     # every population of records the card averages is re-evaluated: benign, each attack under each
     # setting, with each scenario's success, perturbation size and planning columns
-    for row in (": benign: ade, 8 scenarios", ": ade: adv_ade, 8 scenarios", ": paper.ade: adv_ade, 8 scenarios",
+    for row in (": benign: ade, ", ": ade: adv_ade, ", ": paper.ade: adv_ade, ",
                 ": paper.longitudinal: adv_longitudinal", ": ade: success", ": ade: max_deviation_m",
                 ": lateral: lane_invasion_1s", "declared threat model is the configuration's",
                 "logged threat model is the configuration's"):

@@ -24,8 +24,15 @@ MEMBER_ORDER = ("pgd", "zhang", "sign", "expected", "spsa", "eot", "worst")
 
 
 def _audit(data: ReportData, ds: str, defense: str, train_attack: str, seed: int) -> dict[str, Any] | None:
+    """The audit of that cell's own model (its model key): an audit naming the cell but of another
+    model never counts for it."""
+    c = data.cells
+    cell = c[(c["dataset"] == ds) & (c["defense"] == defense) & (c["train_attack"] == train_attack)
+             & (c["seed"].astype(int) == int(seed))]
+    keys = set(map(str, cell["model_key"]))
     for a in data.audits:
-        if (a["dataset"], a["defense"], a["train_attack"], int(a["seed"])) == (ds, defense, train_attack, int(seed)):
+        if (a["dataset"], a["defense"], a["train_attack"], int(a["seed"])) == (ds, defense, train_attack, int(seed)) \
+                and str(a.get("model_key")) in keys:
             return a
     return None
 

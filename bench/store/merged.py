@@ -128,7 +128,8 @@ class MergedSource:
         seeds = {ds: set(g.astype(int)) for ds, g in kept[0].groupby("dataset")["seed"]}
         threat = {str(r["dataset"]): (str(r["run_id"]), threat_model_of(base.config(str(r["run_id"]))))
                   for r in kept[0].drop_duplicates("dataset").to_dict("records")}
-        self._own_models: set[str] = set()  # the submissions' own models: their audits may join
+        self._own_models: set[str] = set()  # the submissions' own models and entries: their audits may join
+        self._own_entries: set[tuple[str, str]] = set()
         for part in self.parts[1:]:
             runs = part.cells(None)
             keep = []
@@ -138,6 +139,7 @@ class MergedSource:
                     cells[cell] = str(r["run_id"])
                     self._owner[str(r["run_id"])] = part
                     self._own_models.add(str(r["model_key"]))
+                    self._own_entries.add((cell[0], cell[2]))
             kept.append(runs[np.array(keep, dtype=bool)] if len(runs) else runs)
             entries |= {c[:4] for c in cells}
         self._runs = pd.concat(kept, ignore_index=True)
@@ -202,7 +204,8 @@ class MergedSource:
 
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return self._only_own(lambda p: p.audits(datasets, preset), "audit",
-                              lambda a: str(a.get("model_key")) in self._own_models)
+                              lambda a: str(a.get("model_key")) in self._own_models
+                              and (str(a.get("dataset")), str(a.get("defense"))) in self._own_entries)
 
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         # a transfer table is the folder's: a submission cannot add to it
