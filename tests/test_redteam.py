@@ -342,21 +342,17 @@ def test_7_scenarios_dropped_or_repeated_fail_even_if_every_row_is_honest(folder
         hard = rec[mine].sort_values("adv_ade").index[len(rec[mine]) // 2:]
         return rec.drop(index=hard)
 
-    doctored = _doctor(tmp / "res", tmp / "case7", records=easiest_half,
-                       runs=lambda runs, m: _means_from_records(runs, tmp / "case7" / "runs", ids) or runs)
-    assert _rebuild(bench, doctored, tmp / "case7_out").returncode == 0
-    res = bench("verify", str(tmp / "case7_out" / CARDS / "original.json"), "--quiet", "--full", ok=False)
-    assert res.returncode == 1 and _failed(res, "seed 0, none: ade: its records are the configuration's", "missing")
-
     def repeated(rec):
         mine = rec[rec["run_id"].isin(ids) & (rec["attack"] == "lateral")]
         return pd.concat([rec, mine.nsmallest(3, "adv_lateral")], ignore_index=True)
 
-    doctored = _doctor(tmp / "res", tmp / "case7b", records=repeated,
-                       runs=lambda runs, m: _means_from_records(runs, tmp / "case7b" / "runs", ids) or runs)
-    assert _rebuild(bench, doctored, tmp / "case7b_out").returncode == 0
-    res = bench("verify", str(tmp / "case7b_out" / CARDS / "original.json"), "--quiet", "--full", ok=False)
-    assert res.returncode == 1 and _failed(res, "seed 0, none: lateral: its records", "twice")
+    for name, change, words in (("case7", easiest_half, ("seed 0, none: ade: its records are the", "missing")),
+                                ("case7b", repeated, ("seed 0, none: lateral: its records", "twice"))):
+        doctored = _doctor(tmp / "res", tmp / name, records=change,
+                           runs=lambda runs, m, name=name: _means_from_records(runs, tmp / name / "runs", ids) or runs)
+        assert _rebuild(bench, doctored, tmp / f"{name}_out").returncode == 0
+        res = bench("verify", str(tmp / f"{name}_out" / CARDS / "original.json"), "--quiet", "--full", ok=False)
+        assert res.returncode == 1 and _failed(res, *words), name
 
 
 def test_8_one_absurd_row_is_out_of_range_or_among_the_extremes_always_checked(folder):
