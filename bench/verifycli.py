@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import re
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -99,7 +100,8 @@ def condensed(checks: list[Any]) -> list[Any]:
 
     out, groups = [], {}
     for c in checks:
-        model = c.number.split(":", 1)[0] if c.number.startswith("seed ") and ":" in c.number else None
+        # a re-evaluated model's rows ("seed 0, ade: ..."), not a retrain's ("seed 0 retrained: ...")
+        model = c.number.split(":", 1)[0] if re.match(r"seed \d+, [^:]+:", c.number) else None
         if c.ok and model is not None and c.tolerance == "scenario":
             groups.setdefault(model, []).append(c)
             if len(groups[model]) == 1:
