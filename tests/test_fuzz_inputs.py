@@ -23,7 +23,7 @@ from trajrobust.store.source import ExportSource  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "results" / "smoke"
-CARD = next(iter(sorted((SMOKE / "leaderboard").rglob("*.json"))), None)
+CARD = next(iter(sorted(p for p in (SMOKE / "leaderboard").rglob("*.json") if not p.name.endswith(".verified.json"))), None)
 needs_smoke = pytest.mark.skipif(CARD is None, reason="needs the committed smoke results")
 
 

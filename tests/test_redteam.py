@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -111,8 +112,8 @@ def _failed(res: subprocess.CompletedProcess, *words: str) -> list[str]:
 def test_the_honest_folder_verifies_every_seed(folder):
     tmp, bench = folder
     res = bench("verify", str(tmp / "res" / AT), "--quiet", "--sample", "3", "--all-rows")
-    # 3 drawn and the 2 extremes each way of a 9 or 16-scenario population
-    assert "PASS" in res.stdout and "seed 1, ade: paper.lateral: adv_lateral, 7 scenarios" in res.stdout
+    # 3 drawn and the 2 extremes each way (some may be among the drawn)
+    assert "PASS" in res.stdout and re.search(r"seed 1, ade: paper.lateral: adv_lateral, [3-7] scenarios", res.stdout)
     brief = bench("verify", str(tmp / "res" / AT), "--quiet", "--sample", "3").stdout
     assert "seed 1, ade: 99 re-evaluated numbers" in brief and "paper.lateral" not in brief
     assert len(list((tmp / "res" / "weights").glob("*.safetensors"))) == 8  # 2 seeds x (original, 3 standard-at)

@@ -23,7 +23,7 @@ EVIL = '<script>window.__pwned = 1</script><img src=x onerror="window.__pwned = 
 
 
 def committed_cards() -> list[Path]:
-    return sorted((ROOT / "results").glob("*/leaderboard/*/*/*.json"))
+    return sorted(p for p in (ROOT / "results").glob("*/leaderboard/*/*/*.json") if not p.name.endswith(".verified.json"))
 
 
 def test_every_committed_card_validates_against_the_schema():

@@ -7,7 +7,15 @@ from pathlib import Path
 from typing import Any
 
 from trajrobust.io import atomic_write_bytes, atomic_write_json, staged_output
-from trajrobust.report.cards import entry_dir, entry_model, incomparable, read_card, safe_name, validate_entry
+from trajrobust.report.cards import (
+    VERIFIED_SUFFIX,
+    entry_dir,
+    entry_model,
+    incomparable,
+    read_card,
+    safe_name,
+    validate_entry,
+)
 from trajrobust.report.leaderboard import rank_group
 from trajrobust.store import FileLock
 
@@ -41,7 +49,9 @@ def _add_into(new: list[dict[str, Any]], out: Path, stage: Path, figures: dict[s
     for (ds, preset, model) in sorted({(e["dataset"], e["preset"], entry_model(e)) for e in new}):
         shown = entry_dir(out, ds, preset, model)  # the path errors name; the files go to its staged copy
         folder = stage / shown.relative_to(out / "leaderboard")
-        existing = {p.stem: read_card(p) for p in sorted(shown.glob("*.json"))} if shown.is_dir() else {}
+        # bench verify's records (<card>.verified.json) lie beside the cards: they are not cards
+        existing = {p.stem: read_card(p) for p in sorted(shown.glob("*.json"))
+                    if not p.name.endswith(VERIFIED_SUFFIX)} if shown.is_dir() else {}
         mine = {e["defense"]: e for e in new if (e["dataset"], e["preset"], entry_model(e)) == (ds, preset, model)}
         taken = sorted(d for d in mine if safe_name(d, "defense") in existing)
         if taken and not replace:

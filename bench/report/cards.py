@@ -27,6 +27,8 @@ SCHEMA_PATH = Path(__file__).with_name("card.schema.json")
 
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+#: ``bench verify --record`` writes ``<card stem>.verified.json`` beside the card: not a card
+VERIFIED_SUFFIX = ".verified.json"
 
 
 def safe_name(value: Any, what: str) -> str:

@@ -24,7 +24,15 @@ from typing import Any
 
 from trajrobust.io import atomic_write_text, staged_output
 from trajrobust.registry import DEFAULT_PREDICTOR
-from trajrobust.report.cards import MAX_CARD_BYTES, MAX_PICTURE_BYTES, entry_model, incomparable, read_card, read_regular
+from trajrobust.report.cards import (
+    MAX_CARD_BYTES,
+    MAX_PICTURE_BYTES,
+    VERIFIED_SUFFIX,
+    entry_model,
+    incomparable,
+    read_card,
+    read_regular,
+)
 
 COLUMNS = [  # (key in the row object, header, numeric)
     ("rank", "Rank", True), ("name", "Defense", False), ("worst", "Worst-case robust error (m)", True),
@@ -43,7 +51,6 @@ _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 _EXPERIMENT_ID = re.compile(r"^[0-9]+$")
 
 
-VERIFIED_SUFFIX = ".verified.json"
 
 
 def card_paths(folder: str | Path) -> list[Path]:
