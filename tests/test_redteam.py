@@ -115,7 +115,8 @@ def test_the_honest_folder_verifies_every_seed(folder):
     # 3 drawn and the 2 extremes each way (some may be among the drawn)
     assert "PASS" in res.stdout and re.search(r"seed 1, ade: paper.lateral: adv_lateral, [3-7] scenarios", res.stdout)
     brief = bench("verify", str(tmp / "res" / AT), "--quiet", "--sample", "3").stdout
-    assert "seed 1, ade: 99 re-evaluated numbers" in brief and "paper.lateral" not in brief
+    # each model's passing re-evaluations as one row; the population and range checks stay rows of their own
+    assert "seed 1, ade: 99 re-evaluated numbers" in brief and "paper.lateral: adv_lateral" not in brief
     assert len(list((tmp / "res" / "weights").glob("*.safetensors"))) == 8  # 2 seeds x (original, 3 standard-at)
 
 
