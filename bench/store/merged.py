@@ -17,7 +17,6 @@ A seed is compared as the whole number it is (0, 0.0 and "0" are one seed).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -51,21 +50,12 @@ def _label(cell: tuple[str, ...]) -> str:
 
 
 def threat_model_of(config: dict[str, Any]) -> dict[str, Any]:
-    """What a run's numbers were measured under: its evaluation budget, limits (at key precision),
-    success threshold and evaluation settings, from its logged config."""
+    """What a run's numbers were measured under: the threat model its card would declare
+    (trajrobust.report.cards.threat_model), at key precision."""
+    from trajrobust.report.cards import threat_model
     from trajrobust.runkey import at_key_precision
 
-    spec = (config or {}).get("spec") or {}
-    return at_key_precision({"eval_budget": spec.get("eval_budget"), "limits": spec.get("limits"),
-                             "success_tau_m": spec.get("success_tau_m"),
-                             "eval_settings": (spec.get("preset") or {}).get("eval_settings")})
-
-
-def _differs(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        return [d for k in sorted(set(a) | set(b)) for d in _differs(a.get(k), b.get(k), f"{prefix}{k}.")]
-    return [] if json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str) \
-        else [prefix.rstrip(".")]
+    return at_key_precision(threat_model((config or {}).get("spec") or {}))
 
 
 def _same_records(a: pd.DataFrame, b: pd.DataFrame) -> bool:
@@ -119,6 +109,7 @@ class MergedSource:
         self.parts = [ExportSource(f) for f in folders]
         self.uri = " + ".join(str(p.folder) for p in self.parts)
         self._owner: dict[str, ExportSource] = {}
+        self._frames: dict[Path, pd.DataFrame] = {}
         base = self.parts[0]
         kept = [base.cells(None)]
         self._owner.update({str(r): base for r in kept[0]["run_id"]})
@@ -144,6 +135,12 @@ class MergedSource:
             entries |= {c[:4] for c in cells}
         self._runs = pd.concat(kept, ignore_index=True)
 
+    def _indexed(self, part: ExportSource) -> pd.DataFrame:
+        """``part``'s runs by run id, read once (every submitted cell looks its twin up)."""
+        if part.folder not in self._frames:
+            self._frames[part.folder] = part.cells(None).set_index("run_id")
+        return self._frames[part.folder]
+
     def _admit(self, part: ExportSource, r: dict[str, Any], cell: tuple[str, ...], cells: dict[tuple[str, ...], str],
                entries: set[tuple[str, ...]], presets: set[str], seeds: dict[str, set[int]],
                threat: dict[str, tuple[str, dict[str, Any]]]) -> bool:
@@ -155,7 +152,7 @@ class MergedSource:
         if cell in cells:
             other = cells[cell]
             owner = self._owner[other]
-            theirs = owner.cells(None).set_index("run_id").loc[other]
+            theirs = self._indexed(owner).loc[other]
             same = (str(theirs["model_key"]) == str(r["model_key"]) and str(theirs["result_key"]) == str(r["result_key"])
                     and _same_records(owner.records(other), part.records(run_id))
                     and _same_logged(theirs, r))
@@ -175,7 +172,9 @@ class MergedSource:
             raise MergeRefused(f"{where}: seed {cell[5]} is not one of the folder's seeds "
                                f"{sorted(seeds.get(cell[0], []))} for {cell[0]}")
         mine, (ref_id, ref) = threat_model_of(part.config(run_id)), threat[cell[0]]
-        fields = _differs(ref, mine)
+        from trajrobust.report.load import differing_fields
+
+        fields = differing_fields(ref, mine)
         if fields:
             raise MergeRefused(f"{where}: another threat model than the folder's (run {ref_id}): it differs in "
                                f"{', '.join(fields[:6])}")
