@@ -254,6 +254,10 @@ class Preset:
     # constant velocity's, or the run fails (trajrobust.train.check_beats_cv; smoke opts out). Not in
     # the model key; in the result key where it differs from the named preset's own
     beat_constant_velocity: bool = True
+    # each defense's training budget chosen on validation, per dataset (trajrobust.budgets,
+    # docs/BUDGETS.md): dataset -> defense -> {"set": [...], "options": {...}}; out of every key
+    # as a table (each defense's spec holds its own resolved budget)
+    defense_budgets: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         parse_limits_rule(self.limits)  # a bad rule fails when the preset is made, naming the forms
@@ -269,6 +273,7 @@ class Preset:
             if d["model"].get(name) == default:
                 del d["model"][name]
         d["train"] = compact_train_json(d["train"])
+        d.pop("defense_budgets")  # each defense's spec holds its resolved budget (Runner.preset_for)
         # the default rule stays out of the resolved preset (and so out of every run key and logged
         # spec): runs made before the rule existed keep their keys; a changed rule gets new ones
         named = PRESETS.get(self.name)

@@ -20,6 +20,7 @@ import torch
 from tqdm.auto import tqdm
 
 from trajrobust.api import DatasetOptions, Defense, ScenarioSet
+from trajrobust.budgets import BUDGET_SECTIONS, Budget, budget_for
 from trajrobust.checkpoint import load_or_discard, round_weights, save_weights
 from trajrobust.datasets.cache import load_split
 from trajrobust.datasets.limits import parse_limits_rule
@@ -173,18 +174,32 @@ class Runner:
         ATTACKS.entry(train_attack)
         return train_attack
 
+    def budget(self, defense: str) -> Budget:
+        """``defense``'s training budget on this dataset (``Preset.defense_budgets``; empty where none)."""
+        return budget_for(self.preset.defense_budgets, self.cfg.dataset, defense)
+
+    def preset_for(self, defense: str, user_overrides: bool = True) -> Preset:
+        """The preset ``defense`` trains under: its budget's ``train``/``train_attack`` fields, then the
+        user's ``--set`` (which wins); the preset itself where it has no budget."""
+        budget = self.budget(defense)
+        if not budget.set:
+            return self.preset if user_overrides else for_dataset(get_preset(self.cfg.preset), self.cfg.dataset)
+        named = replace(get_preset(self.cfg.preset), defense_budgets=self.preset.defense_budgets)
+        return for_dataset(named, self.cfg.dataset, [*budget.set, *(self.cfg.overrides if user_overrides else [])])
+
     def spec(self, defense: str, train_attack: str, options: dict[str, Any] | None = None) -> RunSpec:
         ta = self.effective_train_attack(defense, train_attack)
         d = self.defense(defense, options)
         test = self.split("test")
-        resolved = self.preset.to_json()
+        trains = self.preset_for(defense)
+        resolved = {**self.preset.to_json(), **{k: v for k, v in trains.to_json().items() if k in BUDGET_SECTIONS}}
         return RunSpec(
             dataset=self.cfg.dataset,
             dataset_cache_keys={r: self.split(r).cache_key for r in ("train", "val", "test")},
             preset=resolved, seed=self.cfg.seed, model=self.cfg.model,
             model_code_version=MODELS.get(self.cfg.model).code_version,
             defense=defense, defense_config=d.config(), train_attack=ta,
-            train_budget=self.preset.train_attack.to_json() if ta != "none" else None,
+            train_budget=trains.train_attack.to_json() if ta != "none" else None,
             limits=test.limits.as_dict(), limits_source=test.limits.source, label_fraction=self.label_fraction,
             eval_budget=self.preset.eval_attack.to_json(), success_tau_m=self.cfg.success_tau_m,
             precision="bf16-autocast" if self.cfg.amp and self.device.type == "cuda" else "fp32",
@@ -197,7 +212,7 @@ class Runner:
         reads = DEFENSES.get(defense).train_fields
         if reads is None:
             return None
-        base = for_dataset(get_preset(self.cfg.preset), self.cfg.dataset).to_json()["train"] \
+        base = self.preset_for(defense, user_overrides=False).to_json()["train"] \
             if self.cfg.overrides else resolved["train"]
         block = keyed_train(resolved["train"], base, reads)  # also checks the names, overrides or not
         return None if block == resolved["train"] else block
@@ -207,7 +222,8 @@ class Runner:
 
     def defense(self, name: str, options: dict[str, Any] | None = None):
         """An instance of defense ``name``; options default to the command line's for its defense."""
-        opts = self._defense_options(name) if options is None else options
+        # the budget's options are defaults under the user's (or the caller's) own
+        opts = {**self.budget(name).options, **(self._defense_options(name) if options is None else options)}
         cls = DEFENSES.get(name)
         valid = [p for p in inspect.signature(cls).parameters.values()
                  if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
@@ -234,11 +250,11 @@ class Runner:
         if not load_or_discard(model, final, self.device, warn=tqdm.write):
             init_seed_everything(self.cfg.seed)
             ctx = FitContext(
-                preset=self.preset, train_set=self.split("train"), val_set=self.split("val"), device=self.device,
+                preset=self.preset_for(defense), train_set=self.split("train"), val_set=self.split("val"), device=self.device,
                 seed=self.cfg.seed, work_dir=work, build_model=lambda: self._fresh_network(d),
                 benign_model=lambda: self._copy(REFERENCE_DEFENSE, {}), trained=self._copy,
                 train_attack=ATTACKS.get(spec.train_attack)() if spec.train_attack != "none" else None,
-                train_budget=self.preset.train_attack, options=d.config(),
+                train_budget=self.preset_for(defense).train_attack, options=d.config(),
                 progress=self.cfg.progress, log=self._log, amp=self.cfg.amp)
             trained = d.fit(ctx)
             model.load_state_dict(trained.state_dict())

@@ -1,0 +1,99 @@
+"""The budget study's table, picture and choice, from its rows (scripts/budget_study.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from trajrobust import budgetstudy as study
+
+
+def load_rows(out: Path) -> list[dict[str, Any]]:
+    rows = []
+    for path in sorted((out / "rows").glob("*.json")):
+        try:
+            rows.append(json.loads(path.read_text()))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not JSON ({exc.msg}); delete it to measure that row again") from None
+    return rows
+
+
+def _fmt_seeds(values: list[float]) -> str:
+    return " / ".join(f"{v:.2f}" for v in values)
+
+
+def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, preset: str,
+           command: str) -> list[Path]:
+    """Write ``study.md``, ``study.png`` and ``chosen.json`` into ``out``; returns their paths."""
+    summary = study.summarise(load_rows(out), seeds)
+    chosen = {d: study.choose(summary, d) for d in defenses}
+    lines = [f"# Budget study: {dataset}, preset `{preset}`, seeds {', '.join(map(str, seeds))}", "",
+             f"Made by `{command}`. Validation split only; the rule (docs/BUDGETS.md) was fixed before",
+             "the study ran: the lowest robust error (ADE under the ADE attack, default setting) whose benign",
+             f"validation ADE is at most {study.MAX_BENIGN_COST:g}x Original's, means over the seeds; within "
+             f"{study.TIE_SHARE:.0%} of the lowest, the cheaper candidate.", ""]
+    orig = summary[0]
+    lines += [f"Original: benign validation ADE {orig['val_ade']:.3f} m ({_fmt_seeds(orig['val_ade_seeds'])}), "
+              f"robust error {orig['val_robust']:.3f} m ({_fmt_seeds(orig['val_robust_seeds'])}).", ""]
+    lines += ["| defense | candidate | budget | benign ADE (m) | benign cost | robust error (m) | per seed | "
+              "mitigation | train s | chosen |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for d in defenses:
+        pick = chosen[d]
+        names = [c.name for c in study.grid(d)]
+        for r in sorted((r for r in summary if r["defense"] == d), key=lambda r: names.index(r["candidate"])):
+            mark = "**chosen**" if pick and r["candidate"] == pick["candidate"] else \
+                ("over the bound" if r["benign_cost"] > study.MAX_BENIGN_COST else "")
+            budget = ", ".join([*r["budget"]["set"], *(f"{k}={v}" for k, v in r["budget"]["options"].items())]) or "preset"
+            lines.append(f"| {d} | {r['candidate']} | `{budget}` | {r['val_ade']:.3f} | {r['benign_cost']:.3f}x | "
+                         f"{r['val_robust']:.3f} | {_fmt_seeds(r['val_robust_seeds'])} | "
+                         f"{1 - r['val_robust'] / orig['val_robust']:.1%} | {r.get('train_seconds', float('nan')):.0f} | {mark} |")
+    missing = [d for d in defenses if chosen[d] is None]
+    if missing:
+        lines += ["", f"Not yet measured on every seed: {', '.join(missing)}."]
+    flagged = [d for d in defenses if chosen[d] and not chosen[d]["admissible"]]
+    if flagged:
+        lines += ["", f"No candidate within the bound: {', '.join(flagged)} (the lowest benign cost is taken)."]
+    md = out / "study.md"
+    md.write_text("\n".join(lines) + "\n")
+    table = {dataset: {d: chosen[d]["budget"] for d in defenses if chosen[d]}}
+    js = out / "chosen.json"
+    js.write_text(json.dumps({"defense_budgets": table, "candidates": {d: chosen[d]["candidate"] for d in defenses
+                                                                         if chosen[d]}}, indent=1, sort_keys=True) + "\n")
+    return [md, _picture(out / "study.png", summary, chosen, defenses, dataset, preset), js]
+
+
+def _picture(path: Path, summary: list[dict[str, Any]], chosen: dict[str, Any], defenses: list[str],
+             dataset: str, preset: str) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(defenses))
+    rows = -(-len(defenses) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), squeeze=False)
+    orig = summary[0]
+    for ax, d in zip(axes.flat, defenses):
+        cands = [r for r in summary if r["defense"] == d]
+        for r in cands:
+            lo, hi = min(r["val_robust_seeds"]), max(r["val_robust_seeds"])
+            ax.errorbar(r["benign_cost"], r["val_robust"], yerr=[[r["val_robust"] - lo], [hi - r["val_robust"]]],
+                        fmt="o", color="tab:blue", ms=5, capsize=2)
+            ax.annotate(r["candidate"], (r["benign_cost"], r["val_robust"]), fontsize=6, xytext=(3, 3),
+                        textcoords="offset points")
+        pick = chosen.get(d)
+        if pick:
+            ax.plot(pick["benign_cost"], pick["val_robust"], "*", color="tab:red", ms=15, label="chosen")
+        ax.plot(1.0, orig["val_robust"], "s", color="black", ms=6, label="Original")
+        ax.axvline(study.MAX_BENIGN_COST, color="grey", ls="--", lw=1, label=f"{study.MAX_BENIGN_COST:g}x bound")
+        ax.set_title(d, fontsize=10)
+        ax.set_xlabel("benign cost (val ADE / Original's)")
+        ax.set_ylabel("robust error (val ADE under ADE attack, m)")
+        ax.legend(fontsize=6)
+    for ax in list(axes.flat)[len(defenses):]:
+        ax.axis("off")
+    fig.suptitle(f"Budget study on validation: {dataset}, {preset} (mean of seeds; bars: seed range)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

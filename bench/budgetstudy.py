@@ -1,0 +1,131 @@
+"""The budget study's grid and selection rule (docs/BUDGETS.md; run by scripts/budget_study.py).
+
+Every defense that fine-tunes the trained Original gets the same treatment: a fixed grid of
+candidate budgets (``grid``), each trained on the training split for every seed and measured on the
+**validation** split only, and one rule (``choose``) written down before any number was seen:
+
+- benign cost = mean benign validation ADE over the seeds / Original's on the same seeds;
+- robust error = mean ADE under the ADE attack (default setting) on a seeded validation subset;
+- admissible: benign cost at most ``MAX_BENIGN_COST`` (1.15x);
+- chosen: the admissible candidate with the lowest robust error; one within ``TIE_SHARE`` (1 %) of
+  the lowest that comes earlier in the grid (the grid is ordered cheapest first) is taken instead;
+- no admissible candidate: the one with the lowest benign cost, flagged ``admissible = False``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from trajrobust.budgets import Budget
+
+#: the rule's bound on the benign cost (benign validation ADE / Original's)
+MAX_BENIGN_COST = 1.15
+#: robust errors within this share of the lowest count as equal; the cheaper candidate wins
+TIE_SHARE = 0.01
+#: the defenses the study covers: each fine-tunes the trained Original (SSAT's family from its AAE stage)
+ADVERSARIAL = ("standard-at", "ssat", "mixup-ssat", "unsup-ssat")
+AUGMENTATION = ("heuristic-aug", "data-aug")
+#: the train attack the adversarial candidates train under (the leaderboard's; the budget is then
+#: used for every train attack)
+STUDY_TRAIN_ATTACK = "ade"
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A named budget of the grid: ``rate`` multiplies the preset's ``train.finetune_lr_scale``."""
+
+    name: str
+    rate: float = 1.0
+    adv_epochs: int | None = None
+    iterations: int | None = None
+    restarts: int | None = None
+    benign_weight: float | None = None
+
+    def budget(self, base_scale: float) -> Budget:
+        sets = []
+        if self.rate != 1.0:
+            sets.append(f"train.finetune_lr_scale={base_scale * self.rate:g}")
+        if self.adv_epochs is not None:
+            sets.append(f"train.adv_epochs={self.adv_epochs}")
+        if self.iterations is not None:
+            sets.append(f"train_attack.iterations={self.iterations}")
+        if self.restarts is not None:
+            sets.append(f"train_attack.restarts={self.restarts}")
+        return Budget(tuple(sets), {} if self.benign_weight is None else {"benign_weight": self.benign_weight})
+
+
+#: every adversarial defense's grid, cheapest first: the rate (the strongest lever in issue 39's
+#: controlled run), a second epoch, and a benign term (``benign_weight``, a benign share of the loss)
+ADVERSARIAL_GRID = (
+    Candidate("preset"), Candidate("rate x4", rate=4), Candidate("rate x16", rate=16),
+    Candidate("rate x16, benign 1", rate=16, benign_weight=1.0),
+    Candidate("rate x64, benign 1", rate=64, benign_weight=1.0),
+    Candidate("rate x16, 2 epochs", rate=16, adv_epochs=2),
+)
+#: Standard AT also tries the train-time attack's own budget; where neither beats the rate x16
+#: candidate by more than TIE_SHARE, the other adversarial defenses keep the preset's attack budget
+ATTACK_BUDGET_GRID = (
+    Candidate("rate x16, 10 iterations", rate=16, iterations=10),
+    Candidate("rate x16, 2 restarts", rate=16, restarts=2),
+)
+#: the augmentations fine-tune without an attack: their rate is their budget
+AUGMENTATION_GRID = (Candidate("preset"), Candidate("rate x4", rate=4), Candidate("rate x16", rate=16))
+
+
+def grid(defense: str) -> tuple[Candidate, ...]:
+    """The candidates of ``defense``, cheapest first (2 restarts cost about 1.75x one epoch's
+    training, 2 epochs 2x, 10 iterations about 2.75x)."""
+    if defense == "standard-at":
+        return ADVERSARIAL_GRID[:-1] + ATTACK_BUDGET_GRID[1:] + ADVERSARIAL_GRID[-1:] + ATTACK_BUDGET_GRID[:1]
+    if defense in ADVERSARIAL:
+        return ADVERSARIAL_GRID
+    if defense in AUGMENTATION:
+        return AUGMENTATION_GRID
+    raise ValueError(f"the budget study covers {', '.join(ADVERSARIAL + AUGMENTATION)}, not {defense!r}")
+
+
+def summarise(rows: Iterable[Mapping[str, Any]], seeds: list[int]) -> list[dict[str, Any]]:
+    """One row per (defense, candidate) measured on every seed: means, spreads and the benign cost
+    against Original's mean over the same seeds. Candidates missing a seed are left out (named by
+    ``missing``)."""
+    rows = list(rows)
+    orig = {r["seed"]: r for r in rows if r["defense"] == "original"}
+    if any(s not in orig for s in seeds):
+        raise ValueError(f"Original is not measured on every seed ({sorted(orig)} of {seeds}): run the study first")
+    orig_ade = float(np.mean([orig[s]["val_ade"] for s in seeds]))
+    orig_robust = float(np.mean([orig[s]["val_robust"] for s in seeds]))
+    out = [{"defense": "original", "candidate": "-", "val_ade": orig_ade, "benign_cost": 1.0,
+            "val_robust": orig_robust, "val_ade_seeds": [orig[s]["val_ade"] for s in seeds],
+            "val_robust_seeds": [orig[s]["val_robust"] for s in seeds], "budget": Budget().to_json()}]
+    order: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for r in rows:
+        if r["defense"] != "original":
+            order.setdefault((r["defense"], r["candidate"]), []).append(r)
+    for (defense, name), group in order.items():
+        by_seed = {r["seed"]: r for r in group}
+        if any(s not in by_seed for s in seeds):
+            continue
+        ade = [by_seed[s]["val_ade"] for s in seeds]
+        robust = [by_seed[s]["val_robust"] for s in seeds]
+        out.append({"defense": defense, "candidate": name, "val_ade": float(np.mean(ade)),
+                    "benign_cost": float(np.mean(ade)) / orig_ade, "val_robust": float(np.mean(robust)),
+                    "val_ade_seeds": ade, "val_robust_seeds": robust, "budget": by_seed[seeds[0]]["budget"],
+                    "train_seconds": float(np.mean([by_seed[s].get("train_seconds", np.nan) for s in seeds]))})
+    return out
+
+
+def choose(summary: list[dict[str, Any]], defense: str) -> dict[str, Any] | None:
+    """The rule (module docstring) on ``defense``'s summarised candidates, in grid order."""
+    names = [c.name for c in grid(defense)]
+    cands = sorted((r for r in summary if r["defense"] == defense), key=lambda r: names.index(r["candidate"]))
+    if not cands:
+        return None
+    admissible = [r for r in cands if r["benign_cost"] <= MAX_BENIGN_COST]
+    if not admissible:
+        return {**min(cands, key=lambda r: r["benign_cost"]), "admissible": False}
+    best = min(r["val_robust"] for r in admissible)
+    first = next(r for r in admissible if r["val_robust"] <= best * (1 + TIE_SHARE))
+    return {**first, "admissible": True}

@@ -1,0 +1,156 @@
+"""The budget study: every fine-tuning defense's candidate budgets, measured on validation only.
+
+    python scripts/budget_study.py --dataset apolloscape --root /path/to/apolloscape --preset real \\
+        --out docs/budgets/apolloscape [--seeds 0,1,2] [--jobs 2] [--defenses ssat,...] [--quiet]
+    python scripts/budget_study.py --preset quick --out docs/budgets/synthetic
+
+For each defense of ``trajrobust.budgetstudy`` (adversarial training under the ADE attack, the
+augmentations), each candidate of its grid and each seed, it fine-tunes the preset's trained
+Original (SSAT's family: its AAE stage) at that budget and measures, on the **validation** split:
+benign ADE over the whole split and ADE under the ADE attack (default setting) on ``--val-subset``
+scenarios drawn by the seed. Then it applies the rule (docs/BUDGETS.md) and writes into OUT:
+
+- ``rows/*.json``: one measurement each (resumable: a row already there is not measured again, and
+  every trained model is cached under its own key, so an interrupted study loses at most the
+  models in flight);
+- ``study.md``: the table, the rule and the chosen budgets; ``study.png``: each candidate's robust
+  error against its benign cost, the chosen one marked; ``chosen.json``: the choice, in the form of
+  ``Preset.defense_budgets``, for the preset to record (the study never edits code).
+``--render`` only re-renders from the rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from trajrobust import budgetstudy as study
+from trajrobust.runkey import run_key
+from trajrobust.runner import RunConfig, Runner
+
+
+def _row_path(out: Path, defense: str, candidate: str, seed: int) -> Path:
+    safe = candidate.replace(" ", "").replace(",", "_")
+    return out / "rows" / f"{defense}__{safe}__s{seed}.json"
+
+
+def _write_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)  # a row is whole or absent: an interrupted study never leaves half of one
+
+
+def _measure(runner: Runner, defense: str, train_attack: str, subset: int) -> dict[str, float]:
+    from trajrobust.evaluate import evaluate_attack, evaluate_benign
+    from trajrobust.predictor import DefendedPredictor
+
+    pred = DefendedPredictor(runner.model(defense, train_attack), runner.defense(defense))
+    val, p = runner.split("val"), runner.preset
+    ev = dict(batch_size=p.eval_batch_size, num_scales=p.model.num_scales, device=runner.device, progress=False)
+    rec = evaluate_attack(pred, val, "ade", replace(p.eval_attack, subset=subset), seed=runner.cfg.seed, **ev).records
+    return {"val_ade": float(evaluate_benign(pred, val, **ev)["ade"].mean()),
+            "val_robust": float(rec["attack_metric_adv"].mean()),
+            "val_robust_benign": float(rec["attack_metric_benign"].mean()), "val_robust_n": int(len(rec))}
+
+
+def _unit(args: dict[str, Any]) -> list[str]:
+    """One (defense, seed): every candidate not yet measured. Runs in a worker process."""
+    out, defense, seed = Path(args["out"]), args["defense"], args["seed"]
+    base_cfg = RunConfig(dataset=args["dataset"], root=args["root"], preset=args["preset"], seed=seed,
+                         progress=False, threads=1, **({"cache_dir": args["cache_dir"]} if args["cache_dir"] else {}))
+    runner = Runner(base_cfg)
+    done = []
+    if defense == "original":
+        path = _row_path(out, "original", "-", seed)
+        if not path.exists():
+            t0 = time.time()
+            row = _measure(runner, "original", "none", args["val_subset"])
+            _write_json(path, {"defense": "original", "candidate": "-", "seed": seed, **row,
+                               "model_key": run_key(runner.spec("original", "none"), "model"),
+                               "seconds": time.time() - t0, "budget": {"set": [], "options": {}}})
+            done.append(path.name)
+        return done
+    train_attack = study.STUDY_TRAIN_ATTACK if defense in study.ADVERSARIAL else "none"
+    base_preset = runner.preset
+    for cand in study.grid(defense):
+        path = _row_path(out, defense, cand.name, seed)
+        if path.exists():
+            continue
+        budget = cand.budget(base_preset.train.finetune_lr_scale)
+        # the candidate is the defense's budget, as the preset would record it: the same model key
+        runner.preset = replace(base_preset, defense_budgets={args["dataset"]: {defense: budget.to_json()}})
+        key = run_key(runner.spec(defense, train_attack), "model")
+        t0 = time.time()
+        runner.epoch_log = []
+        model_seconds = time.time()
+        runner.model(defense, train_attack)
+        model_seconds = time.time() - model_seconds
+        row = _measure(runner, defense, train_attack, args["val_subset"])
+        success = [r["train_success_rate"] for r in runner.epoch_log if "train_success_rate" in r]
+        _write_json(path, {"defense": defense, "candidate": cand.name, "seed": seed, "train_attack": train_attack,
+                           "budget": budget.to_json(), "model_key": key, **row,
+                           "train_success_rate": success[-1] if success else None,
+                           "train_seconds": model_seconds, "seconds": time.time() - t0})
+        done.append(path.name)
+    return done
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--dataset", default="synthetic")
+    ap.add_argument("--root", default=None)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--defenses", default=",".join(study.ADVERSARIAL + study.AUGMENTATION))
+    ap.add_argument("--val-subset", type=int, default=200, help="attacked validation scenarios per seed")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--render", action="store_true", help="only re-render the table and picture from the rows")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    defenses = [d.strip() for d in args.defenses.split(",") if d.strip()]
+    for d in defenses:
+        study.grid(d)  # an unknown defense fails before any work
+    if not args.render:
+        common = dict(out=str(args.out), dataset=args.dataset, root=args.root, preset=args.preset,
+                      cache_dir=args.cache_dir, val_subset=args.val_subset)
+        # Original first (every candidate's benign cost is against it), then the longest units first
+        units = [dict(common, defense="original", seed=s) for s in seeds]
+        units += sorted((dict(common, defense=d, seed=s) for d in defenses for s in seeds),
+                        key=lambda u: -len(study.grid(u["defense"])))
+        todo = sum(1 + (0 if u["defense"] == "original" else len(study.grid(u["defense"])) - 1) for u in units)
+        bar = tqdm(total=todo, desc="budget study", disable=args.quiet)
+        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("forkserver")) as pool:
+            futures = {pool.submit(_unit, u): u for u in units}
+            for fut in as_completed(futures):
+                u = futures[fut]
+                try:
+                    names = fut.result()
+                except Exception as exc:  # one failed unit is named; the others' rows are kept
+                    print(f"{u['defense']} seed {u['seed']}: {type(exc).__name__}: {exc}", file=sys.stderr)
+                    raise
+                bar.update(max(1, len(names)) if u["defense"] != "original" else 1)
+        bar.close()
+    from trajrobust.budgetrender import render
+    paths = render(args.out, seeds, defenses, dataset=args.dataset, preset=args.preset,
+                   command=" ".join(["python scripts/budget_study.py", *(argv if argv is not None else sys.argv[1:])]))
+    for p in paths:
+        print(p)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

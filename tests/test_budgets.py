@@ -1,0 +1,101 @@
+"""Per-defense training budgets (trajrobust.budgets) and the budget study's rule (docs/BUDGETS.md)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from trajrobust import budgetstudy as study
+from trajrobust.budgetrender import render
+from trajrobust.budgets import Budget, budget_for
+from trajrobust.runkey import run_key
+from trajrobust.runner import RunConfig, Runner
+
+
+def _runner(**kw) -> Runner:
+    return Runner(RunConfig(preset="smoke", progress=False, **kw))
+
+
+def _with_budget(runner: Runner, defense: str, budget: dict) -> Runner:
+    runner.preset = replace(runner.preset, defense_budgets={"synthetic": {defense: budget}})
+    return runner
+
+
+def test_budget_sets_only_training_fields():
+    with pytest.raises(ValueError, match="train.FIELD=VALUE"):
+        Budget(("eval_attack.iterations=1",))
+    with pytest.raises(ValueError, match=r"defense_budgets\['synthetic'\]\['ssat'\]"):
+        budget_for({"synthetic": {"ssat": {"set": "train.adv_epochs=2"}}}, "synthetic", "ssat")
+    assert budget_for({}, "synthetic", "ssat") == Budget()
+
+
+def test_a_budget_keys_only_its_own_defense():
+    plain = _runner()
+    keys = {d: run_key(plain.spec(d, "ade"), "model") for d in ("original", "standard-at", "ssat", "ssat-benign")}
+    budgeted = _with_budget(_runner(), "standard-at",
+                            {"set": ["train.finetune_lr_scale=4", "train_attack.iterations=3"],
+                             "options": {"benign_weight": 1.0}})
+    spec = budgeted.spec("standard-at", "ade")
+    assert spec.preset["train"]["finetune_lr_scale"] == 4.0 and spec.train_budget["iterations"] == 3
+    assert spec.defense_config["benign_weight"] == 1.0  # the option is in the spec, so in the card
+    assert run_key(spec, "model") != keys["standard-at"]
+    for d in ("original", "ssat", "ssat-benign"):  # SSAT's AAE stage and the others keep their keys
+        assert run_key(budgeted.spec(d, "ade"), "model") == keys[d]
+    assert budgeted.preset_for("standard-at").train.finetune_lr == pytest.approx(4 * budgeted.preset.train.final_lr)
+    assert "defense_budgets" not in budgeted.preset.to_json()  # the table is in no key
+
+
+def test_the_users_set_and_option_win_over_the_budget():
+    r = _with_budget(_runner(overrides=["train.finetune_lr_scale=2"], defense="standard-at",
+                             defense_options={"benign_weight": 0.5}), "standard-at",
+                     {"set": ["train.finetune_lr_scale=4"], "options": {"benign_weight": 1.0}})
+    spec = r.spec("standard-at", "ade")
+    assert spec.preset["train"]["finetune_lr_scale"] == 2.0 and spec.defense_config["benign_weight"] == 0.5
+
+
+def _rows(values: dict[str, list[tuple[float, float]]]) -> list[dict]:
+    """values: candidate -> per-seed (val_ade, val_robust); 'original' is Original."""
+    out = []
+    for name, per_seed in values.items():
+        for seed, (ade, robust) in enumerate(per_seed):
+            out.append({"defense": "original" if name == "original" else "standard-at",
+                        "candidate": "-" if name == "original" else name, "seed": seed, "val_ade": ade,
+                        "val_robust": robust, "budget": {"set": [name], "options": {}}})
+    return out
+
+
+def test_rule_takes_the_lowest_robust_error_within_the_bound():
+    rows = _rows({"original": [(1.0, 10.0), (1.0, 10.0)], "preset": [(1.0, 9.0), (1.02, 9.0)],
+                  "rate x4": [(1.1, 8.0), (1.1, 8.0)], "rate x16": [(1.2, 5.0), (1.2, 5.0)]})
+    pick = study.choose(study.summarise(rows, [0, 1]), "standard-at")
+    assert pick["candidate"] == "rate x4" and pick["admissible"]  # rate x16 is better but over 1.15x
+
+
+def test_rule_prefers_the_cheaper_within_one_percent_and_flags_none_admissible():
+    rows = _rows({"original": [(1.0, 10.0)], "preset": [(1.0, 8.05)], "rate x16": [(1.0, 8.0)]})
+    assert study.choose(study.summarise(rows, [0]), "standard-at")["candidate"] == "preset"
+    rows = _rows({"original": [(1.0, 10.0)], "preset": [(1.3, 8.0)], "rate x16": [(1.2, 9.0)]})
+    pick = study.choose(study.summarise(rows, [0]), "standard-at")
+    assert pick["candidate"] == "rate x16" and not pick["admissible"]
+
+
+def test_a_candidate_missing_a_seed_is_not_chosen_and_original_must_be_complete():
+    rows = _rows({"original": [(1.0, 10.0), (1.0, 10.0)], "preset": [(1.0, 9.0), (1.0, 9.0)],
+                  "rate x4": [(1.0, 1.0)]})
+    assert study.choose(study.summarise(rows, [0, 1]), "standard-at")["candidate"] == "preset"
+    with pytest.raises(ValueError, match="Original is not measured on every seed"):
+        study.summarise(rows, [0, 1, 2])
+
+
+def test_render_writes_table_picture_and_choice(tmp_path):
+    (tmp_path / "rows").mkdir()
+    for i, row in enumerate(_rows({"original": [(1.0, 10.0)], "preset": [(1.0, 9.0)], "rate x4": [(1.1, 7.0)]})):
+        (tmp_path / "rows" / f"{i}.json").write_text(json.dumps(row))
+    md, png, js = render(tmp_path, [0], ["standard-at"], dataset="synthetic", preset="smoke", command="x")
+    assert "**chosen**" in md.read_text() and png.stat().st_size > 10_000
+    assert json.loads(js.read_text())["candidates"] == {"standard-at": "rate x4"}
+    (tmp_path / "rows" / "bad.json").write_text("{")
+    with pytest.raises(ValueError, match="bad.json: not JSON"):
+        render(tmp_path, [0], ["standard-at"], dataset="synthetic", preset="smoke", command="x")
