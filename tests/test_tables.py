@@ -262,6 +262,12 @@ def test_leaderboard_ranks_by_robust_error_with_paired_cis(fake_store, out):
         assert a["mean"] is not None and a["ci95"][0] < a["mean"] < a["ci95"][1]
         assert by[d]["rank_added_error"] in range(1, len(entries) + 1)
         assert by[d]["benign_ade_attacked_subset"]["mean"] is not None
+    # mitigation on the added error: 1 - added / Original's added, per seed, with its own interval
+    orig_added = [np.mean([added("original", "none", s, a) for a in ATT]) for s in (0, 1)]
+    mit_added = [100 * (1 - p / o) for p, o in zip(per_added, orig_added)]
+    ma = by["ssat"]["mitigation_added_pct"]
+    assert ma["mean"] == pytest.approx(np.mean(mit_added), abs=1e-4) and ma["ci95"][0] < ma["mean"] < ma["ci95"][1]
+    assert ma["mean"] != pytest.approx(by["ssat"]["mitigation_pct"]["mean"], abs=1e-3)  # two measures, not one
     assert by["ssat"]["reported"] is None  # the paper has no tiny-tracking dataset
     # a card's seeds are the entry's own: Mixup-SSAT lacks a train attack at seed 1 (issue: an entry
     # with fewer seeds joined a board listing the store's)
@@ -339,10 +345,19 @@ def test_claims_are_paired_differences_with_verdicts(fake_store, out):
     from trajrobust.report import claims as C
 
     data = RL.load_report_data(fake_store, preset="smoke")
-    rows = {r["claim"]: r for r in C.build_claims(data, resamples=200)}
+    built = C.build_claims(data, resamples=200)
+    rows = {r["claim"]: r for r in built if r["measure"] != "added error"}
     r = rows["Standard AT trained on ade < Original under the ade attack"]
     want = np.mean([adv_mean("standard-at", "ade", s, "ade") - adv_mean("original", "none", s, "ade") for s in (0, 1)])
-    assert r["mean"] == pytest.approx(want, abs=1e-6) and r["n_seeds"] == 2
+    assert r["mean"] == pytest.approx(want, abs=1e-6) and r["n_seeds"] == 2 and r["measure"] == "attacked metric"
+    # the same claim on the added error: each side's attacked minus its own benign value
+    added = {r["claim"]: r for r in built if r["measure"] == "added error"}
+    a = added["Standard AT trained on ade < Original under the ade attack"]
+    want_added = np.mean([(adv_mean("standard-at", "ade", s, "ade") - adv_mean("standard-at", "ade", s, "ade", col="ade"))
+                          - (adv_mean("original", "none", s, "ade") - adv_mean("original", "none", s, "ade", col="ade"))
+                          for s in (0, 1)])
+    assert a["mean"] == pytest.approx(want_added, abs=1e-6) and a["verdict"] == C.verdict(a["ci95"])
+    assert "Original < Mixup-SSAT on benign ADE" not in added  # a benign claim has one measure
     assert r["verdict"] == C.verdict(r["ci95"])
     assert C.verdict([-2.0, -0.1]) == "reproduced" and C.verdict([0.1, 2.0]) == "contradicted"
     assert C.verdict([-0.1, 0.1]) == "inconclusive" and C.verdict(None) == "not in the store"
@@ -378,17 +393,23 @@ def test_table2_puts_the_papers_numbers_beside_ours_for_a_dataset_it_reports(mon
         def defenses(self, ds):
             return []
 
+        def seeds(self, ds):
+            return []
+
     monkeypatch.setattr(T, "cell", lambda data, ds, d, metric, **kw: RD.Stat.of([1.0, 1.5]))
     t = T.table2(Data())
-    assert t.header[5:] == ["Paper, ADE attack", "Paper, Lat. attack", "Paper, Lon. attack", "Paper, Benign"]
+    assert t.header[5:7] == ["Mitigation, attacked (%)", "Mitigation, added (%)"]
+    assert t.header[7:] == ["Paper, ADE attack", "Paper, Lat. attack", "Paper, Lon. attack", "Paper, Benign"]
     ssat = next(r for r in t.rows if r[0] == "SSAT")
-    assert ssat[5:] == ["2.90", "0.41", "1.26", "1.87"]  # the paper's ApolloScape SSAT row, as printed
+    assert ssat[7:] == ["2.90", "0.41", "1.26", "1.87"]  # the paper's ApolloScape SSAT row, as printed
     assert ssat[1] == "1.25 ± 0.35" and "not a result of this code" in t.note
-    assert {float(r["mean"]) for r in t.csv_rows} == {1.25}  # the CSV holds our numbers only
-    assert "multicolumn{8}" in t.tex_header
+    assert next(r for r in t.rows if r[0] == "Original")[5:7] == ["(reference)", "(reference)"]
+    # the CSV holds our numbers only (the mitigations are missing here: no seeds)
+    assert {float(r["mean"]) for r in t.csv_rows if not r["metric"].startswith("mitigation")} == {1.25}
+    assert "multicolumn{10}" in t.tex_header
     Data.datasets = [DS]
     t = T.table2(Data())
-    assert len(t.header) == 5 and "Paper" not in t.note and "multicolumn{4}" in t.tex_header
+    assert len(t.header) == 7 and "Paper" not in t.note and "multicolumn{6}" in t.tex_header
 
 
 def test_a_rewrite_removes_what_it_no_longer_writes_and_keeps_the_rest(fake_store, tmp_path):

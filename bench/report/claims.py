@@ -38,27 +38,38 @@ class Side:
         return name + (f" (trained on {self.train_attack})" if self.train_attack else "")
 
 
+#: the two measures of an attack claim: the attacked metric (the paper's) and the added error
+#: (attacked minus benign on the same scenario), which a benign bias cannot pass
+MEASURES = ("attacked", "added")
+
+
 @dataclass(frozen=True)
 class Claim:
     group: str  # where the paper makes it
     text: str
     left: Side
     right: Side
+    measure: str = "attacked"  # MEASURES; benign claims are on the benign ADE ("attacked" = as is)
 
 
-def _values(data: ReportData, ds: str, side: Side, seed: int) -> dict[str, float] | None:
-    """scenario id -> the side's value for one seed, None where a record is missing."""
+def _values(data: ReportData, ds: str, side: Side, seed: int, added: bool = False) -> dict[str, float] | None:
+    """scenario id -> the side's value for one seed (``added``: attacked minus benign), None where a
+    record is missing."""
     attacks = ATTACKS3 if side.attack == "robust" else (side.attack,)
     tas = (side.train_attack,) if side.train_attack else None
-    return scenario_values(data, ds, side.defense, seed, attacks, tas)
+    return scenario_values(data, ds, side.defense, seed, attacks, tas, added=added and side.attack != "none")
 
 
 def paired_difference(data: ReportData, ds: str, left: Side, right: Side, *, resamples: int = 1000,
-                      bootstrap_seed: int = BOOTSTRAP_SEED) -> dict[str, Any]:
-    """Mean over seeds of the mean per-scenario left - right, its per-seed values and 95% CI."""
+                      bootstrap_seed: int = BOOTSTRAP_SEED, measure: str = "attacked") -> dict[str, Any]:
+    """Mean over seeds of the mean per-scenario left - right (on ``measure``), its per-seed values
+    and 95% CI."""
+    if measure not in MEASURES:
+        raise ValueError(f"measure must be one of {', '.join(MEASURES)}, got {measure!r}")
     per_seed, samples, sizes = {}, {}, {}
     for s in data.seeds(ds):
-        a, b = _values(data, ds, left, s), _values(data, ds, right, s)
+        a = _values(data, ds, left, s, measure == "added")
+        b = _values(data, ds, right, s, measure == "added")
         if a is None or b is None:
             continue
         ids = sorted(set(a) & set(b))
@@ -87,7 +98,17 @@ def verdict(ci: list[float] | None) -> str:
 
 
 def paper_claims() -> list[Claim]:
-    """The comparisons the SSAT paper draws from its Tables 2-5, and the adversarial-training check."""
+    """The comparisons the SSAT paper draws from its Tables 2-5, and the adversarial-training check:
+    each claim under an attack on both measures (the attacked metric first), benign claims once."""
+    out = []
+    for c in _paper_claims():
+        out.append(c)
+        if c.left.attack != "none":
+            out.append(Claim(c.group, c.text, c.left, c.right, measure="added"))
+    return out
+
+
+def _paper_claims() -> list[Claim]:
     out: list[Claim] = []
     for a in ATTACKS3:
         out.append(Claim("Table 2", f"SSAT < Standard AT under the {a} attack", Side("ssat", a), Side("standard-at", a)))
@@ -116,8 +137,12 @@ def build_claims(data: ReportData, *, resamples: int = 1000, bootstrap_seed: int
     rows = []
     for ds in data.datasets:
         for c in paper_claims():
-            d = paired_difference(data, ds, c.left, c.right, resamples=resamples, bootstrap_seed=bootstrap_seed)
-            rows.append({"dataset": ds, "group": c.group, "claim": c.text, "left": c.left.label(data.facts),
+            d = paired_difference(data, ds, c.left, c.right, resamples=resamples, bootstrap_seed=bootstrap_seed,
+                                  measure=c.measure)
+            measure = "benign ADE" if c.left.attack == "none" else \
+                ("added error" if c.measure == "added" else "attacked metric")
+            rows.append({"dataset": ds, "group": c.group, "claim": c.text, "measure": measure,
+                         "left": c.left.label(data.facts),
                          "right": c.right.label(data.facts), **d, "verdict": verdict(d["ci95"])})
     return rows
 
@@ -129,17 +154,19 @@ def _fmt(x: float | None) -> str:
 def render_markdown(rows: list[dict[str, Any]], provenance: str = "") -> str:
     out = ["# The paper's claims, re-measured", "",
            "Each claim is a paired difference left - right on the same attacked scenarios (metres; for "
-           "defenses trained under an attack, the mean over the three train attacks unless one is named). "
+           "defenses trained under an attack, the mean over the three train attacks unless one is named), "
+           "on two measures: the attacked metric (the paper's) and the added error (attacked minus benign on "
+           "the same scenario, so a defense whose benign predictions are biased cannot pass for robust). "
            "Mean over seeds ± std, 95% CI by paired bootstrap (seeds, then scenarios). Reproduced: the "
            "interval lies below 0; contradicted: above 0; inconclusive: it contains 0.", ""]
     for ds in dict.fromkeys(r["dataset"] for r in rows):
-        out += [f"## {ds}", "", "| Where | Claim | left - right | 95% CI | seeds | scenarios/seed | Verdict |",
-                "|---|---|---|---|---|---|---|"]
+        out += [f"## {ds}", "", "| Where | Claim | Measure | left - right | 95% CI | seeds | scenarios/seed | Verdict |",
+                "|---|---|---|---|---|---|---|---|"]
         for r in (r for r in rows if r["dataset"] == ds):
             ci = MISSING if not r["ci95"] else f"[{_fmt(r['ci95'][0])}, {_fmt(r['ci95'][1])}]"
             mean = _fmt(r["mean"]) + (f" ± {r['std']:.3f}" if r["std"] is not None else "")
             n = ",".join(str(v) for v in r["scenarios_per_seed"].values()) or MISSING
-            out.append(f"| {r['group']} | {r['claim']} | {mean} | {ci} | {r['n_seeds']} | {n} | {r['verdict']} |")
+            out.append(f"| {r['group']} | {r['claim']} | {r.get('measure', 'attacked metric')} | {mean} | {ci} | {r['n_seeds']} | {n} | {r['verdict']} |")
         out.append("")
     if provenance:
         out += [f"_{provenance}_", ""]
@@ -147,11 +174,11 @@ def render_markdown(rows: list[dict[str, Any]], provenance: str = "") -> str:
 
 
 def render_csv(rows: list[dict[str, Any]]) -> str:
-    head = ["dataset", "group", "claim", "n_seeds", "mean", "std", "ci_lo", "ci_hi", "verdict"]
+    head = ["dataset", "group", "claim", "measure", "n_seeds", "mean", "std", "ci_lo", "ci_hi", "verdict"]
     lines = [",".join(head)]
     for r in rows:
         lo, hi = (r["ci95"] or [None, None])
-        cells = [r["dataset"], r["group"], f'"{r["claim"]}"', str(r["n_seeds"]), fmt_csv(r["mean"]), fmt_csv(r["std"]),
+        cells = [r["dataset"], r["group"], f'"{r["claim"]}"', r.get("measure", "attacked metric"), str(r["n_seeds"]), fmt_csv(r["mean"]), fmt_csv(r["std"]),
                  fmt_csv(lo), fmt_csv(hi), r["verdict"]]
         lines.append(",".join(cells))
     return "\n".join(lines) + "\n"

@@ -38,6 +38,7 @@ from trajrobust.report.leaderboard_render import render_markdown
 from trajrobust.report.paper import load_paper_tables
 from trajrobust.report.stats import (
     BOOTSTRAP_SEED,
+    added_point,
     ci95,
     over_seeds,
     paired_bootstrap,
@@ -92,7 +93,8 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
         boot, sizes = paired_bootstrap(data, ds, defenses, seeds, bootstrap, bootstrap_seed) if bootstrap > 0 else ({}, {})
         added_boot = (paired_bootstrap(data, ds, defenses, seeds, bootstrap, bootstrap_seed, added=True)[0]
                       if bootstrap > 0 else {})
-        ob = boot.get("original", {})
+        ob, oab = boot.get("original", {}), added_boot.get("original", {})
+        added_seed = {d: {s: added_point(data, ds, d, s) for s in seeds} for d in defenses}
         group = []
         for d in defenses:
             mine = boot.get(d, {})
@@ -104,9 +106,16 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
             mit_b = over_seeds({s: 100.0 * (1.0 - mine[s] / ob[s]) for s in used_m if s in mine and s in ob}, used_m,
                                 draws if used_m == used else None)
             re = Stat.of(re_seed[d].values())
-            added = {s: _added_point(data, ds, d, s) for s in seeds}
+            added = added_seed[d]
             used_a = [s for s in seeds if added[s] is not None]
             add_b = over_seeds(added_boot.get(d, {}), used_a, draws if used_a == used else None)
+            # mitigation on the added error: 1 - (attacked - benign) / Original's, so that a benign bias
+            # (an attacked value pulled down by shorter benign predictions) cannot pass for robustness
+            mit_add_seed = _mitigation(added, added_seed.get("original", {}))
+            used_ma = [s for s in used_a if mit_add_seed[s] is not None]
+            mine_a = added_boot.get(d, {})
+            mit_add_b = over_seeds({s: 100.0 * (1.0 - mine_a[s] / oab[s]) for s in used_ma if s in mine_a and s in oab},
+                                   used_ma, draws if used_ma == used else None)
             subset_benign = Stat.of({s: _subset_benign_ade(data, ds, d, s) for s in seeds}.values())
             group.append({
                 # the entry's own seeds (those with a robust error), not the store's
@@ -116,6 +125,7 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
                 "robust_error": {**stat_json(re), "ci95": ci95(b)},
                 "added_error": {**stat_json(Stat.of(added.values())), "ci95": ci95(add_b)},
                 "mitigation_pct": {**stat_json(Stat.of(mit_seed[d].values())), "ci95": ci95(mit_b)},
+                "mitigation_added_pct": {**stat_json(Stat.of(mit_add_seed.values())), "ci95": ci95(mit_add_b)},
                 "reported": _reported(paper, ds, data.facts.of(d)),
                 "bootstrap": {"resamples": bootstrap, "seed": bootstrap_seed,
                               "scenarios_per_seed": {str(s): n for s, n in sorted(sizes.items())}},
@@ -144,12 +154,15 @@ def _attach_setting(view: ReportData, ds: str, group: list[dict[str, Any]]) -> N
         re_seed[e["defense"]] = {s: (None if any(c[s] is None for c in cols) else float(np.mean([c[s] for c in cols])))
                                  for s in seeds}
     orig = re_seed.get("original", {})
+    orig_added = {s: added_point(view, ds, "original", s) for s in seeds}
     for e in group:
         mine = re_seed[e["defense"]]
-        mit = {s: (None if mine[s] is None or orig.get(s) in (None, 0.0) else 100.0 * (1.0 - mine[s] / orig[s]))
-               for s in seeds}
+        mit = _mitigation(mine, orig)
+        added = {s: added_point(view, ds, e["defense"], s) for s in seeds}
         e[f"{view.setting}_setting"] = {"robust_error": stat_json(Stat.of(mine.values())),
                                         "mitigation_pct": stat_json(Stat.of(mit.values())),
+                                        "added_error": stat_json(Stat.of(added.values())),
+                                        "mitigation_added_pct": stat_json(Stat.of(_mitigation(added, orig_added).values())),
                                         "what": PAPER_SETTING_NOTE}
 
 
@@ -217,11 +230,10 @@ def rank_group(group: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return audited
 
 
-def _added_point(data: ReportData, ds: str, defense: str, seed: int) -> float | None:
-    """A seed's added error: the mean over attacked scenarios of attacked minus benign (per attack
-    in its own metric), averaged over attacks and train attacks as robust error is."""
-    v = scenario_values(data, ds, defense, seed, added=True)
-    return None if not v else float(np.mean(list(v.values())))
+def _mitigation(mine: dict[int, float | None], orig: dict[int, float | None]) -> dict[int, float | None]:
+    """Per seed, 100 x (1 - mine / Original's); None where either is missing or Original's is 0."""
+    return {s: (None if v is None or orig.get(s) in (None, 0.0) else 100.0 * (1.0 - v / orig[s]))
+            for s, v in mine.items()}
 
 
 def _subset_benign_ade(data: ReportData, ds: str, defense: str, seed: int) -> float | None:

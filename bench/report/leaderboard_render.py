@@ -23,13 +23,14 @@ def _with_ci(st: dict[str, Any], digits: int = 2) -> str:
 
 
 HEADER = ["Rank", "Defense", "Worst-case robust error (audit, m)", "Masking flag", "Robust error (m) [95% CI]", "Mitigation vs Original (%) [95% CI]",
-          "Added error (m) [95% CI]", "Rank by added error", "ADE atk", "Lat atk", "Lon atk", "Benign ADE",
+          "Added error (m) [95% CI]", "Mitigation on added error (%) [95% CI]", "Rank by added error", "ADE atk", "Lat atk", "Lon atk", "Benign ADE",
           "Benign ADE (attacked subset)", "Paper: robust error", "Paper: mitigation (%)"]
 
 
 def _header(entries: list[dict[str, Any]]) -> list[str]:
     if any(e.get("paper_setting") for e in entries):
-        return HEADER[:6] + ["Robust error, paper setting (m)", "Mitigation, paper setting (%)"] + HEADER[6:]
+        return HEADER[:6] + ["Robust error, paper setting (m)", "Mitigation, paper setting (%)",
+                             "Mitigation on added error, paper setting (%)"] + HEADER[6:]
     return HEADER
 
 
@@ -44,16 +45,19 @@ def _rows(entries: list[dict[str, Any]]) -> list[list[str]]:
                      _num(au["worst_case_robust_error"]) if au else MISSING,
                      ("FLAGGED" if au["flagged"] else "no") if au else MISSING, _with_ci(e["robust_error"]),
                      _with_ci(e["mitigation_pct"], 1) if e["defense"] != "original" else "(reference)",
-                     _with_ci(e["added_error"]), str(ra) if ra else MISSING,
+                     _with_ci(e["added_error"]),
+                     (_with_ci(e["mitigation_added_pct"], 1) if "mitigation_added_pct" in e else MISSING)
+                     if e["defense"] != "original" else "(reference)", str(ra) if ra else MISSING,
                      _num(m["ade_attack"]["mean"]), _num(m["lateral_attack"]["mean"]),
                      _num(m["longitudinal_attack"]["mean"]), _num(m["benign_ade"]["mean"]),
                      _num(e["benign_ade_attacked_subset"]["mean"]),
                      _num(rep.get("robust_error")), _num(rep.get("mitigation_pct"), 1)])
         if paper:
             ps = e.get("paper_setting") or {}
+            ref = e["defense"] == "original"
             rows[-1][6:6] = [_num((ps.get("robust_error") or {}).get("mean")),
-                             _num((ps.get("mitigation_pct") or {}).get("mean"), 1)
-                             if e["defense"] != "original" else "(reference)"]
+                             "(reference)" if ref else _num((ps.get("mitigation_pct") or {}).get("mean"), 1),
+                             "(reference)" if ref else _num((ps.get("mitigation_added_pct") or {}).get("mean"), 1)]
     return rows
 
 
@@ -61,7 +65,8 @@ NOTE = ("Ranked by the audit's worst-case robust error where every entry has a `
         "of an attack ensemble per scenario, averaged like robust error; table_audit.md), else by robust error: the "
         "mean over the ADE, lateral and longitudinal attacks of the defense's Table 2 cells (lower is more robust); "
         "each entry's `ranked_by` says which. A masking flag marks an entry whose audit found signs of gradient "
-        "masking or an unspent budget. Mitigation = 1 - robust error / Original's. Added error: attacked minus "
+        "masking or an unspent budget. Mitigation, two ways: on the attacked metric (the paper's: 1 - robust "
+        "error / Original's) and on the added error (1 - added error / Original's). Added error: attacked minus "
         "benign on the same scenarios, per attack in its own metric, averaged the same way (a merely biased "
         "defense cannot win by it); both ranks are shown. Values are mean ± std over seeds; 95% CIs: paired "
         "bootstrap, seeds then attacked scenarios. The paper's columns are the SSAT paper's own Table 2 numbers "

@@ -38,7 +38,7 @@ COLUMNS = [  # (key in the row object, header, numeric)
     ("rank", "Rank", True), ("name", "Defense", False), ("worst", "Worst-case robust error (m)", True),
     ("flag", "Masking flag", False), ("robust", "Robust error (m)", True), ("ci", "95% CI", False),
     ("mitigation", "Mitigation vs Original (%)", True),
-    ("added", "Added error (m)", True), ("ade", "ADE atk (m)", True), ("lat", "Lat atk (m)", True),
+    ("added", "Added error (m)", True), ("mitigation_added", "Mitigation on added error (%)", True), ("ade", "ADE atk (m)", True), ("lat", "Lat atk (m)", True),
     ("lon", "Lon atk (m)", True), ("benign", "Benign ADE (m)", True), ("seeds", "Seeds", True),
     ("source", "Source", False), ("verified", "Verified", False),
     # the SSAT paper's own numbers for the same dataset (its split, model and attack), never ours
@@ -200,7 +200,8 @@ def _row(card: dict[str, Any]) -> dict[str, Any]:
             "mitigation": (card.get("mitigation_pct") or {}).get("mean"),
             "paper_robust": (card.get("reported") or {}).get("robust_error"),
             "paper_mitigation": (card.get("reported") or {}).get("mitigation_pct"),
-            "added": card.get("added_error", {}).get("mean"), "ade": m.get("ade_attack", {}).get("mean"),
+            "added": card.get("added_error", {}).get("mean"),
+            "mitigation_added": (card.get("mitigation_added_pct") or {}).get("mean"), "ade": m.get("ade_attack", {}).get("mean"),
             "lat": m.get("lateral_attack", {}).get("mean"), "lon": m.get("longitudinal_attack", {}).get("mean"),
             "benign": m.get("benign_ade", {}).get("mean"), "seeds": len(card.get("seeds", [])),
             "source": (card.get("card") or {}).get("source", ""), "ranked_by": card.get("ranked_by", ""),

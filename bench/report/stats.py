@@ -62,6 +62,13 @@ def scenario_values(data: ReportData, ds: str, defense: str, seed: int, attacks:
     return {i: float(np.mean([p[i] for p in parts])) for i in ids}
 
 
+def added_point(data: ReportData, ds: str, defense: str, seed: int) -> float | None:
+    """A seed's added error: the mean over attacked scenarios of attacked minus benign (per attack
+    in its own metric), averaged over attacks and train attacks as robust error is."""
+    v = scenario_values(data, ds, defense, seed, added=True)
+    return None if not v else float(np.mean(list(v.values())))
+
+
 def paired_bootstrap(data: ReportData, ds: str, defenses: list[str], seeds: list[int], resamples: int,
                bootstrap_seed: int, added: bool = False) -> tuple[dict[str, dict[int, np.ndarray]], dict[int, int]]:
     """defense -> seed -> robust (or added) error per resample; the resampled scenarios are shared

@@ -36,9 +36,11 @@ from trajrobust.report.data import (
     Stat,
     cell,
     fmt_csv,
+    per_seed,
     predictor_label,
 )
 from trajrobust.report.paper import load_paper_tables
+from trajrobust.report.stats import added_point
 from trajrobust.store import schema as S
 from trajrobust.store.facts import Facts
 
@@ -135,6 +137,28 @@ def table1(data: ReportData) -> Table:
                  note=f"Each cell: benign / attacked, on the same attacked scenarios, {MISSING} = not in the store.")
 
 
+MITIGATION_COLUMNS = (("mitigation_attacked", "Mitigation, attacked (%)"), ("mitigation_added", "Mitigation, added (%)"))
+
+
+def mitigations(data: ReportData, ds: str, defense: str) -> dict[str, Stat]:
+    """A defense's mitigation vs Original, per seed then over seeds, two ways: on the attacked
+    metric (the paper's: 1 - robust error / Original's, robust error = the mean of the three attack
+    cells) and on the added error (1 - (attacked - benign) / Original's), which a benign bias cannot
+    pass."""
+    def robust(d: str) -> dict[int, float | None]:
+        cols = [per_seed(data, ds, d, table2_metric(a)) for a in ATTACKS3]
+        return {s: None if any(c[s] is None for c in cols) else float(sum(c[s] for c in cols) / 3)
+                for s in data.seeds(ds)}
+
+    def mit(mine: dict[int, float | None], orig: dict[int, float | None]) -> Stat:
+        return Stat.of(None if v is None or orig.get(s) in (None, 0.0) else 100.0 * (1.0 - v / orig[s])
+                       for s, v in mine.items())
+
+    added = {d: {s: added_point(data, ds, d, s) for s in data.seeds(ds)} for d in (defense, "original")}
+    return {"mitigation_attacked": mit(robust(defense), robust("original")),
+            "mitigation_added": mit(added[defense], added["original"])}
+
+
 def table2(data: ReportData) -> Table:
     """Defenses x attacks; for a dataset the paper reports (its Table 2: ApolloScape, Argoverse 1
     and 2), the paper's own numbers in clearly labelled reference columns beside ours."""
@@ -145,9 +169,9 @@ def table2(data: ReportData) -> Table:
     multi = len(data.datasets) > 1
     header = ["Method"]
     for ds in data.datasets:
-        header += [f"{ds}: {h}" if multi else h for _, h in cols]
+        header += [f"{ds}: {h}" if multi else h for _, h in (*cols, *MITIGATION_COLUMNS)]
         header += [f"{ds}: Paper, {h}" if multi else f"Paper, {h}" for _, h in cols] if ds in reported else []
-    tex_header = " & " + " & ".join(f"\\multicolumn{{{8 if ds in reported else 4}}}{{c}}{{{_tex(ds)}}}"
+    tex_header = " & " + " & ".join(f"\\multicolumn{{{10 if ds in reported else 6}}}{{c}}{{{_tex(ds)}}}"
                                      for ds in data.datasets) + " \\\\"
     rows, csv_rows = [], []
     facts = data.facts
@@ -160,6 +184,12 @@ def table2(data: ReportData) -> Table:
                 metric = "ade" if c == "benign" else S.TABLE_METRIC[c]
                 csv_rows.append(_csv_row(facts, "table2", ds, d, "mean" if facts.uses_train_attack(d) else "none",
                                          "none" if c == "benign" else c, metric, "value", st))
+            mits = mitigations(data, ds, d) if d != "original" else {}
+            for key, _ in MITIGATION_COLUMNS:
+                row.append(mits[key].text(1) if mits else "(reference)")
+                if mits:
+                    csv_rows.append(_csv_row(facts, "table2", ds, d, "mean" if facts.uses_train_attack(d) else "none",
+                                             "robust", key, "pct", mits[key]))
             if ds in reported:
                 mine = paper_t2[(paper_t2["dataset"] == ds) & (paper_t2["method"] == facts.label(d))]
                 for c, _ in cols:
@@ -172,7 +202,10 @@ def table2(data: ReportData) -> Table:
                  csv_rows, tex_header=tex_header,
                  note=("ADE attack: ADE; Lat. attack: lateral deviation to the right; Lon. attack: longitudinal "
                        "deviation forward; Benign: ADE on the test split. Defenses trained under an attack: mean "
-                       f"over the three train attacks. {MISSING} = not in the store." + paper_note))
+                       "over the three train attacks. Mitigation vs Original, two ways, per seed then over seeds: "
+                       "attacked = 1 - the mean of the three attack cells / Original's (the paper's); added = 1 - the "
+                       "added error (attacked minus benign on the same scenarios) / Original's, which a benign bias "
+                       f"cannot pass. {MISSING} = not in the store." + paper_note))
 
 
 def table_at(data: ReportData, name: str) -> Table:
