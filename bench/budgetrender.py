@@ -27,7 +27,8 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
            command: str) -> list[Path]:
     """Write ``study.md``, ``study.png`` and ``chosen.json`` into ``out``; returns their paths."""
     summary = study.summarise(load_rows(out), seeds)
-    chosen = {d: study.choose(summary, d) for d in defenses}
+    extra = study.attack_budgets_that_matter(summary) if "standard-at" in defenses else ()
+    chosen = {d: study.choose(summary, d, extra if d != "standard-at" else ()) for d in defenses}
     lines = [f"# Budget study: {dataset}, preset `{preset}`, seeds {', '.join(map(str, seeds))}", "",
              f"Made by `{command}`. Validation split only; the rule (docs/BUDGETS.md) was fixed before",
              "the study ran: the lowest robust error (ADE under the ADE attack, default setting) whose benign",
@@ -36,12 +37,20 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
     orig = summary[0]
     lines += [f"Original: benign validation ADE {orig['val_ade']:.3f} m ({_fmt_seeds(orig['val_ade_seeds'])}), "
               f"robust error {orig['val_robust']:.3f} m ({_fmt_seeds(orig['val_robust_seeds'])}).", ""]
+    if extra:
+        lines += [f"Second phase: on Standard AT, {', '.join(c.name for c in extra)} beat \"rate x16\" (the same rate "
+                  f"at the preset's train-time attack) by more than {study.TIE_SHARE:.0%}, so the SSAT family tried "
+                  "them too.", ""]
+    elif "standard-at" in defenses:
+        lines += ["Second phase: on Standard AT no train-time attack budget beat \"rate x16\" by more than "
+                  f"{study.TIE_SHARE:.0%}, so the SSAT family kept the preset's attack budget.", ""]
     lines += ["| defense | candidate | budget | benign ADE (m) | benign cost | robust error (m) | per seed | "
               "mitigation | train s | chosen |", "|---|---|---|---|---|---|---|---|---|---|"]
     for d in defenses:
         pick = chosen[d]
-        names = [c.name for c in study.grid(d)]
-        for r in sorted((r for r in summary if r["defense"] == d), key=lambda r: names.index(r["candidate"])):
+        names = [c.name for c in study.grid(d, extra if d != "standard-at" else ())]
+        for r in sorted((r for r in summary if r["defense"] == d and r["candidate"] in names),
+                        key=lambda r: names.index(r["candidate"])):
             mark = "**chosen**" if pick and r["candidate"] == pick["candidate"] else \
                 ("over the bound" if r["benign_cost"] > study.MAX_BENIGN_COST else "")
             budget = ", ".join([*r["budget"]["set"], *(f"{k}={v}" for k, v in r["budget"]["options"].items())]) or "preset"

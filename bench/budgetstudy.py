@@ -9,7 +9,10 @@ candidate budgets (``grid``), each trained on the training split for every seed 
 - admissible: benign cost at most ``MAX_BENIGN_COST`` (1.15x);
 - chosen: the admissible candidate with the lowest robust error; one within ``TIE_SHARE`` (1 %) of
   the lowest that comes earlier in the grid (the grid is ordered cheapest first) is taken instead;
-- no admissible candidate: the one with the lowest benign cost, flagged ``admissible = False``.
+- no admissible candidate: the one with the lowest benign cost, flagged ``admissible = False``;
+- second phase: the train-attack budgets tried on Standard AT that beat the same rate at the
+  preset's attack by more than ``TIE_SHARE`` are tried on the SSAT family too
+  (``attack_budgets_that_matter``).
 """
 
 from __future__ import annotations
@@ -75,16 +78,34 @@ ATTACK_BUDGET_GRID = (
 AUGMENTATION_GRID = (Candidate("preset"), Candidate("rate x4", rate=4), Candidate("rate x16", rate=16))
 
 
-def grid(defense: str) -> tuple[Candidate, ...]:
-    """The candidates of ``defense``, cheapest first (2 restarts cost about 1.75x one epoch's
-    training, 2 epochs 2x, 10 iterations about 2.75x)."""
+#: every candidate, cheapest first (2 restarts cost about 1.75x one epoch's training, 2 epochs 2x,
+#: 10 iterations about 2.75x); a grid is the subset a defense tries, in this order
+COST_ORDER = ADVERSARIAL_GRID[:-1] + ATTACK_BUDGET_GRID[1:] + ADVERSARIAL_GRID[-1:] + ATTACK_BUDGET_GRID[:1]
+
+
+def grid(defense: str, extra: tuple[Candidate, ...] = ()) -> tuple[Candidate, ...]:
+    """The candidates of ``defense``, cheapest first; ``extra``: the train-attack budgets that
+    Standard AT found to matter (``attack_budgets_that_matter``), which the SSAT family then tries."""
     if defense == "standard-at":
-        return ADVERSARIAL_GRID[:-1] + ATTACK_BUDGET_GRID[1:] + ADVERSARIAL_GRID[-1:] + ATTACK_BUDGET_GRID[:1]
-    if defense in ADVERSARIAL:
-        return ADVERSARIAL_GRID
-    if defense in AUGMENTATION:
+        allowed = ADVERSARIAL_GRID + ATTACK_BUDGET_GRID
+    elif defense in ADVERSARIAL:
+        allowed = ADVERSARIAL_GRID + tuple(extra)
+    elif defense in AUGMENTATION:
         return AUGMENTATION_GRID
-    raise ValueError(f"the budget study covers {', '.join(ADVERSARIAL + AUGMENTATION)}, not {defense!r}")
+    else:
+        raise ValueError(f"the budget study covers {', '.join(ADVERSARIAL + AUGMENTATION)}, not {defense!r}")
+    return tuple(c for c in COST_ORDER if c in allowed)
+
+
+def attack_budgets_that_matter(summary: list[dict[str, Any]]) -> tuple[Candidate, ...]:
+    """The train-attack budgets (``ATTACK_BUDGET_GRID``) whose Standard AT robust error is more than
+    ``TIE_SHARE`` below "rate x16"'s (the same rate with the preset's attack): the rule's second
+    phase studies the SSAT family at them too. Empty until Standard AT is measured on every seed."""
+    mine = {r["candidate"]: r for r in summary if r["defense"] == "standard-at"}
+    base = mine.get("rate x16")
+    if base is None or any(c.name not in mine for c in ATTACK_BUDGET_GRID):
+        return ()
+    return tuple(c for c in ATTACK_BUDGET_GRID if mine[c.name]["val_robust"] < base["val_robust"] * (1 - TIE_SHARE))
 
 
 def summarise(rows: Iterable[Mapping[str, Any]], seeds: list[int]) -> list[dict[str, Any]]:
@@ -117,10 +138,11 @@ def summarise(rows: Iterable[Mapping[str, Any]], seeds: list[int]) -> list[dict[
     return out
 
 
-def choose(summary: list[dict[str, Any]], defense: str) -> dict[str, Any] | None:
-    """The rule (module docstring) on ``defense``'s summarised candidates, in grid order."""
-    names = [c.name for c in grid(defense)]
-    cands = sorted((r for r in summary if r["defense"] == defense), key=lambda r: names.index(r["candidate"]))
+def choose(summary: list[dict[str, Any]], defense: str, extra: tuple[Candidate, ...] = ()) -> dict[str, Any] | None:
+    """The rule (module docstring) on ``defense``'s summarised candidates of its grid, in grid order."""
+    names = [c.name for c in grid(defense, extra)]
+    cands = sorted((r for r in summary if r["defense"] == defense and r["candidate"] in names),
+                   key=lambda r: names.index(r["candidate"]))
     if not cands:
         return None
     admissible = [r for r in cands if r["benign_cost"] <= MAX_BENIGN_COST]

@@ -185,13 +185,20 @@ def _configuration_checks(entry: dict[str, Any], m: dict[str, Any], runner: Any,
     here = at_key_precision(_plain(threat_model(_plain(spec.__dict__))))
     for what, claimed in (("the card's declared", entry["card"]["threat_model"]),
                           ("the run's logged", threat_model((logged or {}).get("spec") or {}))):
-        claimed = at_key_precision(_plain(claimed))
-        bad = sorted(k for k in set(here) | set(claimed) if here.get(k) != claimed.get(k))
-        out.append(Check(f"{label}: {what} threat model is the configuration's"
-                         + (f" (differs in {', '.join(bad)})" if bad else ""),
-                         "; ".join(f"{k}={claimed.get(k)}" for k in bad) or "same",
-                         "; ".join(f"{k}={here.get(k)}" for k in bad) or "same", "exact", not bad))
+        out.append(declared_check(f"{label}: {what} threat model is the configuration's", here,
+                                  at_key_precision(_plain(claimed))))
     return out
+
+
+def declared_check(what: str, here: dict[str, Any], claimed: dict[str, Any]) -> Any:
+    """One row: a declared configuration (``claimed``) equals the re-created one (``here``), naming
+    the fields that differ."""
+    from trajrobust.verify import Check
+
+    bad = sorted(k for k in set(here) | set(claimed) if here.get(k) != claimed.get(k))
+    return Check(what + (f" (differs in {', '.join(bad)})" if bad else ""),
+                 "; ".join(f"{k}={claimed.get(k)}" for k in bad) or "same",
+                 "; ".join(f"{k}={here.get(k)}" for k in bad) or "same", "exact", not bad)
 
 
 def _compare(label: str, want: Any, got: Any, ids: list[str], columns: list[str]) -> list[Any]:

@@ -1,6 +1,6 @@
 """``bench verify``: re-create a leaderboard entry's evaluation from what its card declares.
 
-A card (``results/<name>/leaderboard/<dataset>/<preset>/<defense>.json``) is checked in three steps,
+A card (``results/<name>/leaderboard/<dataset>/<preset>/<defense>.json``) is checked in four steps,
 each giving rows of number / card / re-run / difference / tolerance / pass:
 
 1. **What it declares can be had here**: the defense's plugin distribution and version and the
@@ -18,6 +18,12 @@ each giving rows of number / card / re-run / difference / tolerance / pass:
    records the card averages (benign; each attack under each setting; ``--full``: all of them), and
    each scenario's metrics, success, perturbation size and planning columns are compared with the
    export's records.
+4. **Its audit is its records', and they are its models'** (:mod:`trajrobust.reevaluate_audit`):
+   the card's audit (worst-case robust error, per seed, flags) and each audit's summary, worst case
+   and flags are recomputed from the exported audit records; then, under the configuration and
+   audit budget re-created from the card, every ensemble member attacks the shipped weights again
+   on a keyed sample of the audited scenarios, compared scenario by scenario with those records,
+   member by member and for the worst case.
 
 The tolerances are in :data:`TOLERANCES`, each with its reason (docs/DETERMINISM.md, "Determinism: what holds
 where").
@@ -34,6 +40,7 @@ from typing import Any, Callable
 import numpy as np
 
 from trajrobust.reevaluate import reevaluate, sample_ids, sha256  # noqa: F401 - step 3, bench verify's API
+from trajrobust.reevaluate_audit import check_audit, reevaluate_audit  # noqa: F401 - step 4, the card's audit
 
 #: name -> (tolerance, why); ``bench verify --help`` and the README print them
 TOLERANCES: dict[str, tuple[float, str]] = {
@@ -152,16 +159,6 @@ def check_card_numbers(entry: dict[str, Any], export: Path) -> list[Check]:
     if not diffs:
         return [Check(f"every number of the card, rebuilt from {export.name}/", "all", "all equal", "card", True)]
     return [Check(path, a, b, "card", False) for path, a, b in diffs]
-
-
-def check_audit(entry: dict[str, Any]) -> list[Check]:
-    """An audit's worst case is not re-evaluated from the weights (yet): a card that shows one, and
-    may be ranked by it, cannot pass, rather than pass with a number no check has seen."""
-    audit = entry.get("audit")
-    if not audit:
-        return []
-    return [Check("the card's audit (worst case, masking flags): re-evaluated from the weights",
-                  audit.get("worst_case_robust_error"), "not re-evaluated by bench verify", "exact", False)]
 
 
 def check_runs_against_records(entry: dict[str, Any], export: Path) -> list[Check]:

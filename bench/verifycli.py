@@ -70,15 +70,16 @@ def cmd_verify(args: argparse.Namespace) -> int:
         if all(c.ok for c in checks):
             checks += V.check_card_numbers(entry, layout.export)
             checks += V.check_runs_against_records(entry, layout.export)
-            checks += V.check_audit(entry)
+            checks += V.check_audit(entry, layout.export)
             say = (lambda msg: None) if args.quiet else (lambda msg, stem=path.stem: tqdm.write(f"{stem}: {msg}"))
             if args.retrain:
                 checks += V.retrain(entry, seeds=args.seeds, cache_dir=args.cache_dir, device=args.device,
                                     progress=not args.quiet, say=say)
             else:
-                checks += V.reevaluate(entry, layout, seeds=args.seeds, sample=None if args.full else args.sample,
-                                       cache_dir=args.cache_dir, device=args.device, progress=not args.quiet,
-                                       draw=draw, say=say, root=args.root)
+                again = dict(seeds=args.seeds, sample=None if args.full else args.sample, cache_dir=args.cache_dir,
+                             device=args.device, progress=not args.quiet, draw=draw, say=say, root=args.root)
+                checks += V.reevaluate(entry, layout, **again)
+                checks += V.reevaluate_audit(entry, layout, **again)
         ok = all(c.ok for c in checks)
         print(render(path, checks, time.time() - t0, all_rows=args.all_rows))
         if ok and args.record and args.seeds and sorted(args.seeds) != sorted(int(s) for s in entry["seeds"]):
@@ -100,8 +101,10 @@ def condensed(checks: list[Any]) -> list[Any]:
 
     out, groups = [], {}
     for c in checks:
-        # a re-evaluated model's rows ("seed 0, ade: ..."), not a retrain's ("seed 0 retrained: ...")
-        model = c.number.split(":", 1)[0] if re.match(r"seed \d+, [^:]+:", c.number) else None
+        # a re-evaluated model's rows ("seed 0, ade: ..."; its audit's: "seed 0, ade: audit: ..."), not a
+        # retrain's ("seed 0 retrained: ...")
+        found = re.match(r"(seed \d+, [^:]+)(: audit)?:", c.number)
+        model = "".join(g or "" for g in found.groups()) if found else None
         if c.ok and model is not None and c.tolerance == "scenario":
             groups.setdefault(model, []).append(c)
             if len(groups[model]) == 1:
@@ -113,7 +116,9 @@ def condensed(checks: list[Any]) -> list[Any]:
         if isinstance(item, str):
             mine = groups[item]
             worst = max((c.worst if c.worst is not None else c.difference or 0.0) for c in mine)
-            rows.append(Check(f"{item}: {len(mine)} re-evaluated numbers (benign, every attack and setting)",
+            what = "every member and objective, and the worst case" if item.endswith(": audit") else \
+                "benign, every attack and setting"
+            rows.append(Check(f"{item}: {len(mine)} re-evaluated numbers ({what})",
                               "-", "-", "scenario", True, worst=worst))
         else:
             rows.append(item)

@@ -83,7 +83,8 @@ def _unit(args: dict[str, Any]) -> list[str]:
         return done
     train_attack = study.STUDY_TRAIN_ATTACK if defense in study.ADVERSARIAL else "none"
     base_preset = runner.preset
-    for cand in study.grid(defense):
+    extra = tuple(c for c in study.ATTACK_BUDGET_GRID if c.name in args.get("extra", ()))
+    for cand in study.grid(defense, extra):
         path = _row_path(out, defense, cand.name, seed)
         if path.exists():
             continue
@@ -106,6 +107,30 @@ def _unit(args: dict[str, Any]) -> list[str]:
     return done
 
 
+def _run_units(units: list[dict[str, Any]], jobs: int, desc: str, quiet: bool) -> None:
+    """Each unit in a worker process; a failed unit is named and stops the study (rows kept)."""
+    bar = tqdm(total=len(units), desc=desc, disable=quiet, unit="unit")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("forkserver")) as pool:
+        futures = {pool.submit(_unit, u): u for u in units}
+        for fut in as_completed(futures):
+            u = futures[fut]
+            try:
+                fut.result()
+            except Exception as exc:
+                print(f"{u['defense']} seed {u['seed']}: {type(exc).__name__}: {exc}", file=sys.stderr)
+                raise
+            bar.update(1)
+    bar.close()
+
+
+def _extra(out: Path, seeds: list[int], defenses: list[str]) -> tuple[study.Candidate, ...]:
+    from trajrobust.budgetrender import load_rows
+
+    if "standard-at" not in defenses:
+        return ()
+    return study.attack_budgets_that_matter(study.summarise(load_rows(out), seeds))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", default="synthetic")
@@ -124,26 +149,20 @@ def main(argv: list[str] | None = None) -> int:
     defenses = [d.strip() for d in args.defenses.split(",") if d.strip()]
     for d in defenses:
         study.grid(d)  # an unknown defense fails before any work
+    common = dict(out=str(args.out), dataset=args.dataset, root=args.root, preset=args.preset,
+                  cache_dir=args.cache_dir, val_subset=args.val_subset)
     if not args.render:
-        common = dict(out=str(args.out), dataset=args.dataset, root=args.root, preset=args.preset,
-                      cache_dir=args.cache_dir, val_subset=args.val_subset)
         # Original first (every candidate's benign cost is against it), then the longest units first
         units = [dict(common, defense="original", seed=s) for s in seeds]
         units += sorted((dict(common, defense=d, seed=s) for d in defenses for s in seeds),
                         key=lambda u: -len(study.grid(u["defense"])))
-        todo = sum(1 + (0 if u["defense"] == "original" else len(study.grid(u["defense"])) - 1) for u in units)
-        bar = tqdm(total=todo, desc="budget study", disable=args.quiet)
-        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("forkserver")) as pool:
-            futures = {pool.submit(_unit, u): u for u in units}
-            for fut in as_completed(futures):
-                u = futures[fut]
-                try:
-                    names = fut.result()
-                except Exception as exc:  # one failed unit is named; the others' rows are kept
-                    print(f"{u['defense']} seed {u['seed']}: {type(exc).__name__}: {exc}", file=sys.stderr)
-                    raise
-                bar.update(max(1, len(names)) if u["defense"] != "original" else 1)
-        bar.close()
+        _run_units(units, args.jobs, "budget study", args.quiet)
+        # the rule's second phase: the train-attack budgets that mattered on Standard AT, on the SSAT family
+        extra = _extra(args.out, seeds, defenses)
+        if extra:
+            units = [dict(common, defense=d, seed=s, extra=[c.name for c in extra])
+                     for d in defenses if d in study.ADVERSARIAL and d != "standard-at" for s in seeds]
+            _run_units(units, args.jobs, f"second phase ({', '.join(c.name for c in extra)})", args.quiet)
     from trajrobust.budgetrender import render
     paths = render(args.out, seeds, defenses, dataset=args.dataset, preset=args.preset,
                    command=" ".join(["python scripts/budget_study.py", *(argv if argv is not None else sys.argv[1:])]))

@@ -99,3 +99,33 @@ def test_render_writes_table_picture_and_choice(tmp_path):
     (tmp_path / "rows" / "bad.json").write_text("{")
     with pytest.raises(ValueError, match="bad.json: not JSON"):
         render(tmp_path, [0], ["standard-at"], dataset="synthetic", preset="smoke", command="x")
+
+
+def test_second_phase_takes_the_attack_budgets_that_beat_the_same_rate_on_standard_at():
+    rows = _rows({"original": [(1.0, 10.0)], "rate x16": [(1.1, 8.0)], "rate x16, 2 restarts": [(1.1, 7.96)],
+                  "rate x16, 10 iterations": [(1.1, 7.0)]})
+    summary = study.summarise(rows, [0])
+    extra = study.attack_budgets_that_matter(summary)
+    assert [c.name for c in extra] == ["rate x16, 10 iterations"]  # 2 restarts is within 1 %
+    assert "rate x16, 10 iterations" in [c.name for c in study.grid("ssat", extra)]
+    assert "rate x16, 10 iterations" not in [c.name for c in study.grid("ssat")]
+    assert study.attack_budgets_that_matter(study.summarise(rows[:2], [0])) == ()  # not all measured yet
+
+
+@pytest.mark.slow
+def test_study_script_runs_resumes_and_renders(tmp_path):
+    import subprocess
+    import sys
+
+    out, cache = tmp_path / "study", tmp_path / "cache"
+    cmd = [sys.executable, "scripts/budget_study.py", "--preset", "smoke", "--out", str(out), "--defenses",
+           "heuristic-aug", "--seeds", "0", "--val-subset", "4", "--cache-dir", str(cache), "--jobs", "1", "--quiet"]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    rows = sorted(p.name for p in (out / "rows").glob("*.json"))
+    assert len(rows) == 1 + len(study.AUGMENTATION_GRID) and (out / "study.png").exists()
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}
+    (out / "rows" / rows[-1]).unlink()  # an interrupted study: only the missing row is measured again
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    again = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}
+    assert set(again) == set(first) and all(again[n] == first[n] for n in first if n != rows[-1])
+    assert "heuristic-aug" in json.loads((out / "chosen.json").read_text())["candidates"]

@@ -270,6 +270,10 @@ def _export(tmp_path: Path) -> Path:
     (lambda m: {**m, "files": list(m["files"])}, "'files' must map names to strings"),
     (lambda m: {**m, "records": {"r": 3}}, "'records' must map names to strings"),
     (lambda m: {**m, "files": {**m["files"], "../../etc/passwd": "0" * 64}}, "is not a file name of this folder"),
+    # the audits' records (bench verify re-evaluates them): files of this folder, hashed like the rest
+    (lambda m: {**m, "audit_records": {"r": 3}}, "'audit_records' must map names to strings"),
+    (lambda m: {**m, "audit_records": {"r": "../audit.parquet"}}, "is not a file name of this folder"),
+    (lambda m: {**m, "audit_records": {"r": "audit-records-0.parquet"}}, "'files' does not list audit-records-0"),
 ])
 def test_a_malformed_export_manifest_is_one_line_naming_it(tmp_path, edit, message):
     folder = _export(tmp_path)

@@ -168,8 +168,9 @@ def test_a_package_facade_exports_every_public_name_of_its_modules(package):
                          else [t.id for t in node.targets if isinstance(t, ast.Name)] if isinstance(node, ast.Assign)
                          else [])
                 missing += [f"{m}.{n}" for n in names if not n.startswith("_") and n != "log" and not hasattr(pkg, n)]
+    # run sources and their files, imported by path like .source
     modules_not_reexported = {"trajrobust.store.source", "trajrobust.store.facts", "trajrobust.store.export_checks",
-                              "trajrobust.store.merged"}  # run sources, imported by path like .source
+                              "trajrobust.store.merged", "trajrobust.store.audit_records"}
     missing = [x for x in missing if x.rsplit(".", 1)[0] not in modules_not_reexported]
     assert not missing, f"{package}/__init__.py does not re-export: {missing}"
 

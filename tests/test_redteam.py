@@ -377,15 +377,21 @@ def test_8_one_absurd_row_is_out_of_range_or_among_the_extremes_always_checked(f
             assert res.returncode == 1 and _failed(res, *words), (name, draw)
 
 
-def test_9_an_audit_is_not_verified_and_counts_only_for_its_own_model():
+def test_9_an_audit_without_its_run_fails_and_counts_only_for_its_own_model(folder):
     from types import SimpleNamespace
 
     from trajrobust.report.audit_report import _audit
     from trajrobust.verify import check_audit
 
-    rows = check_audit({"audit": {"worst_case_robust_error": 0.01}})
-    assert len(rows) == 1 and not rows[0].ok and "not re-evaluated" in rows[0].rerun
-    assert check_audit({"audit": None}) == []
+    tmp, _ = folder
+    # an audit on a card whose export holds none (the audit re-evaluated: tests/test_verify.py)
+    card = json.loads((tmp / "res" / AT).read_text())
+    card["audit"] = {"worst_case_robust_error": 0.01, "per_seed": {"0": 0.01}, "seeds": [0], "flagged": False,
+                     "members": ["pgd"], "budget": None}
+    rows = check_audit(card, tmp / "res" / "runs")
+    assert rows and not any(r.ok for r in rows)
+    assert sum("its audit run in runs/audits.json" in r.number for r in rows) == 3  # seed 0's three models
+    assert check_audit({**card, "audit": None}, tmp / "res" / "runs") == []
     cells = pd.DataFrame([{"dataset": "d", "defense": "original", "train_attack": "none", "seed": 0,
                            "model_key": "mine"}])
     doc = {"dataset": "d", "defense": "original", "train_attack": "none", "seed": 0}

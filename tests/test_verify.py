@@ -1,6 +1,8 @@
 """`bench verify`: an honest entry of the example defense plugin passes, with its shipped weights;
 one number changed by 0.01, a plugin version not installed, a changed weights file and a card
-without weights each fail, naming what is wrong; `--record` is shown on the site."""
+without weights each fail, naming what is wrong; `--record` is shown on the site. An entry with a
+`bench audit` passes with its audit re-evaluated; its worst case doctored on the card, one audit
+record doctored, or its audit records missing from the export each fail, naming it."""
 
 from __future__ import annotations
 
@@ -36,12 +38,12 @@ def entry(tmp_path_factory):
     return tmp, bench
 
 
-def _doctored(tmp: Path, name: str, change) -> Path:
-    """A copy of the results folder whose card ``change`` edits."""
+def _doctored(tmp: Path, name: str, change, src: str = "res") -> Path:
+    """A copy of the results folder ``src`` whose card ``change`` edits."""
     dest = tmp / name
     if dest.exists():
         shutil.rmtree(dest)
-    shutil.copytree(tmp / "res", dest)
+    shutil.copytree(tmp / src, dest)
     card = json.loads((dest / CARD).read_text())
     change(card)
     (dest / CARD).write_text(json.dumps(card))
@@ -183,3 +185,111 @@ def test_a_sample_below_one_is_refused(entry):
     tmp, bench = entry
     res = bench("verify", str(tmp / "res" / CARD), "--sample", "0", "--quiet", ok=False)
     assert res.returncode == 2 and "--sample" in res.stderr
+
+
+# -- an entry with an audit (bench audit's worst case): re-evaluated, not failed unseen ---------------
+
+
+@pytest.fixture(scope="module")
+def audited(entry):
+    """The entry's store with a smoke ``bench audit`` of gauss-smoothing, written out as a results
+    folder (``res_audit``) whose card carries the audit and whose export its records."""
+    tmp, bench = entry
+    bench("audit", "--preset", "smoke", "--defense", "gauss-smoothing", "--quiet", "--out", str(tmp / "audit_out"))
+    bench("tables", "--out", str(tmp / "res_audit"), "--preset", "smoke", "--export-runs", "--ship-weights", "0",
+          "--allow-dirty", "--bootstrap", "50", "--no-track")
+    card = json.loads((tmp / "res_audit" / CARD).read_text())
+    assert card["audit"] and card["audit"]["seeds"] == [0]
+    return tmp, bench
+
+
+def _fails(res: subprocess.CompletedProcess) -> list[str]:
+    return [ln for ln in res.stdout.splitlines() if ln.rstrip().endswith("FAIL")]
+
+
+def _rehash(export: Path, drop: tuple[str, ...] = ()) -> None:
+    """The manifest's hashes recomputed (files in ``drop`` removed, and the audit records' map with
+    them): a doctored export that opens, not a corrupted one."""
+    import hashlib
+
+    manifest = json.loads((export / "manifest.json").read_text())
+    for name in drop:
+        (export / name).unlink()
+        manifest["files"].pop(name)
+        manifest["audit_records"] = {k: v for k, v in manifest.get("audit_records", {}).items() if v != name}
+    if not manifest.get("audit_records"):
+        manifest.pop("audit_records", None)
+    manifest["files"] = {name: hashlib.sha256((export / name).read_bytes()).hexdigest() for name in manifest["files"]}
+    (export / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_an_audited_entry_passes_with_its_audit_re_evaluated_from_its_weights(audited):
+    tmp, bench = audited
+    res = bench("verify", str(tmp / "res_audit" / CARD), "--quiet", "--all-rows")
+    assert "PASS" in res.stdout and not _fails(res), res.stdout[-3000:]
+    assert "not re-evaluated" not in res.stdout
+    for row in ("seed 0, none: audit: its summary, worst case and flags = its ",
+                "the card's audit (worst case, per seed, flagged, seeds, members, budget) = the report's",
+                "seed 0, none: audit: the card's declared audit budget is the configuration's",
+                "seed 0, none: audit: the audit's logged audit budget is the configuration's",
+                "seed 0, none: audit: ade: spsa: its records are the configuration's",
+                # every member's attacked metric and the per-scenario worst case, scenario by scenario
+                *(f"seed 0, none: audit: {o}: {m}: attack_metric_adv, " for o in ("ade", "lateral", "longitudinal")
+                  for m in ("pgd", "zhang", "sign", "expected", "spsa", "worst")),
+                "seed 0, none: audit: ade: pgd: success, ", "seed 0, none: audit: ade: worst: success, "):
+        assert row in res.stdout, row
+
+
+def test_an_audit_worst_case_doctored_on_the_card_fails_naming_it(audited):
+    tmp, bench = audited
+
+    def change(card):
+        card["audit"]["worst_case_robust_error"] -= 0.5
+        card["audit"]["per_seed"]["0"] -= 0.5
+
+    res = bench("verify", str(_doctored(tmp, "audit_card", change, "res_audit") / CARD), "--quiet", ok=False)
+    assert res.returncode == 1
+    fails = _fails(res)
+    assert any(ln.startswith("audit.worst_case_robust_error = the report's, from the audit records") for ln in fails)
+    assert any(ln.startswith("audit.per_seed.0 = the report's, from the audit records") for ln in fails)
+    # only the doctored numbers fail: the rest of the audit is re-evaluated and holds (its passing
+    # re-evaluations condensed to one row, as a model's are)
+    assert all("worst_case_robust_error" in ln or "per_seed" in ln for ln in fails), fails
+    assert "seed 0, none: audit: " in res.stdout and "re-evaluated numbers (every member and objective, and the " \
+        "worst case)" in res.stdout and "audit: ade: pgd: attack_metric_adv" not in res.stdout
+
+
+def test_one_doctored_audit_record_fails_naming_its_scenario(audited):
+    import pandas as pd
+
+    tmp, bench = audited
+    dest = _doctored(tmp, "audit_record", lambda card: None, "res_audit")
+    path = next((dest / "runs").glob("audit-records-*.parquet"))
+    rec = pd.read_parquet(path)
+    worst = rec[(rec["objective"] == "ade") & (rec["member"] == "worst")]
+    sid = str(worst.loc[worst["winner"] != "pgd", "scenario_id"].iloc[0])  # the worst case stays as it was
+    row = rec.index[(rec["objective"] == "ade") & (rec["member"] == "pgd") & (rec["scenario_id"] == sid)]
+    rec.loc[row, "attack_metric_adv"] = 0.0
+    rec.to_parquet(path, index=False)
+    _rehash(dest / "runs")
+    res = bench("verify", str(dest / CARD), "--quiet", ok=False)
+    assert res.returncode == 1
+    fails = _fails(res)
+    assert any(ln.startswith("seed 0, none: audit: ade: pgd: attack_metric_adv, ") and f"worst {sid})" in ln
+               for ln in fails), fails
+    # its mean is no longer the audit's either
+    assert any(ln.startswith("seed 0, none: audit: ade: pgd: attacked = its records'") for ln in fails), fails
+
+
+def test_an_audit_without_its_records_or_its_weights_fails(audited):
+    tmp, bench = audited
+    dest = _doctored(tmp, "audit_no_records", lambda card: None, "res_audit")
+    _rehash(dest / "runs", drop=tuple(p.name for p in (dest / "runs").glob("audit-records-*.parquet")))
+    res = bench("verify", str(dest / CARD), "--quiet", ok=False)
+    assert res.returncode == 1
+    assert any("its per-scenario records in the export" in ln and "missing" in ln for ln in _fails(res)), res.stdout
+    dest = _doctored(tmp, "audit_no_weights", lambda card: None, "res_audit")
+    shutil.rmtree(dest / "weights")
+    res = bench("verify", str(dest / CARD), "--quiet", ok=False)
+    assert res.returncode == 1 and any("audit: weights" in ln and "an audited model ships its weights" in ln
+                                       for ln in _fails(res)), res.stdout

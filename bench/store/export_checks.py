@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from trajrobust.store.audit_records import MANIFEST_KEY as AUDIT_RECORDS
 from trajrobust.store.schema import TRANSFER_ROW_FIELDS
 
 #: files every export lists in its manifest (and so hashes); ``audits.json`` and ``transfers.json`` are optional
@@ -35,6 +36,27 @@ def read_json(path: Path, kind: type, what: str) -> Any:
         raise ValueError(f"{path}: {what} must be a JSON {'object' if kind is dict else 'array'}, "
                          f"not {type(obj).__name__}")
     return obj
+
+
+def check_manifest(manifest: dict[str, Any], mpath: Path, fmt: str) -> None:
+    """The manifest's format, and its maps (files, records, audit records) of names of this folder's
+    files only, every one of them hashed."""
+    if manifest.get("format") != fmt:
+        raise ValueError(f"{mpath}: format {manifest.get('format')!r}, expected {fmt!r}")
+    for key in ("files", "records", AUDIT_RECORDS):
+        table = manifest.get(key, {})
+        if not isinstance(table, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in table.items()):
+            raise ValueError(f"{mpath}: {key!r} must map names to strings")
+    listed = [*manifest.get("records", {}).values(), *manifest.get(AUDIT_RECORDS, {}).values()]
+    for name in [*manifest.get("files", {}), *listed]:
+        if Path(name).name != name or name in ("", ".", ".."):  # one file of this folder, never a path out
+            raise ValueError(f"{mpath}: {name!r} is not a file name of this folder")
+    files = manifest.get("files", {})
+    absent = [f for f in REQUIRED_FILES if f not in files]
+    unhashed = sorted(set(listed) - set(files))
+    if absent or unhashed:  # a file the manifest does not hash would be read unchecked
+        raise ValueError(f"{mpath}: 'files' does not list {', '.join(absent + unhashed)}; an export hashes "
+                         "every file it holds (write it with bench tables --export-runs)")
 
 
 def check_runs(df: pd.DataFrame, path: Path, manifest: dict[str, Any]) -> None:

@@ -206,6 +206,10 @@ class MergedSource:
                               lambda a: str(a.get("model_key")) in self._own_models
                               and (str(a.get("dataset")), str(a.get("defense"))) in self._own_entries)
 
+    def audit_records(self, run_id: str) -> pd.DataFrame | None:
+        # an audit admitted by audits() keeps its records, from the export that holds them
+        return next((r for r in (p.audit_records(run_id) for p in self.parts) if r is not None), None)
+
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         # a transfer table is the folder's: a submission cannot add to it
         return self._only_own(lambda p: p.transfers(datasets, preset), "transfer", lambda t: False)

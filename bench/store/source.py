@@ -17,7 +17,8 @@ leaderboard read from a store, in plain files (no pickle), so that a reader can 
 - ``exports.npz``: the example trajectories the figures draw (``<run>/<attack>/<array>``);
 - ``matrix_runs.json``: the ``bench matrix`` invocations (wall times, executors);
 - ``audits.json`` (when the store has ``bench audit`` runs of the preset): each audit's params and
-  its ``audit.json``;
+  its ``audit.json``; ``audit-records-<n>.parquet``: their per-scenario records, which ``bench
+  verify`` re-evaluates (:mod:`trajrobust.store.audit_records`);
 - ``transfers.json`` (when the store has ``bench transfer`` runs of the preset): each transfer's
   params and its ``transfer.json``;
 - ``weights.json``: each cell's model key -> the SHA-256 of its trained weights
@@ -39,12 +40,13 @@ import pandas as pd
 from trajrobust import cachepaths
 from trajrobust.io import atomic_write_bytes, atomic_write_json, npz_headers
 from trajrobust.planning import COLUMNS as PLANNING_COLUMNS
+from trajrobust.store import audit_records as AR
 from trajrobust.store.connection import resolve_uri, sqlite_path
 from trajrobust.store.export_checks import (
-    REQUIRED_FILES,
     check_audits,
     check_configs,
     check_export,
+    check_manifest,
     check_matrix_runs,
     check_records,
     check_runs,
@@ -98,6 +100,8 @@ class RunSource(Protocol):
 
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
 
+    def audit_records(self, run_id: str) -> pd.DataFrame | None: ...
+
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
 
     def weights_digests(self, run_ids: list[str]) -> dict[str, str | None]: ...
@@ -144,6 +148,9 @@ class StoreSource:
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return load_audit_documents(self.uri, datasets, preset)
 
+    def audit_records(self, run_id: str) -> pd.DataFrame | None:
+        return AR.download_audit_records(self.uri, run_id)
+
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return load_transfer_documents(self.uri, datasets, preset)
 
@@ -180,21 +187,7 @@ class ExportSource:
         if not mpath.is_file():
             raise FileNotFoundError(f"{mpath}: no run export here (write one with bench tables --export-runs)")
         self.manifest = read_json(mpath, dict, "a manifest")
-        if self.manifest.get("format") != FORMAT:
-            raise ValueError(f"{mpath}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
-        for key in ("files", "records"):
-            table = self.manifest.get(key, {})
-            if not isinstance(table, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in table.items()):
-                raise ValueError(f"{mpath}: {key!r} must map names to strings")
-        for name in list(self.manifest.get("files", {})) + list(self.manifest.get("records", {}).values()):
-            if Path(name).name != name or name in ("", ".", ".."):  # one file of this folder, never a path out
-                raise ValueError(f"{mpath}: {name!r} is not a file name of this folder")
-        files = self.manifest.get("files", {})
-        absent = [f for f in REQUIRED_FILES if f not in files]
-        unhashed = sorted(set(self.manifest.get("records", {}).values()) - set(files))
-        if absent or unhashed:  # a file the manifest does not hash would be read unchecked
-            raise ValueError(f"{mpath}: 'files' does not list {', '.join(absent + unhashed)}; an export hashes "
-                             "every file it holds (write it with bench tables --export-runs)")
+        check_manifest(self.manifest, mpath, FORMAT)
         links = [p.name for p in self.folder.iterdir() if p.is_symlink()]
         if links:
             raise ValueError(f"{self.folder / links[0]}: a link; an export holds its own files")
@@ -292,6 +285,9 @@ class ExportSource:
         check_audits(every, path)
         return [a for a in every if (not datasets or a["dataset"] in datasets) and a["preset"] == preset]
 
+    def audit_records(self, run_id: str) -> pd.DataFrame | None:
+        return AR.read_audit_records(self.folder, self.manifest, self._records, run_id)
+
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         if "transfers.json" not in self.manifest.get("files", {}):  # an export without transfer runs
             return []
@@ -340,7 +336,7 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     ``folder``; ``exports`` are the (run id, attack) pairs whose example arrays the figures draw."""
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob("records-*.parquet"):  # a re-export may have fewer layouts
+    for stale in [*out.glob("records-*.parquet"), *out.glob(f"{AR.FILE_PREFIX}*.parquet")]:  # a re-export may have fewer
         stale.unlink()
     # the other predictors' runs too: Table 1 has a row for each (trajrobust.report.writers.write_all)
     parts = [data.runs, data.option_runs, *(o.runs for o in getattr(data, "other_models", {}).values())]
@@ -373,6 +369,11 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
     blobs["matrix_runs.json"] = (json.dumps(matrix, indent=1, sort_keys=True, default=str) + "\n").encode()
     digests = data.source.weights_digests(list(map(str, runs["run_id"])))
     blobs["weights.json"] = (json.dumps(digests, indent=1, sort_keys=True) + "\n").encode()
+    audit_files: dict[str, str] = {}  # the audits' per-scenario records, which bench verify re-evaluates
+    frames = AR.audit_record_frames(data.source, data.audits)
+    for n, (blob, run_ids) in enumerate(_records_chunks(frames) if frames else []):
+        blobs[f"{AR.FILE_PREFIX}{n}.parquet"] = blob
+        audit_files.update({run_id: f"{AR.FILE_PREFIX}{n}.parquet" for run_id in run_ids})
     for name, docs in (("audits.json", data.audits), ("transfers.json", getattr(data, "transfers", []))):
         if docs:
             blobs[name] = (json.dumps(docs, indent=1, sort_keys=True, default=str) + "\n").encode()
@@ -384,6 +385,7 @@ def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) 
         written.append(out / name)
     manifest = {"format": FORMAT, "tracking_uri": data.uri, "preset": data.preset, "datasets": data.datasets,
                 "runs": int(len(runs)), "records": dict(sorted(record_files.items())),
+                **({AR.MANIFEST_KEY: dict(sorted(audit_files.items()))} if audit_files else {}),
                 "files": {name: _sha256(blob) for name, blob in sorted(blobs.items())}}
     atomic_write_json(out / MANIFEST, manifest)
     return [*written, out / MANIFEST]
