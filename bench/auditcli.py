@@ -15,48 +15,70 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from trajrobust.argtypes import non_negative_metres
 
 
-def cmd_audit(args: argparse.Namespace) -> int:
+def model_cells(args: argparse.Namespace, folder: str) -> list[tuple[str, str]]:
+    """The (defense, train attack) models ``--defense`` / ``--train-attack`` name, each once, in order;
+    an ``--out`` that cannot hold them (or cannot be written) fails here, before any training."""
     from trajrobust import matrix as M
-    from trajrobust.audit import AuditSettings
-    from trajrobust.cli import run_config_from_args
     from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
-    from trajrobust.runner import Runner
 
     DATASETS.entry(args.dataset)
     defenses = M.parse_list(args.defense, M.PAPER_DEFENSES, "defense", DEFENSES.names())
     train_attacks = M.parse_list(args.train_attack, M.PAPER_TRAIN_ATTACKS, "attack", ATTACKS.names())
-    settings = AuditSettings(members=tuple(args.members.split(",")), objectives=tuple(args.objectives.split(",")),
-                             margin_m=args.margin)
-    args.test_attack = "none"
-    cells = []  # (defense, train attack) in order, each once
+    cells: list[tuple[str, str]] = []
     for d in defenses:
         for ta in (train_attacks if DEFENSES.get(d).uses_train_attack else ["none"]):
             if (d, ta) not in cells:
                 cells.append((d, ta))
     if args.out is not None and len(cells) > 1:
-        raise ValueError(f"--out names one folder, but {len(cells)} models are audited; leave it out "
-                         f"(each goes to audit/<dataset>/<preset>/<defense>-<train attack>-s<seed>)")
-    for defense, train_attack in cells:  # before any training: an --out that cannot be written
-        check_out_folder(args.out or default_out(args, defense, train_attack))
+        raise ValueError(f"--out names one folder, but {len(cells)} models are given; leave it out "
+                         f"(each goes to {folder}/<dataset>/<preset>/<defense>-<train attack>-s<seed>)")
+    for defense, train_attack in cells:
+        check_out_folder(args.out or default_out(args, defense, train_attack, folder))
+    return cells
+
+
+def cell_runners(args: argparse.Namespace, cells: list[tuple[str, str]]) -> Iterator[tuple[Any, str, str]]:
+    """A Runner per model (as ``bench run`` would make it), the dataset loaded once."""
+    from trajrobust.cli import run_config_from_args
+    from trajrobust.runner import Runner
+
+    args.test_attack = "none"
     runner = None
     for defense, train_attack in cells:
         args.defense, args.train_attack = defense, train_attack if train_attack != "none" else "ade"
-        cfg = run_config_from_args(args)
-        fresh = Runner(cfg)
+        fresh = Runner(run_config_from_args(args))
         if runner is not None:
             fresh._sets = runner._sets  # same dataset: built once
         runner = fresh
+        yield runner, defense, train_attack
+
+
+def cell_params(args: argparse.Namespace, cfg: Any, defense: str, train_attack: str, model_key: str) -> dict[str, str]:
+    """The MLflow params every per-model run (audit, certify) logs: which model, where."""
+    from trajrobust import store
+
+    return {"dataset": args.dataset, "preset": store.preset_label(args.preset, list(args.overrides)),
+            "seed": str(cfg.seed), "defense": defense, "train_attack": train_attack, "model": cfg.model,
+            "model_key": model_key, "device": str(cfg.device)}
+
+
+def cmd_audit(args: argparse.Namespace) -> int:
+    from trajrobust.audit import AuditSettings
+
+    settings = AuditSettings(members=tuple(args.members.split(",")), objectives=tuple(args.objectives.split(",")),
+                             margin_m=args.margin)
+    for runner, defense, train_attack in cell_runners(args, model_cells(args, "audit")):
         _audit_one(runner, args, settings, defense, train_attack)
     return 0
 
 
-def default_out(args: argparse.Namespace, defense: str, train_attack: str) -> Path:
-    return Path("audit") / args.dataset / args.preset / f"{defense}-{train_attack}-s{args.seed}"
+def default_out(args: argparse.Namespace, defense: str, train_attack: str, folder: str = "audit") -> Path:
+    return Path(folder) / args.dataset / args.preset / f"{defense}-{train_attack}-s{args.seed}"
 
 
 def check_out_folder(out: Path) -> None:
@@ -97,10 +119,8 @@ def _audit_one(runner: Any, args: argparse.Namespace, settings: Any, defense_nam
     from trajrobust import store
 
     uri = store.resolve_uri(args.tracking_uri)
-    params = {"dataset": args.dataset, "preset": store.preset_label(args.preset, list(args.overrides)),
-              "seed": str(cfg.seed), "defense": defense_name, "train_attack": train_attack, "model": cfg.model,
-              "model_key": run_key(spec, "model"), "objectives": ",".join(settings.objectives),
-              "device": str(cfg.device), "eval_budget": str(p.eval_attack.to_json())}
+    params = {**cell_params(args, cfg, defense_name, train_attack, run_key(spec, "model")),
+              "objectives": ",".join(settings.objectives), "eval_budget": str(p.eval_attack.to_json())}
     run_id = store.start_audit_run(uri, params)  # before the work: the UI shows its real start and duration
     store.tracked(uri, run_id, work, lambda result, _: store.finish_audit_run(
         uri, run_id, {**params, "members": ",".join(result.settings["members"])}, result, Path(out)))

@@ -6,6 +6,7 @@
     bench perf attack|strength|data ...                                # speed and strength benchmarks
     bench matrix / bench tables / bench leaderboard                    # the generalization matrix and tables
     bench audit --defense original                                     # attack ensemble, worst case, masking checks
+    bench certify --defense original                                   # certified bounds by median smoothing
 
 Options every command shares: ``--device``, ``--cache-dir`` (env ``TRAJROBUST_CACHE``),
 ``--tracking-uri`` (env ``MLFLOW_TRACKING_URI``).
@@ -179,10 +180,28 @@ def format_replay(replayed: dict[str, dict[str, float]], result: Any) -> str:
                                                           "success"]))
 
 
+def budget_line(cfg) -> str:
+    """What the defense was trained at, where its budget was chosen on validation (docs/BUDGETS.md);
+    empty where the defense has none on this dataset."""
+    from trajrobust.budgets import budget_for
+    from trajrobust.presets import get_preset
+
+    budget = budget_for(get_preset(cfg.preset).defense_budgets, cfg.dataset, cfg.defense)
+    if budget.label() == "preset":
+        return ""
+    mine = f" (your --set/--option win: {', '.join([*cfg.overrides, *map(str, cfg.defense_options)])})" \
+        if cfg.overrides or cfg.defense_options else ""
+    return (f"training budget of {cfg.defense} on {cfg.dataset} at {cfg.preset}, chosen on validation "
+            f"(docs/BUDGETS.md): {budget.label()}{mine}")
+
+
 def format_result(result) -> str:
     cfg = result.config
     lines = [f"dataset={cfg.dataset} model={cfg.model} defense={cfg.defense} train_attack={result.train_attack} preset={cfg.preset} "
              f"seed={cfg.seed} model_key={result.model_key} parameters={result.num_parameters:,}"]
+    budget = budget_line(cfg)
+    if budget:
+        lines.append(budget)
     rows = []
     for group, m in result.benign.items():
         rows.append([group, m["scenarios"], m["ade"], m["fde"], m["lateral"], m["longitudinal"], m["min_ade"],
@@ -263,6 +282,9 @@ def _add_optional(sub, perf) -> None:
     from trajrobust import auditcli
 
     auditcli.add_audit_parser(sub, _common, _run_args)
+    from trajrobust import certifycli
+
+    certifycli.add_certify_parser(sub, _common, _run_args)
     from trajrobust import transfercli
 
     transfercli.add_transfer_parser(sub, _common, _run_args)
