@@ -73,3 +73,18 @@ def budget_for(table: Mapping[str, Any], dataset: str, defense: str) -> Budget:
         raise ValueError(f"defense_budgets[{dataset!r}]: an object of defense -> budget, got {per_dataset!r}")
     value = per_dataset.get(defense)
     return Budget() if value is None else Budget.parse(value, f"defense_budgets[{dataset!r}][{defense!r}]")
+
+
+#: the budgets the study chose (docs/BUDGETS.md), per preset then dataset: written from
+#: docs/budgets/<dataset>/chosen.json (a test keeps them equal). quick's are recorded with the
+#: regenerated results/quick; smoke and paper have none.
+CHOSEN_BUDGETS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
+    "real": {"apolloscape": {
+        "standard-at": {"set": ["train.finetune_lr_scale=16"], "options": {"benign_weight": 1.0}},
+        "ssat": {"set": ["train.finetune_lr_scale=16"], "options": {"benign_weight": 1.0}},
+        "mixup-ssat": {"set": ["train.finetune_lr_scale=16"], "options": {"benign_weight": 1.0}},
+        "unsup-ssat": {"set": ["train.finetune_lr_scale=16"], "options": {"benign_weight": 1.0}},
+        "heuristic-aug": {"set": ["train.finetune_lr_scale=4"], "options": {}},
+        "data-aug": {"set": ["train.finetune_lr_scale=4"], "options": {}},
+    }},
+}

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from trajrobust.budgets import CHOSEN_BUDGETS
 from trajrobust.datasets.limits import parse_limits_rule
 from trajrobust.planning import PlanningRule
 from trajrobust.presetfields import (  # noqa: F401 - re-exported: callers import them from here
@@ -377,6 +378,7 @@ REAL = Preset(
     dataset_options=QUICK.dataset_options,
     # generated, not read: on the synthetic world this preset is quick's sizes
     extra={"synthetic_sizes": dict(QUICK.sizes)},
+    defense_budgets=CHOSEN_BUDGETS["real"],  # chosen on ApolloScape's validation split (docs/BUDGETS.md)
 )
 
 PRESETS: dict[str, Preset] = {p.name: p for p in (SMOKE, QUICK, REAL, PAPER)}

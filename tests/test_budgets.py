@@ -9,7 +9,7 @@ import pytest
 
 from trajrobust import budgetstudy as study
 from trajrobust.budgetrender import render
-from trajrobust.budgets import Budget, budget_for
+from trajrobust.budgets import CHOSEN_BUDGETS, Budget, budget_for
 from trajrobust.runkey import run_key
 from trajrobust.runner import RunConfig, Runner
 
@@ -129,3 +129,18 @@ def test_study_script_runs_resumes_and_renders(tmp_path):
     again = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}
     assert set(again) == set(first) and all(again[n] == first[n] for n in first if n != rows[-1])
     assert "heuristic-aug" in json.loads((out / "chosen.json").read_text())["candidates"]
+
+
+def test_the_presets_record_the_budgets_their_committed_study_chose():
+    from pathlib import Path
+
+    from trajrobust.presets import PRESETS
+
+    root = Path(__file__).resolve().parents[1] / "docs" / "budgets"
+    for preset, per_dataset in CHOSEN_BUDGETS.items():
+        assert PRESETS[preset].defense_budgets == per_dataset
+        for dataset, budgets in per_dataset.items():
+            chosen = json.loads((root / dataset / "chosen.json").read_text())["defense_budgets"][dataset]
+            assert budgets == chosen, f"{preset}/{dataset}: the preset's budgets are not docs/budgets/{dataset}/chosen.json's"
+            for defense, budget in budgets.items():
+                Budget.parse(budget, f"{preset}/{dataset}/{defense}")
