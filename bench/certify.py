@@ -191,6 +191,20 @@ def summarise(rec: pd.DataFrame, settings: CertifySettings) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+def batch_size_for(preset: Any, settings: CertifySettings) -> int:
+    """Scenarios per batch: the preset's evaluation batch, at most ``chunk_rows`` noisy rows (the
+    bounds do not depend on it: the noise is keyed per scenario)."""
+    return max(1, min(preset.eval_batch_size, settings.chunk_rows // settings.samples or 1))
+
+
+def settings_from(logged: dict[str, Any]) -> CertifySettings:
+    """The settings a run logged (its ``certify.json``'s ``settings``), lists back to tuples."""
+    from dataclasses import fields
+
+    names = {f.name for f in fields(CertifySettings)}
+    return CertifySettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in logged.items() if k in names})
+
+
 def certify_cell(runner: Any, defense: str, train_attack: str, settings: CertifySettings | None = None,
                  scenarios: int | None = None) -> CertifyResult:
     """Train or load ``defense``'s model through ``runner`` (``bench run``'s model keys and cache) and
@@ -199,7 +213,7 @@ def certify_cell(runner: Any, defense: str, train_attack: str, settings: Certify
     predictor = DefendedPredictor(runner.model(defense, train_attack), runner.defense(defense))
     p = runner.preset
     return certify(predictor, runner.split("test"), p.eval_attack, settings, seed=runner.cfg.seed,
-                   batch_size=max(1, min(p.eval_batch_size, settings.chunk_rows // settings.samples or 1)),
+                   batch_size=batch_size_for(p, settings),
                    num_scales=p.model.num_scales, device=runner.device, scenarios=scenarios,
                    progress=runner.cfg.progress)
 
@@ -207,7 +221,7 @@ def certify_cell(runner: Any, defense: str, train_attack: str, settings: Certify
 def certified_summary(runner: Any, cells: list[tuple[str, str]], settings: CertifySettings | None = None,
                       scenarios: int | None = None) -> dict[str, dict[str, Any]]:
     """``{defense or defense/train_attack: CertifyResult.to_dict()}`` for each (defense, train
-    attack) cell: the dict a leaderboard column or card can read (not wired in yet)."""
+    attack) cell (the reports read the ``certify`` runs instead: trajrobust.report.certified)."""
     out = {}
     for defense, train_attack in cells:
         name = defense if train_attack in ("none", "") else f"{defense}/{train_attack}"

@@ -88,6 +88,22 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def shipped_weights(label: str, m: dict[str, Any], layout: Any, why: str,
+                    passed_row: bool = True) -> tuple[Path | None, list[Any]]:
+    """The card model ``m``'s weights file under ``layout.weights`` when it is there with the card's
+    SHA-256 (else None), and the rows saying so (``why`` it must be shipped; ``passed_row``: a
+    row for a matching hash too)."""
+    from trajrobust.verify import Check
+
+    path = layout.weights / f"{m['model_key']}.safetensors"
+    if not m.get("weights_sha256") or not path.is_file():
+        return None, [Check(f"{label}: weights {path.name} ({why})", m.get("weights_sha256"), "missing", "exact", False)]
+    digest = sha256(path)
+    ok = digest == m["weights_sha256"]
+    row = [Check(f"{label}: weights SHA-256", m["weights_sha256"], digest, "exact", ok)] if passed_row or not ok else []
+    return (path if ok else None), row
+
+
 def _plain(x: Any) -> Any:
     """JSON's view of a value (tuples as lists), as a logged spec holds it."""
     return json.loads(json.dumps(x, default=str))
@@ -118,15 +134,10 @@ def reevaluate(entry: dict[str, Any], layout: Any, *, seeds: list[int] | None, s
     runs = runs[runs["run_id"].astype(str).isin(entry["card"]["run_ids"])]
     out: list[Any] = []
     for m in todo:
-        path = layout.weights / f"{m['model_key']}.safetensors"
         label = f"seed {m['seed']}, {m['train_attack']}"
-        if not m.get("weights_sha256") or not path.is_file():
-            out.append(Check(f"{label}: weights {path.name} (every seed ships its weights)", m.get("weights_sha256"),
-                             "missing", "exact", False))
-            continue
-        digest = sha256(path)
-        out.append(Check(f"{label}: weights SHA-256", m["weights_sha256"], digest, "exact", digest == m["weights_sha256"]))
-        if digest != m["weights_sha256"]:
+        path, rows = shipped_weights(label, m, layout, "every seed ships its weights")
+        out += rows
+        if path is None:
             continue
         row = runs[(runs["model_key"].astype(str) == m["model_key"]) & (runs["defense"] == entry["defense"])
                    & (runs["seed"].astype(int) == int(m["seed"])) & (runs["train_attack"].astype(str) == m["train_attack"])]
@@ -143,6 +154,58 @@ def reevaluate(entry: dict[str, Any], layout: Any, *, seeds: list[int] | None, s
         except CorruptCheckpoint as exc:  # weights of another network, or garbled: a failed check
             out.append(Check(f"{label}: weights load into the card's network", "loadable", str(exc), "exact", False))
     return out
+
+
+_DATA: dict[tuple[str, ...], Any] = {}
+
+
+def report_data(entry: dict[str, Any], export: Path) -> Any:
+    """The report's data of the card's export (read once per export, however many steps ask): what
+    the card's audit and certified bounds are checked against."""
+    from trajrobust.report.load import load_report_data
+    from trajrobust.store.source import ExportSource
+
+    key = (str(export.resolve()), entry["dataset"], entry["preset"], entry["card"]["predictor"]["name"])
+    if key not in _DATA:
+        _DATA[key] = load_report_data(None, [key[1]], key[2], source=ExportSource(export), model=key[3])
+    return _DATA[key]
+
+
+def report_data_or_none(entry: dict[str, Any], export: Path) -> Any:
+    """:func:`report_data`, or None where the export cannot be read (the checks of the card's
+    numbers fail it, naming why)."""
+    try:
+        return report_data(entry, export)
+    except (ValueError, FileNotFoundError):
+        return None
+
+
+def side_run_missing(label: str, what: str, export: Path, manifest_key: str | None = None) -> Any:
+    """The failed row of a side run (audit, certify) of a card's model that the export does not hold
+    (``what``: its run), or whose per-scenario records it does not hold (``manifest_key``: their map)."""
+    from trajrobust.verify import Check
+
+    if manifest_key is None:
+        return Check(f"{label}: {what}", "present", "absent", "exact", False)
+    return Check(f"{label} {what}: its per-scenario records in the export ('{manifest_key}' of {export.name}/"
+                 "manifest.json)", "present", "missing (export it again with bench tables --export-runs)", "exact", False)
+
+
+def rerun_shipped(label: str, m: dict[str, Any], layout: Any, why: str, doing: str, rerun: Callable[[Path], list[Any]],
+                  say: Callable[[str], None] = lambda _: None) -> list[Any]:
+    """A side run's model (audit, certify) again: its shipped weights checked (``why`` it must ship
+    them), then ``rerun(weights)``; weights that do not load into the card's network fail a row."""
+    from trajrobust.checkpoint import CorruptCheckpoint
+    from trajrobust.verify import Check
+
+    path, rows = shipped_weights(label, m, layout, why, passed_row=False)
+    if path is None:
+        return rows
+    say(f"{label}: {doing}")
+    try:
+        return rows + rerun(path)
+    except CorruptCheckpoint as exc:
+        return rows + [Check(f"{label}: weights load into the card's network", "loadable", str(exc), "exact", False)]
 
 
 def _runner(entry: dict[str, Any], m: dict[str, Any], *, cache_dir: Path, device: str, progress: bool,
@@ -211,7 +274,8 @@ def _compare(label: str, want: Any, got: Any, ids: list[str], columns: list[str]
             continue
         a = want.loc[ids, column].astype(float).to_numpy()
         b = got.loc[ids, column].astype(float).to_numpy()
-        gap = np.where(np.isnan(a) & np.isnan(b), 0.0, np.abs(a - b))
+        with np.errstate(invalid="ignore"):  # the same infinite bound on both sides: no difference
+            gap = np.where((np.isnan(a) & np.isnan(b)) | (a == b), 0.0, np.abs(a - b))
         gap = np.where(np.isnan(gap), np.inf, gap)  # NaN on one side only: a difference
         worst = int(np.argmax(gap))
         out.append(Check(f"{label}: {column}, {len(ids)} scenarios (mean; worst {ids[worst]})",

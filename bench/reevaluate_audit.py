@@ -42,8 +42,11 @@ from trajrobust.reevaluate import (
     _runner,
     population_check,
     range_check,
+    report_data,
+    report_data_or_none,
+    rerun_shipped,
     sample_ids,
-    sha256,
+    side_run_missing,
     with_extremes,
 )
 from trajrobust.store.audit_records import AUDIT_RECORD_COLUMNS, MANIFEST_KEY
@@ -53,18 +56,6 @@ SUMMARY_KEYS = ("scenarios", "benign", "attacked", "added", "success_rate", "inf
 #: what each member's re-run is compared on, scenario by scenario; the worst case's
 MEMBER_COLUMNS = ("attack_metric_adv", "attack_metric_benign", "success", "feasible", "max_deviation_m")
 WORST_COLUMNS = ("attack_metric_adv", "success")
-_DATA: dict[tuple[str, ...], Any] = {}
-
-
-def _report_data(entry: dict[str, Any], export: Path) -> Any:
-    """The report's data of the card's export (read once per export, however many steps ask)."""
-    from trajrobust.report.load import load_report_data
-    from trajrobust.store.source import ExportSource
-
-    key = (str(export.resolve()), entry["dataset"], entry["preset"], entry["card"]["predictor"]["name"])
-    if key not in _DATA:
-        _DATA[key] = load_report_data(None, [key[1]], key[2], source=ExportSource(export), model=key[3])
-    return _DATA[key]
 
 
 def _audited(entry: dict[str, Any], data: Any) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
@@ -99,7 +90,7 @@ def check_audit(entry: dict[str, Any], export: Path) -> list[Any]:
     if not entry.get("audit"):
         return []
     try:
-        data = _report_data(entry, export)
+        data = report_data(entry, export)
     except (ValueError, FileNotFoundError) as exc:  # check_card_numbers names it too; the audit is not checked
         return [Check(f"the card's audit: its runs in {export}", "readable", str(exc), "exact", False)]
     out: list[Any] = []
@@ -107,15 +98,13 @@ def check_audit(entry: dict[str, Any], export: Path) -> list[Any]:
     tau = float(entry["card"]["threat_model"]["success_tau_m"])
     for m, a in _audited(entry, data):
         if a is None:
-            out.append(Check(f"{_label(m)}: its audit run in {export.name}/audits.json (of model {m['model_key']})",
-                             "present", "absent", "exact", False))
+            out.append(side_run_missing(_label(m), f"its audit run in {export.name}/audits.json (of model "
+                                        f"{m['model_key']})", export))
             continue
         run_id = str(a["run_id"])
         rec = data.source.audit_records(run_id)
         if rec is None:
-            out.append(Check(f"{_label(m)} {run_id[:8]}: its per-scenario records in the export "
-                             f"('{MANIFEST_KEY}' of {export.name}/manifest.json)", "present",
-                             "missing (export it again with bench tables --export-runs)", "exact", False))
+            out.append(side_run_missing(_label(m), run_id[:8], export, MANIFEST_KEY))
             continue
         rows, summary, flagged = _from_records(_label(m), a["doc"], rec, tau)
         out += rows
@@ -199,7 +188,7 @@ def _card_audit(entry: dict[str, Any], data: Any,
     are the ones their records give."""
     from trajrobust.report.audit_report import worst_case_robust_error
     from trajrobust.report.stats import round6
-    from trajrobust.verify import Check, diff_leaves
+    from trajrobust.verify import Check, block_checks
 
     view = copy.copy(data)  # the report's data, each audit's document as its records give it
     view.audits = [a if str(a.get("run_id")) not in recomputed else
@@ -213,11 +202,8 @@ def _card_audit(entry: dict[str, Any], data: Any,
     mine = {"worst_case_robust_error": round6(au["mean"]),
             "per_seed": {str(k): round6(v) for k, v in au["per_seed"].items()}, "seeds": sorted(au["per_seed"]),
             "flagged": au["flagged"], "members": au["members"], "budget": au.get("budget")}
-    diffs = diff_leaves({k: entry["audit"].get(k) for k in mine}, mine, "audit")
-    if not diffs:
-        return [Check(f"the card's audit (worst case, per seed, flagged, seeds, members, budget) = {what}", "all",
-                      "all equal", "card", True)]
-    return [Check(f"{path} = {what}", a, b, "card", False) for path, a, b in diffs]
+    return block_checks({k: entry["audit"].get(k) for k in mine}, mine, "audit", what,
+                        "the card's audit (worst case, per seed, flagged, seeds, members, budget)")
 
 
 def reevaluate_audit(entry: dict[str, Any], layout: Any, *, seeds: list[int] | None, sample: int | None,
@@ -225,14 +211,8 @@ def reevaluate_audit(entry: dict[str, Any], layout: Any, *, seeds: list[int] | N
                      say: Callable[[str], None] = lambda _: None, root: Path | None = None) -> list[Any]:
     """Step 2 (module doc) for every audited model of ``seeds`` (default all); an audit whose run or
     records are missing is failed by :func:`check_audit`, one whose weights are missing here."""
-    from trajrobust.checkpoint import CorruptCheckpoint
-    from trajrobust.verify import Check
-
-    if not entry.get("audit"):
-        return []
-    try:
-        data = _report_data(entry, layout.export)
-    except (ValueError, FileNotFoundError):  # check_audit failed it, naming why
+    data = report_data_or_none(entry, layout.export) if entry.get("audit") else None
+    if data is None:  # no audit, or an export check_audit failed, naming why
         return []
     out: list[Any] = []
     for m, a in _audited(entry, data):
@@ -240,21 +220,10 @@ def reevaluate_audit(entry: dict[str, Any], layout: Any, *, seeds: list[int] | N
         incomplete = rec is None or any(c not in rec.columns for c in AUDIT_RECORD_COLUMNS)
         if incomplete or (seeds and int(m["seed"]) not in seeds):
             continue  # an audit without its run, records or their columns: check_audit failed it, naming it
-        label, path = _label(m), layout.weights / f"{m['model_key']}.safetensors"
-        if not m.get("weights_sha256") or not path.is_file():
-            out.append(Check(f"{label}: weights {path.name} (an audited model ships its weights)",
-                             m.get("weights_sha256"), "missing", "exact", False))
-            continue
-        digest = sha256(path)
-        if digest != m["weights_sha256"]:
-            out.append(Check(f"{label}: weights SHA-256", m["weights_sha256"], digest, "exact", False))
-            continue
-        say(f"{label}: re-evaluating its members")
-        try:
-            out += _reevaluate_one(entry, m, a["doc"], rec, path, sample=sample, cache_dir=cache_dir, device=device,
-                                   progress=progress, draw=draw, root=root)
-        except CorruptCheckpoint as exc:
-            out.append(Check(f"{label}: weights load into the card's network", "loadable", str(exc), "exact", False))
+        out += rerun_shipped(_label(m), m, layout, "an audited model ships its weights", "re-evaluating its members",
+                             lambda path, m=m, a=a, rec=rec: _reevaluate_one(
+                                 entry, m, a["doc"], rec, path, sample=sample, cache_dir=cache_dir, device=device,
+                                 progress=progress, draw=draw, root=root), say)
     return out
 
 

@@ -24,6 +24,11 @@ each giving rows of number / card / re-run / difference / tolerance / pass:
    audit budget re-created from the card, every ensemble member attacks the shipped weights again
    on a keyed sample of the audited scenarios, compared scenario by scenario with those records,
    member by member and for the worst case.
+5. **Its certified bounds are its records', and they are its models'**
+   (:mod:`trajrobust.reevaluate_certified`): the card's ``certified`` block and each certify run's
+   per-radius summary are recomputed from the exported certify records; then the shipped weights
+   are certified again under the settings each run logged, on a keyed sample of its scenarios (the
+   certify noise is keyed per scenario), and each scenario's bounds are compared with the records.
 
 The tolerances are in :data:`TOLERANCES`, each with its reason (docs/DETERMINISM.md, "Determinism: what holds
 where").
@@ -41,6 +46,7 @@ import numpy as np
 
 from trajrobust.reevaluate import reevaluate, sample_ids, sha256  # noqa: F401 - step 3, bench verify's API
 from trajrobust.reevaluate_audit import check_audit, reevaluate_audit  # noqa: F401 - step 4, the card's audit
+from trajrobust.reevaluate_certified import check_certified, reevaluate_certified  # noqa: F401 - step 5
 
 #: name -> (tolerance, why); ``bench verify --help`` and the README print them
 TOLERANCES: dict[str, tuple[float, str]] = {
@@ -89,7 +95,8 @@ class Layout:
 
 def close(a: Any, b: Any, tol: float) -> bool:
     if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
-        return (math.isnan(a) and math.isnan(b)) or abs(float(a) - float(b)) <= tol
+        # the same infinite bound on both sides (a certified bound N cannot give) is equal
+        return a == b or (math.isnan(a) and math.isnan(b)) or abs(float(a) - float(b)) <= tol
     return a == b
 
 
@@ -104,6 +111,15 @@ def diff_leaves(card: Any, rebuilt: Any, path: str = "") -> list[tuple[str, Any,
     if isinstance(card, list) and isinstance(rebuilt, list) and len(card) == len(rebuilt):
         return [d for i, (a, b) in enumerate(zip(card, rebuilt)) for d in diff_leaves(a, b, f"{path}[{i}]")]
     return [] if close(card, rebuilt, tol) else [(path, card, rebuilt)]
+
+
+def block_checks(card: dict[str, Any], rebuilt: dict[str, Any], path: str, what: str, passed: str) -> list[Check]:
+    """A card's block (audit, certified) against the one ``what`` gives: one passed row named
+    ``passed``, or a failed row per number that differs, named by its path."""
+    diffs = diff_leaves(card, rebuilt, path)
+    if not diffs:
+        return [Check(f"{passed} = {what}", "all", "all equal", "card", True)]
+    return [Check(f"{p} = {what}", a, b, "card", False) for p, a, b in diffs]
 
 
 def check_declared(entry: dict[str, Any]) -> list[Check]:

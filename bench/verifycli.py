@@ -71,6 +71,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
             checks += V.check_card_numbers(entry, layout.export)
             checks += V.check_runs_against_records(entry, layout.export)
             checks += V.check_audit(entry, layout.export)
+            checks += V.check_certified(entry, layout.export)
             say = (lambda msg: None) if args.quiet else (lambda msg, stem=path.stem: tqdm.write(f"{stem}: {msg}"))
             if args.retrain:
                 checks += V.retrain(entry, seeds=args.seeds, cache_dir=args.cache_dir, device=args.device,
@@ -80,6 +81,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
                              device=args.device, progress=not args.quiet, draw=draw, say=say, root=args.root)
                 checks += V.reevaluate(entry, layout, **again)
                 checks += V.reevaluate_audit(entry, layout, **again)
+                checks += V.reevaluate_certified(entry, layout, **again)
         ok = all(c.ok for c in checks)
         print(render(path, checks, time.time() - t0, all_rows=args.all_rows))
         if ok and args.record and args.seeds and sorted(args.seeds) != sorted(int(s) for s in entry["seeds"]):
@@ -101,9 +103,9 @@ def condensed(checks: list[Any]) -> list[Any]:
 
     out, groups = [], {}
     for c in checks:
-        # a re-evaluated model's rows ("seed 0, ade: ..."; its audit's: "seed 0, ade: audit: ..."), not a
-        # retrain's ("seed 0 retrained: ...")
-        found = re.match(r"(seed \d+, [^:]+)(: audit)?:", c.number)
+        # a re-evaluated model's rows ("seed 0, ade: ..."; its audit's: "seed 0, ade: audit: ...", its
+        # certified bounds': "seed 0, ade: certified: ..."), not a retrain's ("seed 0 retrained: ...")
+        found = re.match(r"(seed \d+, [^:]+)(: audit|: certified)?:", c.number)
         model = "".join(g or "" for g in found.groups()) if found else None
         if c.ok and model is not None and c.tolerance == "scenario":
             groups.setdefault(model, []).append(c)
@@ -117,6 +119,7 @@ def condensed(checks: list[Any]) -> list[Any]:
             mine = groups[item]
             worst = max((c.worst if c.worst is not None else c.difference or 0.0) for c in mine)
             what = "every member and objective, and the worst case" if item.endswith(": audit") else \
+                "every radius's bounds, flags and benign ADEs" if item.endswith(": certified") else \
                 "benign, every attack and setting"
             rows.append(Check(f"{item}: {len(mine)} re-evaluated numbers ({what})",
                               "-", "-", "scenario", True, worst=worst))

@@ -20,3 +20,11 @@ def bench_in(env: dict[str, str], cwd: Path) -> Callable[..., subprocess.Complet
         return out
 
     return bench
+
+
+def smoke_args(tmp: Path, defense: str = "original") -> tuple[str, list[str]]:
+    """(a store under ``tmp``, the options of an in-process ``trajrobust.cli.main`` for a quiet smoke
+    command on ``defense`` with its own cache in ``tmp`` and that store)."""
+    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    return uri, ["--preset", "smoke", "--defense", defense, "--quiet", "--cache-dir", str(tmp / "cache"),
+                 "--tracking-uri", uri]

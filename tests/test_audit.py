@@ -150,10 +150,10 @@ def smoke_store(tmp_path_factory):
     """A store with a smoke ``bench run`` of original and a ``bench audit`` of the same model."""
     from trajrobust.cli import main
 
+    from _bench_subprocess import smoke_args
+
     tmp = tmp_path_factory.mktemp("audit-smoke")
-    uri = f"sqlite:///{tmp / 'mlflow.db'}"
-    common = ["--preset", "smoke", "--defense", "original", "--quiet", "--cache-dir", str(tmp / "cache"),
-              "--tracking-uri", uri]
+    uri, common = smoke_args(tmp)
     assert main(["run", *common, "--test-attack", "all"]) == 0
     assert main(["audit", *common, "--out", str(tmp / "audit")]) == 0
     return tmp, uri

@@ -170,7 +170,9 @@ def test_a_package_facade_exports_every_public_name_of_its_modules(package):
                 missing += [f"{m}.{n}" for n in names if not n.startswith("_") and n != "log" and not hasattr(pkg, n)]
     # run sources and their files, imported by path like .source
     modules_not_reexported = {"trajrobust.store.source", "trajrobust.store.facts", "trajrobust.store.export_checks",
-                              "trajrobust.store.merged", "trajrobust.store.audit_records"}
+                              "trajrobust.store.merged", "trajrobust.store.audit_records",
+                              "trajrobust.store.export_write", "trajrobust.store.side_records",
+                              "trajrobust.store.certify_records"}
     missing = [x for x in missing if x.rsplit(".", 1)[0] not in modules_not_reexported]
     assert not missing, f"{package}/__init__.py does not re-export: {missing}"
 

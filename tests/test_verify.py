@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from _bench_subprocess import bench_in
+from export_helpers import rehash
 
 CARD = Path("leaderboard") / "synthetic" / "smoke" / "gauss-smoothing.json"
 
@@ -207,20 +208,7 @@ def _fails(res: subprocess.CompletedProcess) -> list[str]:
     return [ln for ln in res.stdout.splitlines() if ln.rstrip().endswith("FAIL")]
 
 
-def _rehash(export: Path, drop: tuple[str, ...] = ()) -> None:
-    """The manifest's hashes recomputed (files in ``drop`` removed, and the audit records' map with
-    them): a doctored export that opens, not a corrupted one."""
-    import hashlib
-
-    manifest = json.loads((export / "manifest.json").read_text())
-    for name in drop:
-        (export / name).unlink()
-        manifest["files"].pop(name)
-        manifest["audit_records"] = {k: v for k, v in manifest.get("audit_records", {}).items() if v != name}
-    if not manifest.get("audit_records"):
-        manifest.pop("audit_records", None)
-    manifest["files"] = {name: hashlib.sha256((export / name).read_bytes()).hexdigest() for name in manifest["files"]}
-    (export / "manifest.json").write_text(json.dumps(manifest))
+_rehash = rehash  # the manifest's hashes recomputed: a doctored export that opens, not a corrupted one
 
 
 def test_an_audited_entry_passes_with_its_audit_re_evaluated_from_its_weights(audited):

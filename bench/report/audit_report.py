@@ -18,23 +18,14 @@ from typing import Any
 import numpy as np
 
 from trajrobust.io import atomic_write_figure, atomic_write_text
-from trajrobust.report.data import ATTACKS3, MISSING, TRAIN_ATTACKS3, ReportData
+from trajrobust.report.data import ATTACKS3, MISSING, TRAIN_ATTACKS3, ReportData, cell_document
 
 MEMBER_ORDER = ("pgd", "zhang", "sign", "expected", "spsa", "eot", "worst")
 
 
 def _audit(data: ReportData, ds: str, defense: str, train_attack: str, seed: int) -> dict[str, Any] | None:
-    """The audit of that cell's own model (its model key): an audit naming the cell but of another
-    model never counts for it."""
-    c = data.cells
-    cell = c[(c["dataset"] == ds) & (c["defense"] == defense) & (c["train_attack"] == train_attack)
-             & (c["seed"].astype(int) == int(seed))]
-    keys = set(map(str, cell["model_key"]))
-    for a in data.audits:
-        if (a["dataset"], a["defense"], a["train_attack"], int(a["seed"])) == (ds, defense, train_attack, int(seed)) \
-                and str(a.get("model_key")) in keys:
-            return a
-    return None
+    """The audit of that cell's own model (its model key)."""
+    return cell_document(data, data.audits, ds, defense, train_attack, seed)
 
 
 def _summary(doc: dict[str, Any], objective: str, member: str, key: str = "attacked") -> float | None:

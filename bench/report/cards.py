@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from trajrobust.registry import DEFAULT_PREDICTOR, DEFENSES, MODELS
+from trajrobust.report.certified import SETTINGS
 from trajrobust.report.data import predictor_label
 from trajrobust.runkey import at_key_precision
 from trajrobust.store import schema as S
@@ -243,7 +244,8 @@ def same_numbers_as(code_version: Any) -> Any:
 def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
     """What differs between two entries that must be ranked together: threat-model fields
     (:data:`COMPARABLE`; within ``optimizer_settings``, each differing setting), the seeds, and the
-    audit (its members, or an audit on one side only: ranking by the worst case needs it on all)."""
+    audit (its members, or an audit on one side only: ranking by the worst case needs it on all), and
+    the certified bounds' settings where both are certified."""
     # floats at the precision a run key holds them (limits computed on two CPUs differ in the last bits)
     a, b = at_key_precision(entry["card"]["threat_model"]), at_key_precision(card["card"]["threat_model"])
     out = []
@@ -268,4 +270,7 @@ def incomparable(entry: dict[str, Any], card: dict[str, Any]) -> list[str]:
         out.append("audit members")
     elif au_a and au_a.get("budget") != au_b.get("budget"):
         out.append("audit budget")
+    cert_a, cert_b = entry.get("certified"), card.get("certified")  # one column: bounds of one smoothing
+    if cert_a and cert_b and any(cert_a.get(k) != cert_b.get(k) for k in (*SETTINGS, "scenarios") if k != "radii_m"):
+        out.append("certified settings")
     return out

@@ -90,6 +90,9 @@ class ReportData:
     # ``bench audit`` runs of the preset (latest per defense, train attack and seed; see
     # trajrobust.report.audit_report)
     audits: list[dict[str, Any]] = field(default_factory=list)
+    # ``bench certify`` runs of the report's models (one per model key and seed; see
+    # trajrobust.report.certified)
+    certified: list[dict[str, Any]] = field(default_factory=list)
     # ``bench transfer`` runs of the preset (latest per seed and predictors; see
     # trajrobust.report.transfer_table)
     transfers: list[dict[str, Any]] = field(default_factory=list)
@@ -282,6 +285,18 @@ def per_seed(data: ReportData, dataset: str, defense: str, metric: str,
             vals = [data.value(dataset, defense, ta, seed, metric) for ta in TRAIN_ATTACKS3]
             out[seed] = None if any(v is None for v in vals) else float(np.mean(vals))
     return out
+
+
+def cell_document(data: ReportData, docs: list[dict[str, Any]], dataset: str, defense: str, train_attack: str,
+                  seed: int) -> dict[str, Any] | None:
+    """The side run (audit, certify) among ``docs`` of that cell's own model (its model key): one
+    naming the cell but of another model never counts for it."""
+    c = data.cells
+    mine = c[(c["dataset"] == dataset) & (c["defense"] == defense) & (c["train_attack"] == train_attack)
+             & (c["seed"].astype(int) == int(seed))]
+    keys = set(map(str, mine["model_key"]))
+    return next((d for d in docs if (d["dataset"], d["defense"], d["train_attack"], int(d["seed"]))
+                 == (dataset, defense, train_attack, int(seed)) and str(d.get("model_key")) in keys), None)
 
 
 def cell(data: ReportData, dataset: str, defense: str, metric: str, train_attack: str | None = None) -> Stat:

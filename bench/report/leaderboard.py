@@ -26,6 +26,7 @@ import numpy as np
 
 from trajrobust.io import atomic_write_json, atomic_write_text
 from trajrobust.report.audit_report import worst_case_robust_error
+from trajrobust.report.certified import certified_block
 from trajrobust.report.cards import (
     card_for,
     entry_dir,
@@ -135,6 +136,8 @@ def build_entries(data: ReportData, *, bootstrap: int = 1000, bootstrap_seed: in
                 "card": card_for(data, ds, d),
             })
         _attach_audits(data, ds, group)
+        for e in group:  # the certified bounds of its models (bench certify), or None; never ranked by
+            e["certified"] = certified_block(data, ds, e["defense"]) if data.certified else None
         if "paper" in data.settings():
             _attach_setting(data.for_setting("paper"), ds, group)
         entries += rank_group(group)

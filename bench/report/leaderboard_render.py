@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from trajrobust.report.certified import COLUMN_RADIUS
 from trajrobust.report.data import MISSING
 
 
@@ -24,7 +25,22 @@ def _with_ci(st: dict[str, Any], digits: int = 2) -> str:
 
 HEADER = ["Rank", "Defense", "Worst-case robust error (audit, m)", "Masking flag", "Robust error (m) [95% CI]", "Mitigation vs Original (%) [95% CI]",
           "Added error (m) [95% CI]", "Mitigation on added error (%) [95% CI]", "Rank by added error", "ADE atk", "Lat atk", "Lon atk", "Benign ADE",
-          "Benign ADE (attacked subset)", "Paper: robust error", "Paper: mitigation (%)"]
+          "Benign ADE (attacked subset)", f"Certified ADE bound, l2 r = {COLUMN_RADIUS} m (m)", "Paper: robust error",
+          "Paper: mitigation (%)"]
+
+
+def certified_bound(entry: dict[str, Any]) -> float | str | None:
+    """The certified column's value: the entry's mean certified ADE bound at :data:`COLUMN_RADIUS`;
+    ``"inf"`` where some scenario has no finite bound there; None where it was not certified at it."""
+    at = ((entry.get("certified") or {}).get("radii") or {}).get(COLUMN_RADIUS)
+    if not at:
+        return None
+    return at["ade_upper"] if at["ade_upper"] is not None else "inf"
+
+
+def _certified_text(entry: dict[str, Any]) -> str:
+    value = certified_bound(entry)
+    return MISSING if value is None else value if isinstance(value, str) else _num(value)
 
 
 def _header(entries: list[dict[str, Any]]) -> list[str]:
@@ -50,7 +66,7 @@ def _rows(entries: list[dict[str, Any]]) -> list[list[str]]:
                      if e["defense"] != "original" else "(reference)", str(ra) if ra else MISSING,
                      _num(m["ade_attack"]["mean"]), _num(m["lateral_attack"]["mean"]),
                      _num(m["longitudinal_attack"]["mean"]), _num(m["benign_ade"]["mean"]),
-                     _num(e["benign_ade_attacked_subset"]["mean"]),
+                     _num(e["benign_ade_attacked_subset"]["mean"]), _certified_text(e),
                      _num(rep.get("robust_error")), _num(rep.get("mitigation_pct"), 1)])
         if paper:
             ps = e.get("paper_setting") or {}
@@ -69,7 +85,10 @@ NOTE = ("Ranked by the audit's worst-case robust error where every entry has a `
         "error / Original's) and on the added error (1 - added error / Original's). Added error: attacked minus "
         "benign on the same scenarios, per attack in its own metric, averaged the same way (a merely biased "
         "defense cannot win by it); both ranks are shown. Values are mean ± std over seeds; 95% CIs: paired "
-        "bootstrap, seeds then attacked scenarios. The paper's columns are the SSAT paper's own Table 2 numbers "
+        "bootstrap, seeds then attacked scenarios. Certified ADE bound: of the defense's median-smoothed model (not "
+        "the model ranked), the certified upper bound of its ADE under every l2 perturbation of the whole history "
+        f"up to r = {COLUMN_RADIUS} m (`bench certify`; table_certified.md, docs/CERTIFIED.md); inf: some scenario "
+        "has no finite bound. The paper's columns are the SSAT paper's own Table 2 numbers "
         "for the same dataset (reference only; empty where the paper has no such dataset).")
 
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import pandas as pd
 
+from trajrobust.report.certified import settings_key
 from trajrobust.report.data import DEFAULT_PREDICTOR, ReportData
 from trajrobust.store.source import StoreSource
 
@@ -117,9 +118,8 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
     source = StoreSource(tracking_uri) if source is None else source
     where_txt = getattr(source, "folder", None) or source.uri
     runs = source.cells(datasets)
-    unknown_ids = sorted(set(exclude_runs or []) - set(map(str, runs["run_id"])))
-    if unknown_ids:
-        raise ValueError(f"--exclude-run {unknown_ids[0]}: no such finished run in {where_txt}")
+    # an excluded run that is no cell may be a certify run (two of one model: one left out), checked below
+    not_cells = sorted(set(exclude_runs or []) - set(map(str, runs["run_id"])))
     runs = runs[~runs["run_id"].astype(str).isin(exclude_runs or [])].reset_index(drop=True)
     if len(runs):
         have = models_in(runs)
@@ -154,7 +154,39 @@ def load_report_data(tracking_uri: str | None, datasets: list[str] | None = None
     # another predictor's audit of the same defense
     keys = set(cells["model_key"].astype(str)) if len(cells) else set()
     audits = [a for a in audits if str(a.get("model_key")) in keys]
+    certified = _certified(source, datasets, preset, keys, set(exclude_runs or []), where_txt)
+    unknown_ids = sorted(set(not_cells) - {str(d["run_id"]) for d in source_certified(source, datasets, preset)}
+                         ) if not_cells else []
+    if unknown_ids:
+        raise ValueError(f"--exclude-run {unknown_ids[0]}: no such finished run in {where_txt}")
     return ReportData(uri=source.uri, preset=preset, cells=cells, runs=runs,
                       matrix_runs=source.matrix_runs(datasets, preset), source=source, option_runs=option_runs,
-                      audits=audits, model=model,
+                      audits=audits, certified=certified, model=model,
                       transfers=source.transfers(datasets, preset) if hasattr(source, "transfers") else [])
+
+
+def source_certified(source: Any, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+    """Every certify run of ``preset`` the source holds (a source from before they existed: none)."""
+    return source.certified(datasets, preset) if hasattr(source, "certified") else []
+
+
+def _certified(source: Any, datasets: list[str] | None, preset: str, model_keys: set[str], exclude: set[str],
+               where: str) -> list[dict[str, Any]]:
+    """The certify runs of the report's models (their model keys), one per model and seed (two: an
+    error naming both, as for cells), all of one dataset under the same settings (the certified
+    table's columns are one radius grid, one sigma, one N)."""
+    docs = [d for d in source_certified(source, datasets, preset)
+            if str(d.get("model_key")) in model_keys and str(d["run_id"]) not in exclude]
+    if not docs:
+        return []
+    frame = pd.DataFrame([{k: d[k] for k in ("run_id", *CELL_KEYS, "model_key")} for d in docs])
+    check_one_run_per_cell(frame, f"{where} (certify runs)", [*CELL_KEYS, "model_key"])
+    first: dict[str, tuple[str, dict[str, Any]]] = {}
+    for d in docs:
+        run_id, mine = first.setdefault(d["dataset"], (str(d["run_id"]), settings_key(d)))
+        fields = differing_fields(mine, settings_key(d))
+        if fields:
+            raise MixedConfigurationError(
+                f"{where}: certify runs {run_id} and {d['run_id']} of {d['dataset']} differ in {', '.join(fields)}; "
+                "a report's certified bounds are of one setting: leave one out with --exclude-run RUN_ID")
+    return sorted(docs, key=lambda d: (d["dataset"], d["defense"], d["train_attack"], int(d["seed"]), str(d["run_id"])))

@@ -24,6 +24,8 @@ from typing import Any
 
 from trajrobust.io import atomic_write_text, staged_output
 from trajrobust.registry import DEFAULT_PREDICTOR
+from trajrobust.report.certified import COLUMN_RADIUS
+from trajrobust.report.leaderboard_render import certified_bound
 from trajrobust.report.cards import (
     MAX_CARD_BYTES,
     MAX_PICTURE_BYTES,
@@ -39,7 +41,9 @@ COLUMNS = [  # (key in the row object, header, numeric)
     ("flag", "Masking flag", False), ("robust", "Robust error (m)", True), ("ci", "95% CI", False),
     ("mitigation", "Mitigation vs Original (%)", True),
     ("added", "Added error (m)", True), ("mitigation_added", "Mitigation on added error (%)", True), ("ade", "ADE atk (m)", True), ("lat", "Lat atk (m)", True),
-    ("lon", "Lon atk (m)", True), ("benign", "Benign ADE (m)", True), ("seeds", "Seeds", True),
+    ("lon", "Lon atk (m)", True), ("benign", "Benign ADE (m)", True),
+    # bench certify's bound of the smoothed model (trajrobust.report.certified): "inf" where not finite
+    ("certified", f"Certified ADE bound, l2 r = {COLUMN_RADIUS} m (m)", True), ("seeds", "Seeds", True),
     ("source", "Source", False), ("verified", "Verified", False),
     # the SSAT paper's own numbers for the same dataset (its split, model and attack), never ours
     ("paper_robust", "Paper: robust error (m)", True), ("paper_mitigation", "Paper: mitigation (%)", True),
@@ -203,7 +207,8 @@ def _row(card: dict[str, Any]) -> dict[str, Any]:
             "added": card.get("added_error", {}).get("mean"),
             "mitigation_added": (card.get("mitigation_added_pct") or {}).get("mean"), "ade": m.get("ade_attack", {}).get("mean"),
             "lat": m.get("lateral_attack", {}).get("mean"), "lon": m.get("longitudinal_attack", {}).get("mean"),
-            "benign": m.get("benign_ade", {}).get("mean"), "seeds": len(card.get("seeds", [])),
+            "benign": m.get("benign_ade", {}).get("mean"), "certified": certified_bound(card),
+            "seeds": len(card.get("seeds", [])),
             "source": (card.get("card") or {}).get("source", ""), "ranked_by": card.get("ranked_by", ""),
             "runs": (card.get("card") or {}).get("run_ids", []),
             # bench verify --record: re-run by a verifier (its date and commit), or never

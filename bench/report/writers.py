@@ -3,8 +3,9 @@
 Writes ``DIR/table1..table5`` as ``.md``, ``.tex`` and ``.csv``, ``DIR/meta.json`` (provenance:
 commits, preset, seeds, date, wall times, versions), ``DIR/paper_reference.md`` (the paper's own
 numbers, labelled, never mixed into ours), the figures, the leaderboard, the worst-scenario
-pictures, the audit report, the transfer table and the claims. :data:`WRITERS` is the one list of them: a new output
-is one ``(name, fn(report) -> paths)`` entry there.
+pictures, the audit report, the certified bounds, the transfer table and the claims.
+:data:`WRITERS` is the one list of them: a new output is one ``(name, fn(report) -> paths)`` entry
+there.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from trajrobust.io import atomic_write_json, atomic_write_text, staged_output
-from trajrobust.report import audit_report, claims, figures, leaderboard, site, transfer_table, worst_scenario
+from trajrobust.report import (audit_report, certified_table, claims, figures, leaderboard, site, transfer_table,
+                               worst_scenario)
 from trajrobust.report.data import AT_TABLES, DEFAULT_PREDICTOR, ReportData
 from trajrobust.report.load import load_report_data, models_in
 from trajrobust.report.paper import paper_reference_markdown
@@ -24,7 +26,7 @@ from trajrobust.report.planning_table import table_planning
 from trajrobust.report.stats import BOOTSTRAP_SEED
 from trajrobust.report.tables import Table, table1, table2, table_at, threat_model_note
 from trajrobust.settings import scoped
-from trajrobust.store.source import write_export
+from trajrobust.store.export_write import write_export
 
 
 def all_tables(data: ReportData) -> list[Table]:
@@ -118,6 +120,7 @@ WRITERS: list[tuple[str, Callable[[Report], list[Path]]]] = [
     ("worst_scenarios", lambda r: worst_scenario.write_worst_figures(r.data, r.entries, r.out)),
     ("leaderboard_page", lambda r: write_page(r)),
     ("audit", lambda r: audit_report.write_audit_report(r.data, r.entries, r.out, r.line)),
+    ("certified", lambda r: certified_table.write_certified_report(r.data, r.out, r.line)),
     ("transfer", lambda r: transfer_table.write_transfer_table(r.data, r.out, r.line)),
     ("claims", write_claims),
 ]

@@ -13,9 +13,11 @@ import numpy as np
 import pandas as pd
 
 from trajrobust.store.audit_records import MANIFEST_KEY as AUDIT_RECORDS
+from trajrobust.store.certify_records import CERTIFY
 from trajrobust.store.schema import TRANSFER_ROW_FIELDS
 
-#: files every export lists in its manifest (and so hashes); ``audits.json`` and ``transfers.json`` are optional
+#: files every export lists in its manifest (and so hashes); ``audits.json``, ``certified.json`` and
+#: ``transfers.json`` are optional
 REQUIRED_FILES = ("runs.parquet", "configs.json", "exports.npz", "matrix_runs.json")
 RUN_COLUMNS = ("run_id", "dataset", "preset", "seed", "defense", "train_attack", "test_attacks", "result_key",
                "model_key", "end_time")
@@ -39,15 +41,16 @@ def read_json(path: Path, kind: type, what: str) -> Any:
 
 
 def check_manifest(manifest: dict[str, Any], mpath: Path, fmt: str) -> None:
-    """The manifest's format, and its maps (files, records, audit records) of names of this folder's
-    files only, every one of them hashed."""
+    """The manifest's format, and its maps (files, records, audit and certify records) of names of
+    this folder's files only, every one of them hashed."""
     if manifest.get("format") != fmt:
         raise ValueError(f"{mpath}: format {manifest.get('format')!r}, expected {fmt!r}")
-    for key in ("files", "records", AUDIT_RECORDS):
+    maps = ("records", AUDIT_RECORDS, CERTIFY.manifest_key)
+    for key in ("files", *maps):
         table = manifest.get(key, {})
         if not isinstance(table, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in table.items()):
             raise ValueError(f"{mpath}: {key!r} must map names to strings")
-    listed = [*manifest.get("records", {}).values(), *manifest.get(AUDIT_RECORDS, {}).values()]
+    listed = [name for key in maps for name in manifest.get(key, {}).values()]
     for name in [*manifest.get("files", {}), *listed]:
         if Path(name).name != name or name in ("", ".", ".."):  # one file of this folder, never a path out
             raise ValueError(f"{mpath}: {name!r} is not a file name of this folder")

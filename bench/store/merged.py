@@ -10,7 +10,8 @@ entries only:
 - a cell of an entry the folder already has (a fourth seed of Standard AT, say) is refused;
 - a new entry's cells must be of the folder's preset, seeds and threat model (evaluation budget,
   limits, success threshold, settings); anything else is refused, naming the run and what differs;
-- audits and transfers the folder does not hold are accepted only for the submission's own models.
+- audits and certify runs the folder does not hold are accepted only for the submission's own models;
+  transfers never (the transfer table is the folder's).
 
 A seed is compared as the whole number it is (0, 0.0 and "0" are one seed).
 """
@@ -201,14 +202,26 @@ class MergedSource:
     def matrix_runs(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return _once([m for p in self.parts for m in p.matrix_runs(datasets, preset)])
 
+    def _of_own_model(self, doc: dict[str, Any]) -> bool:
+        """A side run (audit, certify) of a submission's own model and entry."""
+        return str(doc.get("model_key")) in self._own_models and \
+            (str(doc.get("dataset")), str(doc.get("defense"))) in self._own_entries
+
+    def _first(self, records: str, run_id: str) -> pd.DataFrame | None:
+        # a side run admitted by audits() or certified() keeps its records, from the export that holds them
+        return next((r for r in (getattr(p, records)(run_id) for p in self.parts) if r is not None), None)
+
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        return self._only_own(lambda p: p.audits(datasets, preset), "audit",
-                              lambda a: str(a.get("model_key")) in self._own_models
-                              and (str(a.get("dataset")), str(a.get("defense"))) in self._own_entries)
+        return self._only_own(lambda p: p.audits(datasets, preset), "audit", self._of_own_model)
 
     def audit_records(self, run_id: str) -> pd.DataFrame | None:
-        # an audit admitted by audits() keeps its records, from the export that holds them
-        return next((r for r in (p.audit_records(run_id) for p in self.parts) if r is not None), None)
+        return self._first("audit_records", run_id)
+
+    def certified(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        return self._only_own(lambda p: p.certified(datasets, preset), "certify", self._of_own_model)
+
+    def certify_records(self, run_id: str) -> pd.DataFrame | None:
+        return self._first("certify_records", run_id)
 
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         # a transfer table is the folder's: a submission cannot add to it

@@ -19,6 +19,9 @@ leaderboard read from a store, in plain files (no pickle), so that a reader can 
 - ``audits.json`` (when the store has ``bench audit`` runs of the preset): each audit's params and
   its ``audit.json``; ``audit-records-<n>.parquet``: their per-scenario records, which ``bench
   verify`` re-evaluates (:mod:`trajrobust.store.audit_records`);
+- ``certified.json`` (when the store has ``bench certify`` runs of the report's models): each run's
+  params and its ``certify.json``; ``certify-records-<n>.parquet``: their per-scenario records
+  (:mod:`trajrobust.store.certify_records`);
 - ``transfers.json`` (when the store has ``bench transfer`` runs of the preset): each transfer's
   params and its ``transfer.json``;
 - ``weights.json``: each cell's model key -> the SHA-256 of its trained weights
@@ -27,10 +30,6 @@ leaderboard read from a store, in plain files (no pickle), so that a reader can 
 
 from __future__ import annotations
 
-import hashlib
-import io
-import json
-import re
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -38,10 +37,21 @@ import numpy as np
 import pandas as pd
 
 from trajrobust import cachepaths
-from trajrobust.io import atomic_write_bytes, atomic_write_json, npz_headers
-from trajrobust.planning import COLUMNS as PLANNING_COLUMNS
+from trajrobust.io import npz_headers
 from trajrobust.store import audit_records as AR
+from trajrobust.store import certify_records as CR
+from trajrobust.store import side_records as SR
 from trajrobust.store.connection import resolve_uri, sqlite_path
+from trajrobust.store.export_write import (  # noqa: F401 - the writer's names, read here and by its callers
+    FORMAT,
+    MANIFEST,
+    PLANNING_RECORD_COLUMN,
+    RECORDS_FILE_BYTES,
+    REPORT_RECORD_COLUMNS,
+    _records_chunks,
+    _sha256,
+    write_export,
+)
 from trajrobust.store.export_checks import (
     check_audits,
     check_configs,
@@ -66,21 +76,7 @@ from trajrobust.store.queries import (
 )
 from trajrobust.store.transfers import load_transfer_documents
 
-FORMAT = "trajrobust-runs/1"
-MANIFEST = "manifest.json"
 MAX_EXPORT_BYTES = 4_000_000_000  # an array header claiming more is refused before it is read
-#: the per-scenario columns that the tables, claims, leaderboard and figures read
-#: (trajrobust.report.stats, .leaderboard, .data); an export drops the others, which are not needed
-#: to rebuild a results folder and would triple its size (ApolloScape: 19.5 MB -> 7.2 MB)
-REPORT_RECORD_COLUMNS = ("scenario_id", "index", "attack", "setting", "ade", "lateral", "longitudinal",
-                         "adv_ade", "adv_lateral", "adv_longitudinal", "theta",
-                         # what bench verify re-evaluates beside the metrics: each scenario's success
-                         # (the declared threshold) and its perturbation's size (the declared bound)
-                         "success", "max_deviation_m")
-#: ... and the planning columns (trajrobust.planning.COLUMNS at each horizon, ``lane_invasion_1s``):
-#: the cards' lane-invasion and off-road rates are their means, which bench verify re-evaluates
-PLANNING_RECORD_COLUMN = re.compile(r"^(%s)_[0-9.]+s$" % "|".join(PLANNING_COLUMNS))
-RECORDS_FILE_BYTES = 4_000_000  # GitHub warns at 50 MB; this project's repository refuses files over 5 MB
 
 
 class RunSource(Protocol):
@@ -101,6 +97,10 @@ class RunSource(Protocol):
     def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
 
     def audit_records(self, run_id: str) -> pd.DataFrame | None: ...
+
+    def certified(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
+
+    def certify_records(self, run_id: str) -> pd.DataFrame | None: ...
 
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]: ...
 
@@ -150,6 +150,12 @@ class StoreSource:
 
     def audit_records(self, run_id: str) -> pd.DataFrame | None:
         return AR.download_audit_records(self.uri, run_id)
+
+    def certified(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        return CR.load_certify_documents(self.uri, datasets, preset)
+
+    def certify_records(self, run_id: str) -> pd.DataFrame | None:
+        return SR.download_side_records(self.uri, run_id)
 
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
         return load_transfer_documents(self.uri, datasets, preset)
@@ -277,24 +283,31 @@ class ExportSource:
             self._checked_exports.add(prefix)
         return arrays or None
 
-    def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        if "audits.json" not in self.manifest.get("files", {}):  # an export made before audits existed
+    def _documents(self, name: str, what: str, check: Any, datasets: list[str] | None,
+                   preset: str) -> list[dict[str, Any]]:
+        """The side runs of file ``name`` (``audits.json``...) of ``datasets`` and ``preset``, checked;
+        none where the export has no such file (made before they existed, or without such runs)."""
+        if name not in self.manifest.get("files", {}):
             return []
-        path = self.folder / "audits.json"
-        every = read_json(path, list, "the audits")
-        check_audits(every, path)
-        return [a for a in every if (not datasets or a["dataset"] in datasets) and a["preset"] == preset]
+        path = self.folder / name
+        every = read_json(path, list, what)
+        check(every, path)
+        return [d for d in every if (not datasets or d["dataset"] in datasets) and d["preset"] == preset]
+
+    def audits(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        return self._documents("audits.json", "the audits", check_audits, datasets, preset)
 
     def audit_records(self, run_id: str) -> pd.DataFrame | None:
         return AR.read_audit_records(self.folder, self.manifest, self._records, run_id)
 
+    def certified(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
+        return self._documents(CR.DOCUMENTS, "the certify runs", CR.check_certified, datasets, preset)
+
+    def certify_records(self, run_id: str) -> pd.DataFrame | None:
+        return SR.read_side_records(CR.CERTIFY, self.folder, self.manifest, self._records, run_id)
+
     def transfers(self, datasets: list[str] | None, preset: str) -> list[dict[str, Any]]:
-        if "transfers.json" not in self.manifest.get("files", {}):  # an export without transfer runs
-            return []
-        path = self.folder / "transfers.json"
-        every = read_json(path, list, "the transfers")
-        check_transfers(every, path)
-        return [t for t in every if (not datasets or t["dataset"] in datasets) and t["preset"] == preset]
+        return self._documents("transfers.json", "the transfers", check_transfers, datasets, preset)
 
     def weights_bytes(self, model_key: str) -> bytes | None:
         return None  # an export holds no weights: a results folder ships them beside it (weights/)
@@ -308,84 +321,3 @@ class ExportSource:
             self._digests = read_json(path, dict, "the weights' digests")
             check_digests(self._digests, path)
         return {k: self._digests.get(k) for k in keys}
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def _parquet_bytes(df: pd.DataFrame) -> bytes:
-    buf = io.BytesIO()
-    df.to_parquet(buf, index=False, compression="zstd")
-    return buf.getvalue()
-
-
-def _records_chunks(frames: list[tuple[str, pd.DataFrame]],
-                    limit: int = RECORDS_FILE_BYTES) -> list[tuple[bytes, list[str]]]:
-    """One layout's runs as parquet files of at most ``limit`` bytes each (a run is never split;
-    runs keep their order): (file bytes, its run ids)."""
-    blob = _parquet_bytes(pd.concat([f for _, f in frames], ignore_index=True))
-    if len(blob) <= limit or len(frames) == 1:
-        return [(blob, [run_id for run_id, _ in frames])]
-    half = len(frames) // 2
-    return _records_chunks(frames[:half], limit) + _records_chunks(frames[half:], limit)
-
-
-def write_export(data: Any, folder: str | Path, exports: list[tuple[str, str]]) -> list[Path]:
-    """Write the runs behind ``data`` (a :class:`trajrobust.report.data.ReportData`) to
-    ``folder``; ``exports`` are the (run id, attack) pairs whose example arrays the figures draw."""
-    out = Path(folder)
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in [*out.glob("records-*.parquet"), *out.glob(f"{AR.FILE_PREFIX}*.parquet")]:  # a re-export may have fewer
-        stale.unlink()
-    # the other predictors' runs too: Table 1 has a row for each (trajrobust.report.writers.write_all)
-    parts = [data.runs, data.option_runs, *(o.runs for o in getattr(data, "other_models", {}).values())]
-    every = pd.concat([p for p in parts if len(p)], ignore_index=True)
-    runs = every.sort_values("run_id", kind="mergesort").reset_index(drop=True)
-    blobs: dict[str, bytes] = {"runs.parquet": _parquet_bytes(every)}
-    layouts: dict[tuple[str, ...], list[tuple[str, pd.DataFrame]]] = {}
-    for run_id in map(str, runs["run_id"]):
-        rec = data.source.records(run_id)  # every setting's rows, not the view's
-        rec = rec[[c for c in REPORT_RECORD_COLUMNS if c in rec.columns]
-                  + sorted(c for c in rec.columns if PLANNING_RECORD_COLUMN.match(str(c)))]
-        layout = tuple(f"{c}:{rec[c].dtype}" for c in rec.columns)
-        layouts.setdefault(layout, []).append((run_id, rec.assign(run_id=run_id)))
-    record_files: dict[str, str] = {}
-    chunks = [chunk for _, frames in sorted(layouts.items()) for chunk in _records_chunks(frames)]
-    for n, (blob, run_ids) in enumerate(chunks):
-        name = f"records-{n}.parquet"
-        blobs[name] = blob
-        record_files.update({run_id: name for run_id in run_ids})
-    configs = {str(r): data.source.config(str(r)) for r in runs["run_id"]}
-    blobs["configs.json"] = (json.dumps(configs, indent=1, sort_keys=True, default=str) + "\n").encode()
-    arrays = {}
-    for run_id, attack in sorted(set(exports)):
-        for k, v in (data.source.export(run_id, attack) or {}).items():
-            arrays[f"{run_id}/{attack}/{k}"] = v
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    blobs["exports.npz"] = buf.getvalue()
-    matrix = [{**m, "preset": m.get("preset", data.preset)} for m in data.matrix_runs]
-    blobs["matrix_runs.json"] = (json.dumps(matrix, indent=1, sort_keys=True, default=str) + "\n").encode()
-    digests = data.source.weights_digests(list(map(str, runs["run_id"])))
-    blobs["weights.json"] = (json.dumps(digests, indent=1, sort_keys=True) + "\n").encode()
-    audit_files: dict[str, str] = {}  # the audits' per-scenario records, which bench verify re-evaluates
-    frames = AR.audit_record_frames(data.source, data.audits)
-    for n, (blob, run_ids) in enumerate(_records_chunks(frames) if frames else []):
-        blobs[f"{AR.FILE_PREFIX}{n}.parquet"] = blob
-        audit_files.update({run_id: f"{AR.FILE_PREFIX}{n}.parquet" for run_id in run_ids})
-    for name, docs in (("audits.json", data.audits), ("transfers.json", getattr(data, "transfers", []))):
-        if docs:
-            blobs[name] = (json.dumps(docs, indent=1, sort_keys=True, default=str) + "\n").encode()
-        elif (out / name).exists():  # an earlier export's, no longer in the store
-            (out / name).unlink()
-    written = []
-    for name, blob in blobs.items():
-        atomic_write_bytes(out / name, blob)
-        written.append(out / name)
-    manifest = {"format": FORMAT, "tracking_uri": data.uri, "preset": data.preset, "datasets": data.datasets,
-                "runs": int(len(runs)), "records": dict(sorted(record_files.items())),
-                **({AR.MANIFEST_KEY: dict(sorted(audit_files.items()))} if audit_files else {}),
-                "files": {name: _sha256(blob) for name, blob in sorted(blobs.items())}}
-    atomic_write_json(out / MANIFEST, manifest)
-    return [*written, out / MANIFEST]

@@ -9,7 +9,8 @@ function fmt(v, numeric) {
 function compare(a, b, numeric, dir) {  // missing values last in either direction
   const na = a === null || a === undefined || a === "", nb = b === null || b === undefined || b === "";
   if (na || nb) return na === nb ? 0 : (na ? 1 : -1);
-  return (numeric ? a - b : String(a).localeCompare(String(b))) * dir;
+  const x = a === "inf" ? Infinity : a, y = b === "inf" ? Infinity : b;  // a bound that is not finite: largest
+  return (numeric ? (x === y ? 0 : x - y) : String(a).localeCompare(String(b))) * dir;
 }
 function render(group) {
   const s = state[group.id];
