@@ -15,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPRO = ["--preset", "quick", "--set", "sizes.train=300", "--set", "sizes.val=40", "--set", "sizes.test=40",
          "--set", "train.epochs=3", "--set", "train.lr_steps=[2]",
          "--set", "beat_constant_velocity=false",  # 3 epochs on 300 scenarios: bits compared, not quality
@@ -26,6 +28,7 @@ def _weights_hashes(cache: Path) -> list[str]:
     return [hashlib.sha256(f.read_bytes()).hexdigest() for f in files]
 
 
+@pytest.mark.slow
 def test_two_processes_under_load_train_identical_weights(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("MKL_DYNAMIC", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])

@@ -36,15 +36,28 @@ def test_every_docstring_citation_names_an_existing_section():
     assert cited >= 30 and not broken, broken
 
 
-def test_the_readme_lists_every_option_of_our_choices():
+def test_the_deviations_table_lists_every_option_of_our_choices():
     method = (ROOT / "docs" / "METHOD.md").read_text()
     ours = method[method.index("## 9. Choices the paper does not make"):]
-    readme = (ROOT / "README.md").read_text()
-    deviations = readme[readme.index("## Deviations from the paper"):]
+    deviations = (ROOT / "docs" / "DEVIATIONS.md").read_text()
+    assert deviations.startswith("# Deviations from the paper")
     options = set(re.findall(r"`--(?:set|option) ([a-z_.]+)=", ours))
     assert len(options) >= 10
     missing = sorted(o for o in options if o + "=" not in deviations and o not in deviations)
-    assert not missing, f"README's deviations lack: {missing}"
+    assert not missing, f"docs/DEVIATIONS.md lacks: {missing}"
+    # the README points to it in its own section, so a user finds it from the front page
+    readme = (ROOT / "README.md").read_text()
+    assert "docs/DEVIATIONS.md" in readme[readme.index("## Deviations from the paper"):]
+
+
+def test_the_readme_is_a_front_page_and_every_doc_is_in_the_index():
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250, "README.md is over 250 lines: move a topic to docs/"
+    assert not re.search(r"\bissue #?\d+|under way", readme, re.I), "README.md names an issue or work under way"
+    index = (ROOT / "docs" / "README.md").read_text()
+    missing = [p.name for p in sorted((ROOT / "docs").glob("*.md")) if p.name != "README.md" and f"]({p.name})" not in index]
+    assert not missing, f"docs/README.md does not list: {missing}"
+    assert "docs/README.md" in readme
 
 
 def test_the_folder_map_in_method_md_matches_the_installed_packages():

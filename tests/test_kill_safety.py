@@ -19,6 +19,8 @@ import pytest
 
 from trajrobust.io import replace_dir, staging_dir
 
+pytestmark = pytest.mark.slow  # SIGKILLs real bench processes at every write (CI runs it)
+
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "results" / "smoke"
 

@@ -161,6 +161,7 @@ def test_a_live_running_cell_is_left_alone_and_a_dead_one_rerun(seq):
     assert old.info.status == "KILLED" and "trajrobust.dead" in old.data.tags
 
 
+@pytest.mark.slow
 def test_tables_from_a_matrix(seq, tmp_path):
     from trajrobust.cli import main
 

@@ -13,6 +13,8 @@ from trajrobust import store
 from trajrobust.cli import main
 from trajrobust.report.compare import compare_exact
 
+pytestmark = pytest.mark.slow  # its fixture builds and merges whole exports (CI runs it)
+
 SUBMITTED = "unsup-ssat"
 CARDS = ("leaderboard", DS, "smoke")
 

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
+
 from trajrobust.cli import main
 
 
+@pytest.mark.slow
 def test_quiet_run_prints_no_progress_bar(tmp_path, capfd):
     rc = main(["run", "--preset", "smoke", "--test-attack", "lateral", "--cache-dir", str(tmp_path / "c"),
                "--no-track", "--quiet", "--set", "sizes.train=600"])  # 600: above the synthetic bar's threshold

@@ -10,6 +10,7 @@ import pytest
 import fixtures_real as fx
 from trajrobust.cli import main
 
+pytestmark = pytest.mark.slow  # bench run end to end on every real-data adapter (CI runs it)
 
 def _av2_root(root: Path) -> Path:
     fx.write_av2_root(root, "train", 12, seed=1)

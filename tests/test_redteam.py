@@ -29,6 +29,8 @@ from _bench_subprocess import bench_in
 
 from trajrobust.store import schema as S
 
+pytestmark = pytest.mark.slow  # each attack re-verifies a whole folder from its weights: minutes (CI runs it)
+
 ROOT = Path(__file__).resolve().parents[1]
 CARDS = Path("leaderboard") / "synthetic" / "smoke"
 AT = CARDS / "standard-at.json"

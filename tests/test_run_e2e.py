@@ -68,6 +68,7 @@ def test_defenses_that_ignore_the_train_attack_are_keyed_none(tmp_path):
     assert run_key(r.spec("test-smoothing", "ade"), "model") == run_key(r.spec("test-smoothing", "lateral"), "model")
 
 
+@pytest.mark.slow
 def test_interrupted_training_resumes_from_its_last_epoch(tmp_path):
     """SIGKILL a real `bench run` after its first epoch checkpoint, rerun, and get the numbers of
     an uninterrupted run."""

@@ -48,6 +48,7 @@ def test_export_rebuilds_every_file_byte_for_byte(published, tmp_path):
     assert any("table2.csv" in p for p in compare_exact(published, tmp_path / "q"))
 
 
+@pytest.mark.slow
 def test_records_are_split_into_files_under_the_size_limit_and_rebuild_the_same(published, smoke_store, tmp_path,
                                                                                monkeypatch):
     from trajrobust.store import source as SRC

@@ -368,6 +368,7 @@ def test_claims_are_paired_differences_with_verdicts(fake_store, out):
     assert "Standard AT trained on ade < Original" in md and (out / "claims.csv").exists()
 
 
+@pytest.mark.slow
 def test_tables_refuse_a_non_empty_folder_that_is_not_an_earlier_output(fake_store, tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
@@ -427,6 +428,7 @@ def test_a_rewrite_removes_what_it_no_longer_writes_and_keeps_the_rest(fake_stor
     assert not [p for p in tmp_path.iterdir() if p.name != "t"]  # no staging folder left beside it
 
 
+@pytest.mark.slow
 def test_a_failure_part_way_leaves_the_previous_output_untouched(fake_store, tmp_path, monkeypatch):
     """Case 15: an error after the first files (an export with a '../' defense) left the tables and
     7 of 9 cards written, with no meta.json."""

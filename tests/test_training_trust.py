@@ -204,6 +204,7 @@ def test_no_preset_gains_a_train_field_in_its_key_and_a_bad_top1_weight_fails_at
     assert SSATBenign(top1_weight=1).config()["top1_weight"] == 1.0 == SSATBenign().config()["top1_weight"]
 
 
+@pytest.mark.slow
 def test_a_result_is_of_the_preset_as_asked_while_its_model_is_shared(tmp_path):
     """Original's model is reused under an adversarial-stage override, but its result (a cell of the
     override's tables) is its own; a cell made without the guard never stands for one made with it."""

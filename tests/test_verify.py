@@ -17,6 +17,8 @@ import pytest
 from _bench_subprocess import bench_in
 from export_helpers import rehash
 
+pytestmark = pytest.mark.slow  # its fixtures train and export entries to verify: minutes (CI runs it)
+
 CARD = Path("leaderboard") / "synthetic" / "smoke" / "gauss-smoothing.json"
 
 

@@ -35,7 +35,7 @@ jobs:
         env:
           PIP_EXTRA_INDEX_URL: https://download.pytorch.org/whl/cpu
         run: bash scripts/setup.sh
-      - name: Tests (the README's test command, browser test included)
+      - name: Tests (the README's test command, then the slow ones; browser test included)
         run: bash scripts/ci_tests.sh
       - name: Rebuild every committed results folder from its export; regenerate smoke
         run: bash scripts/ci_results.sh

@@ -1,0 +1,275 @@
+"""Result figures quoted in the README and docs/, rendered from the committed results folders.
+
+A doc quotes a figure only inside a marked block::
+
+    <!-- results:begin NAME -->
+    (text rendered by RENDERERS[NAME] from results/*)
+    <!-- results:end NAME -->
+
+``scripts/render_doc_figures.py`` rewrites every block; ``--check`` names the stale ones instead,
+and tests/test_doc_figures.py runs that check, so a regenerated results folder whose figures were
+not re-rendered fails the tests. Each renderer reads only committed files under ``results/`` and
+raises ``FigureError`` naming the file when a row it needs is missing.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from collections import Counter
+from pathlib import Path
+from typing import Callable
+
+import pyarrow.parquet as pq
+
+BLOCK = re.compile(r"(<!-- results:begin (?P<name>[\w.-]+) -->\n)(?P<body>.*?)(<!-- results:end (?P=name) -->)", re.S)
+MARKER = re.compile(r"<!-- results:(begin|end) ([\w.-]+) -->")
+#: the folders whose figures the docs quote, in the order the docs present them
+FOLDERS = ("apolloscape", "quick", "smoke")
+
+
+class FigureError(ValueError):
+    """A block cannot be rendered: a results file or one of its rows is missing (the message names it)."""
+
+
+# --- reading results files ---------------------------------------------------------------------
+
+def _json(path: Path) -> dict:
+    if not path.is_file():
+        raise FigureError(f"{path}: missing (a doc figure is rendered from it)")
+    return json.loads(path.read_text())
+
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        raise FigureError(f"{path}: missing (a doc figure is rendered from it)")
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _row(rows: list[dict[str, str]], path: Path, **match: str) -> dict[str, str]:
+    hits = [r for r in rows if all(r.get(k) == v for k, v in match.items())]
+    if len(hits) != 1:
+        what = ", ".join(f"{k}={v}" for k, v in match.items())
+        raise FigureError(f"{path}: {'no' if not hits else len(hits)} rows with {what} (one expected)")
+    return hits[0]
+
+
+def _cards(root: Path, folder: str) -> tuple[Path, list[dict]]:
+    """Every leaderboard card of a results folder, ranked (one dataset and preset per folder)."""
+    base = root / "results" / folder / "leaderboard"
+    paths = sorted(p for p in base.glob("*/*/*.json") if not p.name.endswith(".verified.json"))
+    if not paths:
+        raise FigureError(f"{base}: no leaderboard cards (<dataset>/<preset>/<defense>.json)")
+    cards = [_json(p) for p in paths]
+    for p, c in zip(paths, cards):
+        if not isinstance(c.get("rank"), int):
+            raise FigureError(f"{p}: no rank")
+    return paths[0].parent, sorted(cards, key=lambda c: c["rank"])
+
+
+def _mean(card: dict, field: str, where: Path) -> float:
+    try:
+        return float(card[field]["mean"])
+    except (KeyError, TypeError):
+        raise FigureError(f"{where}/{card.get('defense', '?')}.json: no {field}.mean") from None
+
+
+def _pct(card: dict, field: str, where: Path) -> str:
+    if card.get("defense") == "original":
+        return "(reference)"
+    value = _mean(card, field, where)
+    ci = card[field].get("ci95")
+    return f"{value:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else f"{value:.1f}"
+
+
+def _signed(x: float) -> str:
+    return f"{x + 0.0:+.2f}".replace("-0.00", "+0.00")  # no negative zero in a table
+
+
+def _rel(root: Path, path: Path) -> str:
+    return str(path.relative_to(root))
+
+
+# --- the blocks ----------------------------------------------------------------------------------
+
+def headline(root: Path) -> str:
+    """The README's table: every defense on ApolloScape, from the results/apolloscape cards and claims."""
+    where, cards = _cards(root, "apolloscape")
+    lines = ["| rank | defense | robust error (m) | mitigation (%) [95 % CI] | mitigation of the added error (%) "
+             "| benign ADE (m) | the paper's mitigation (%) |", "|---|---|---|---|---|---|---|"]
+    for c in cards:
+        paper = (c.get("reported") or {}).get("mitigation_pct")
+        paper_s = "(reference)" if c.get("defense") == "original" else ("—" if paper is None else f"{paper:.1f}")
+        lines.append(f"| {c['rank']} | {c['name']} | {_mean(c, 'robust_error', where):.2f} "
+                     f"| {_pct(c, 'mitigation_pct', where)} | {_pct(c, 'mitigation_added_pct', where)} "
+                     f"| {c['metrics']['benign_ade']['mean']:.2f} | {paper_s} |")
+    first = cards[0]["card"]
+    seeds = ", ".join(str(s) for s in cards[0]["seeds"])
+    claims_path = root / "results" / "apolloscape" / "claims.csv"
+    verdicts = Counter(r["verdict"] for r in _csv(claims_path) if r["measure"] == "attacked metric")
+    if not verdicts:
+        raise FigureError(f"{claims_path}: no claims on the attacked metric")
+    counts = ", ".join(f"{n} {v}" for v, n in sorted(verdicts.items()))
+    commits = ", ".join(c[:10] for c in first["commits"])
+    return ("\n".join(lines) + "\n\n"
+            f"Preset `{cards[0]['preset']}`, seeds {seeds}, {first['threat_model']['subset']} attacked test scenarios "
+            f"per seed and attack, default evaluation setting, code at {commits} ({_rel(root, where)}); ranked by "
+            f"{cards[0]['ranked_by']}. "
+            f"Of the paper's {sum(verdicts.values())} claims on the attacked metric: {counts} "
+            f"({_rel(root, claims_path)}).\n")
+
+
+def ssat_apolloscape(root: Path) -> str:
+    """SSAT's mitigation on ApolloScape beside the paper's, one sentence."""
+    where, cards = _cards(root, "apolloscape")
+    ssat = [c for c in cards if c.get("defense") == "ssat"]
+    if not ssat:
+        raise FigureError(f"{where}/ssat.json: missing")
+    c = ssat[0]
+    paper = (c.get("reported") or {}).get("mitigation_pct")
+    if paper is None:
+        raise FigureError(f"{where}/ssat.json: no reported.mitigation_pct (the paper's)")
+    lo, hi = c["mitigation_pct"]["ci95"]
+    return (f"SSAT's mitigation on ApolloScape is {_mean(c, 'mitigation_pct', where):.1f} % [{lo:.1f}, {hi:.1f}] "
+            "(default setting; "
+            f"{c['paper_setting']['mitigation_pct']['mean']:.1f} % in the paper setting) against the paper's "
+            f"{paper:.1f} % ({_rel(root, where)}/ssat.json).\n")
+
+
+#: the README's main job: (model, defense, train attack) of the seed-0 cells it trains
+MAIN_JOB = (("`original`", "original", "none"), ("`ssat-benign`", "ssat-benign", "none"),
+            ("`ssat`, ADE attack", "ssat", "ade"))
+
+
+def main_job(root: Path) -> str:
+    """The main command's three models: results/quick's seed-0 cells, their keys, weights and numbers."""
+    runs_path = root / "results" / "quick" / "runs" / "runs.parquet"
+    if not runs_path.is_file():
+        raise FigureError(f"{runs_path}: missing (a doc figure is rendered from it)")
+    cols = ["defense", "train_attack", "seed", "model", "model_key", "v1/benign/ade", "v1/ade/ade"]
+    runs = pq.read_table(runs_path, columns=cols).to_pylist()
+    weights_path = root / "results" / "quick" / "runs" / "weights.json"
+    weights = _json(weights_path)
+    lines = ["| model | model key | SHA-256 of `model.safetensors` |", "|---|---|---|"]
+    for label, defense, attack in MAIN_JOB:
+        hits = [r for r in runs if (r["defense"], r["train_attack"], r["seed"], r["model"])
+                == (defense, attack, 0, "lanegcn")]
+        if len(hits) != 1:
+            raise FigureError(f"{runs_path}: {len(hits)} runs of {defense}/{attack}, seed 0, lanegcn (one expected)")
+        key = hits[0]["model_key"]
+        if key not in weights:
+            raise FigureError(f"{weights_path}: no weights for model key {key} ({defense}/{attack})")
+        lines.append(f"| {label} | `{key}` | `{weights[key]}` |")
+    last = hits[0]
+    return ("\n".join(lines) + "\n\n"
+            f"The last prints benign ADE {last['v1/benign/ade']:.3f} m and {last['v1/ade/ade']:.3f} m under the ADE "
+            f"attack (default setting; {_rel(root, runs_path)}).\n")
+
+
+def shipped_weights(root: Path) -> str:
+    """What each results folder ships: models, their size, and the whole folder's size."""
+    lines = ["| results folder | preset | models shipped | weights (MB) |", "|---|---|---|---|"]
+    for folder in FOLDERS:
+        base = root / "results" / folder
+        meta = _json(base / "meta.json")
+        files = sorted((base / "weights").glob("*.safetensors"))
+        size = sum(f.stat().st_size for f in files)
+        shipped = f"{len(files)}" if files else "none"
+        lines.append(f"| `results/{folder}` | `{meta['preset']}` | {shipped} | {size / 1e6:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _table1(path: Path, kind: str, metric: str) -> float:
+    rows = _csv(path)
+    return float(_row(rows, path, defense="original", model="lanegcn", metric=metric, kind=kind)["mean"])
+
+
+def original_settings(root: Path) -> str:
+    """The original LaneGCN under both evaluation settings on each dataset (Table 1 of each folder)."""
+    lines = ["| data | setting | benign ADE | attacked ADE | ratio | lateral | longitudinal |",
+             "|---|---|---|---|---|---|---|"]
+    for folder in ("quick", "apolloscape"):
+        for setting, sub in (("default", ""), ("paper", "paper/")):
+            path = root / "results" / folder / f"{sub}table1.csv"
+            benign, attacked = _table1(path, "benign", "ade"), _table1(path, "attack", "ade")
+            lat, lon = _table1(path, "attack", "lateral"), _table1(path, "attack", "longitudinal")
+            meta = _json(root / "results" / folder / "meta.json")
+            label = f"{', '.join(meta['datasets'])}, {meta['preset']} (`results/{folder}`)"
+            lines.append(f"| {label} | {setting} | {benign:.2f} | {attacked:.2f} | {attacked / benign:.2f}x "
+                         f"| {_signed(lat)} | {_signed(lon)} |")
+    return "\n".join(lines) + "\n"
+
+
+def matrix_cost(root: Path) -> str:
+    """Each committed matrix's size and wall time, with the commit that ran it (meta.json)."""
+    lines = ["| results folder | preset | runs | seeds | matrix wall time (min) | cells' own time (min) | device | commit |",
+             "|---|---|---|---|---|---|---|---|"]
+    for folder in FOLDERS:
+        meta = _json(root / "results" / folder / "meta.json")
+        seeds = "; ".join(f"{d}: {','.join(map(str, s))}" for d, s in meta["seeds"].items())
+        lines.append(f"| `results/{folder}` | `{meta['preset']}` | {meta['runs']} | {seeds} "
+                     f"| {meta['wall_seconds'] / 60:.1f} | {meta['cells_wall_seconds'] / 60:.1f} | {', '.join(meta['devices'])} "
+                     f"| {', '.join(c[:10] for c in meta['commits'])} |")
+    return "\n".join(lines) + "\n"
+
+
+RENDERERS: dict[str, Callable[[Path], str]] = {
+    "headline": headline, "ssat-apolloscape": ssat_apolloscape, "main-job": main_job,
+    "shipped-weights": shipped_weights, "original-settings": original_settings, "matrix-cost": matrix_cost,
+}
+
+
+# --- blocks in docs ------------------------------------------------------------------------------
+
+def doc_files(root: Path) -> list[Path]:
+    """Every file that may quote a figure: the README, CONTRIBUTING and docs/."""
+    return [p for p in [root / "README.md", root / "CONTRIBUTING.md", *sorted((root / "docs").rglob("*.md"))]
+            if p.is_file()]
+
+
+def _check_markers(text: str, path: Path) -> None:
+    """Every begin has its end, in order, and names a known block (a typo would hide a figure)."""
+    open_name = None
+    for m in MARKER.finditer(text):
+        kind, name = m.groups()
+        if kind == "begin" and open_name is not None:
+            raise FigureError(f"{path}: block {open_name} has no '<!-- results:end {open_name} -->' before {name}")
+        if kind == "begin" and name in RENDERERS:
+            open_name = name
+        elif kind == "end" and name == open_name:
+            open_name = None
+        else:
+            known = ", ".join(sorted(RENDERERS))
+            raise FigureError(f"{path}: unexpected '<!-- results:{kind} {name} -->' (known blocks: {known})")
+    if open_name:
+        raise FigureError(f"{path}: block {open_name} has no '<!-- results:end {open_name} -->'")
+
+
+def render_text(text: str, root: Path, path: Path) -> tuple[str, list[str]]:
+    """The text with every block rendered, and the names of the blocks that changed."""
+    _check_markers(text, path)
+    cache: dict[str, str] = {}
+    changed: list[str] = []
+
+    def sub(m: re.Match) -> str:
+        name = m.group("name")
+        body = cache.setdefault(name, RENDERERS[name](root))
+        if body != m.group("body"):
+            changed.append(name)
+        return m.group(1) + body + m.group(4)
+
+    return BLOCK.sub(sub, text), changed
+
+
+def render_all(root: Path, write: bool) -> list[str]:
+    """Render every doc's blocks; write them back if asked. Returns 'file: block NAME' of each stale block."""
+    stale = []
+    for path in doc_files(root):
+        text = path.read_text()
+        new, changed = render_text(text, root, path)
+        stale += [f"{_rel(root, path)}: block {name}" for name in changed]
+        if write and new != text:
+            path.write_text(new)
+    return stale
