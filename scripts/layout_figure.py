@@ -59,7 +59,7 @@ def draw(out: Path) -> Path:
     # one column per stage, left to right, as the data flows
     columns = [["trajrobust.datasets", "trajrobust.datasets.synthetic"], ["trajrobust.model"],
                ["trajrobust.attacks", "trajrobust.defenses"], ["trajrobust"], ["trajrobust.store"],
-               ["trajrobust.matrix", "trajrobust.report"]]
+               ["trajrobust.matrix", "trajrobust.report"], ["trajrobust.cli"]]
     placed = {p for col in columns for p in col}
     columns[-1] += sorted(set(graph) - placed)  # a new package shows up rather than vanish
     xy = {p: (2.4 * i, -1.3 * j + 0.65 * (len(col) - 1)) for i, col in enumerate(columns) for j, p in enumerate(col)

@@ -78,7 +78,7 @@ def test_real_sample_history_future_neighbours(tmp_path):
 
 
 def test_real_sample_export(tmp_path):
-    from trajrobust.datacli import export_split, inspect_split
+    from trajrobust.cli.data import export_split, inspect_split
 
     root = sample_root(tmp_path)
     out = tmp_path / "e.npz"

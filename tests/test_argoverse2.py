@@ -198,7 +198,7 @@ def test_turn_from_curvature_and_intersection(tmp_path):
 
 def test_real_size_scenario_and_export(tmp_path):
     """A scenario the size of a real one: ~60 tracks x 110 steps, 150 lane segments."""
-    from trajrobust.datacli import export_split
+    from trajrobust.cli.data import export_split
 
     root = tmp_path / "av2"
     (raw,) = fx.write_av2_root(root, "val", 1, seed=11)

@@ -150,7 +150,7 @@ def test_limits_cache_computes_once(tmp_path):
 
 
 def _parser() -> argparse.ArgumentParser:
-    from trajrobust.datacli import add_data_parser, add_perf_data_parser
+    from trajrobust.cli.data import add_data_parser, add_perf_data_parser
 
     ap = argparse.ArgumentParser(prog="bench")
     sub = ap.add_subparsers(dest="command", required=True)

@@ -95,7 +95,7 @@ def test_real_apolloscape_val_cap_draws_from_most_files(tmp_path):
 def test_inspect_reports_the_draw_and_the_cv_ade(tmp_path):
     import io
 
-    from trajrobust.datacli import inspect_split, print_inspect
+    from trajrobust.cli.data import inspect_split, print_inspect
 
     root = _apollo_root(tmp_path, "val", 3)
     info = inspect_split("apolloscape", root, "val",

@@ -9,7 +9,7 @@ mlflow itself is imported inside the functions that talk to it, so importing thi
 # ruff: noqa: F401  (the package re-exports its modules' public names)
 
 from trajrobust.store.connection import (
-    DEFAULT_URI, EXPERIMENT_KIND, EXPERIMENT_KIND_TAG, INSERT_RACES, KIND_AUDIT, KIND_CELL, KIND_MATRIX,
+    DEFAULT_URI, EXPERIMENT_KIND, EXPERIMENT_KIND_TAG, INSERT_RACES, KIND_AUDIT, KIND_CELL, KIND_CERTIFY, KIND_MATRIX,
     KIND_TABLES, KIND_TRANSFER, RACES, client, ensure_experiment, experiment_name, experiments, open_sqlite_store, quiet_mlflow,
     resolve_uri, sqlite_path,
 )

@@ -14,8 +14,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from trajrobust.certifycli import KIND_CERTIFY
 from trajrobust.registry import DEFAULT_PREDICTOR
+from trajrobust.store.connection import KIND_CERTIFY
 from trajrobust.store.queries import artifact_bytes, kind_frame
 from trajrobust.store.side_records import SideRecords
 

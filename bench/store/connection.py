@@ -25,6 +25,7 @@ KIND_MATRIX = "matrix"
 KIND_TABLES = "tables"
 KIND_AUDIT = "audit"
 KIND_TRANSFER = "transfer"
+KIND_CERTIFY = "certify"
 
 log = logging.getLogger(__name__)
 

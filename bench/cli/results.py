@@ -13,14 +13,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from trajrobust.argtypes import fraction, positive_metres, resample_count, thread_count
+from trajrobust.cli.args import add_common_options, fraction, positive_metres, resample_count, thread_count
 from trajrobust.registry import DEFAULT_PREDICTOR
 
 
-def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
-    """Register the three commands on ``bench``'s subparsers; ``common`` adds --device etc."""
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Register the three commands on ``bench``'s subparsers."""
     p = sub.add_parser("matrix", help="run (or resume) the grid of defenses x train attacks x seeds",
                        description="Run every cell of the grid that the store does not hold yet (docs/TRACKING.md).")
     p.add_argument("--dataset", default="synthetic", help="a registered dataset (bench list datasets)")
@@ -53,7 +53,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     g.add_argument("--timeout-min", type=int, default=720, help="per-cell job time limit in minutes")
     g.add_argument("--slurm-partition", default=None)
     g.add_argument("--gpus-per-node", type=int, default=0, help="GPUs per cell job (use with --device cuda)")
-    common(p)
+    add_common_options(p)
     p.set_defaults(func=cmd_matrix)
 
     p = sub.add_parser("tables", help="the paper's tables, figures and the leaderboard, from the store only")
@@ -87,7 +87,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p.add_argument("--model", default=DEFAULT_PREDICTOR,
                    help="the predictor whose tables, claims and leaderboard to write (Table 1 shows every predictor "
                         "in the store; default lanegcn)")
-    common(p)
+    add_common_options(p)
     p.set_defaults(func=cmd_tables)
 
     p = sub.add_parser("leaderboard", help="print the leaderboard (robust error, mitigation, CIs) from the store")
@@ -117,7 +117,7 @@ def add_parsers(sub: argparse._SubParsersAction, common: Callable[[argparse.Argu
     p.add_argument("--add", default=None, metavar="DEFENSE[,DEFENSE]",
                    help="put these defenses' entries (built from the store or --from) into --cards DIR's "
                         "leaderboard/<dataset>/<preset>/ beside the cards there and re-rank them all")
-    common(p)
+    add_common_options(p)
     p.set_defaults(func=cmd_leaderboard)
 
 

@@ -11,10 +11,11 @@ from __future__ import annotations
 import argparse
 import json
 
+from trajrobust.cli.args import add_common_options
 from trajrobust.registry import DEFAULT_PREDICTOR
 
 
-def _model_args(p: argparse.ArgumentParser, common) -> None:
+def _model_args(p: argparse.ArgumentParser) -> None:
     """What both benchmarks need to find the trained model: preset, dataset, seed; and --json."""
     p.add_argument("--preset", default="quick", choices=["smoke", "quick", "real", "paper"])
     p.add_argument("--dataset", default="synthetic")
@@ -22,15 +23,21 @@ def _model_args(p: argparse.ArgumentParser, common) -> None:
     p.add_argument("--root", default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    common(p)
+    add_common_options(p)
 
 
-def add_perf_attack_parser(perf_sub, common) -> None:
+def add_perf_parsers(perf_sub: argparse._SubParsersAction) -> None:
+    """``perf attack`` and ``perf strength`` on the ``perf`` command's subparsers."""
+    add_perf_attack_parser(perf_sub)
+    add_perf_strength_parser(perf_sub)
+
+
+def add_perf_attack_parser(perf_sub: argparse._SubParsersAction) -> None:
     p = perf_sub.add_parser("attack", help="batched vs reference (one scenario at a time) attack speed")
     p.add_argument("--attack", default="ade")
     p.add_argument("--scenarios", type=int, default=None, help="how many test scenarios (default: the eval batch)")
     p.add_argument("--repeats", type=int, default=3)
-    _model_args(p, common)
+    _model_args(p)
     p.set_defaults(func=cmd_perf_attack)
 
 
@@ -59,7 +66,7 @@ def cmd_perf_attack(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_perf_strength_parser(perf_sub, common) -> None:
+def add_perf_strength_parser(perf_sub: argparse._SubParsersAction) -> None:
     p = perf_sub.add_parser("strength", help="attack strength: optimiser x feasibility rule x objective, "
                                              "and a budget curve")
     p.add_argument("--defense", default="original", help="whose trained model (trained under --train-attack)")
@@ -72,7 +79,7 @@ def add_perf_strength_parser(perf_sub, common) -> None:
     p.add_argument("--eps", default=None, help="comma list of bounds (m) for a budget curve of the default "
                                                "optimiser, e.g. 0.25,0.5,1,2")
     p.add_argument("--plot", default=None, help="write the budget curve here (PNG)")
-    _model_args(p, common)
+    _model_args(p)
     p.set_defaults(func=cmd_perf_strength)
 
 

@@ -12,11 +12,13 @@ with the other runs (``runs/transfers.json``).
 from __future__ import annotations
 
 import argparse
-from typing import Any, Callable
+from typing import Any
+
+from trajrobust.cli.args import add_common_options, add_run_options, run_config_from_args
+from trajrobust.registry import DEFAULT_PREDICTOR
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
-    from trajrobust.cli import run_config_from_args
     from trajrobust.matrix.grid import parse_list, parse_seeds
     from trajrobust.registry import DATASETS, MODELS
     from trajrobust.runner import Runner
@@ -78,15 +80,12 @@ def format_rows(rows: list[dict[str, Any]], seed: int) -> str:
                                        "target white-box", "source white-box"]))
 
 
-def add_transfer_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None],
-                        run_args: Callable[..., None]) -> None:
-    from trajrobust.registry import DEFAULT_PREDICTOR
-
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("transfer", help="attacks found on one predictor replayed on another (the transfer table)",
                        description=__doc__.split("\n\n")[0])
-    run_args(p, test_attack=False)
+    add_run_options(p, test_attack=False)
     p.add_argument("--models", default=f"{DEFAULT_PREDICTOR},trajectron",
                    help="comma list of predictors, two or more (default %(default)s)")
     p.add_argument("--seeds", default=None, help="comma list of seeds, one transfer run each (default: --seed)")
-    common(p)
+    add_common_options(p)
     p.set_defaults(func=cmd_transfer)

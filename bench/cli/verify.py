@@ -18,7 +18,9 @@ import platform
 import re
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+
+from trajrobust.cli.args import add_common_options, integer_in
 
 
 def find_cards(args: argparse.Namespace) -> list[Path]:
@@ -177,8 +179,7 @@ def record(path: Path, layout: Any, checks: list[Any], args: argparse.Namespace,
     return out
 
 
-def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None]) -> None:
-    from trajrobust.argtypes import integer_in
+def add_parser(sub: argparse._SubParsersAction) -> None:
     from trajrobust.matrix.grid import parse_seeds
     from trajrobust.verify import SAMPLE
 
@@ -205,5 +206,5 @@ def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None
                    help="print every re-evaluated number's row (default: each model's passes as one row, every "
                         "failure in full)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    common(p)
+    add_common_options(p)
     p.set_defaults(func=cmd_verify)

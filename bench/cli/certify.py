@@ -20,14 +20,12 @@ import io
 import json
 import math
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from tabulate import tabulate
 
-from trajrobust.argtypes import integer_in, positive_metres
-
-KIND_CERTIFY = "certify"  # the run's trajrobust.kind tag; every store query filters by kind
-
+from trajrobust.cli.args import add_common_options, add_run_options, integer_in, positive_metres
+from trajrobust.cli.cells import cell_params, cell_runners, default_out, model_cells
 
 def radii_list(text: str) -> tuple[float, ...]:
     try:
@@ -57,18 +55,10 @@ def settings_from_args(args: argparse.Namespace) -> Any:
 
 
 def cmd_certify(args: argparse.Namespace) -> int:
-    from trajrobust.auditcli import cell_runners, model_cells
-
     settings = settings_from_args(args)  # a bad option fails before any training
     for runner, defense, train_attack in cell_runners(args, model_cells(args, "certify")):
         _certify_one(runner, args, settings, defense, train_attack)
     return 0
-
-
-def default_out(args: argparse.Namespace, defense: str, train_attack: str) -> Path:
-    from trajrobust.auditcli import default_out as out_of
-
-    return out_of(args, defense, train_attack, "certify")
 
 
 def _certify_one(runner: Any, args: argparse.Namespace, settings: Any, defense: str, train_attack: str) -> None:
@@ -78,7 +68,7 @@ def _certify_one(runner: Any, args: argparse.Namespace, settings: Any, defense: 
     cfg, p = runner.cfg, runner.preset
     spec = runner.spec(defense, train_attack)
     label = f"{defense} ({train_attack}), {args.dataset}/{args.preset}, seed {cfg.seed}"
-    out = Path(args.out or default_out(args, defense, train_attack))
+    out = Path(args.out or default_out(args, defense, train_attack, "certify"))
 
     def work() -> Any:
         result = certify_cell(runner, defense, train_attack, settings, scenarios=args.scenarios)
@@ -95,15 +85,13 @@ def _certify_one(runner: Any, args: argparse.Namespace, settings: Any, defense: 
     from trajrobust.store import schema as S
 
     uri = store.resolve_uri(args.tracking_uri)
-    from trajrobust.auditcli import cell_params
-
     params = {**cell_params(args, cfg, defense, train_attack, run_key(spec, "model")),
               "sigma_m": str(settings.sigma_m), "samples": str(settings.samples),
               "alpha": str(settings.alpha), "radii_m": ",".join(f"{r:g}" for r in settings.radii_m),
               "aggregate": settings.aggregate, "clamp_m": str(settings.clamp_m), "within_m": str(settings.within_m),
               "scenarios": str(args.scenarios if args.scenarios is not None else p.eval_attack.subset),
               "eval_budget": json.dumps(p.eval_attack.to_json(), sort_keys=True)}
-    tags = {**store.environment_tags(str(cfg.device)), S.tag("kind"): KIND_CERTIFY,
+    tags = {**store.environment_tags(str(cfg.device)), S.tag("kind"): store.KIND_CERTIFY,
             S.tag("model_key"): params["model_key"],
             "mlflow.note.content": f"`bench certify` of **{defense}** ({train_attack}), preset `{params['preset']}`, "
                                    f"seed {cfg.seed}, sigma {settings.sigma_m} m, N {settings.samples}: running"}
@@ -201,13 +189,12 @@ def write_certify(result: Any, checks: list[dict[str, Any]], out_dir: Path, titl
     return paths
 
 
-def add_certify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None],
-                       run_args: Callable[..., None]) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     from trajrobust.certify import DEFAULT_ALPHA, DEFAULT_RADII, DEFAULT_SAMPLES, DEFAULT_SIGMA_M
 
     p = sub.add_parser("certify", help="certified bounds of a trained defense by randomised (median) smoothing",
                        description=__doc__.split("\n\n")[0])
-    run_args(p, test_attack=False)
+    add_run_options(p, test_attack=False)
     p.set_defaults(defense="original", train_attack="ade")
     p.add_argument("--sigma", type=positive_metres, default=DEFAULT_SIGMA_M,
                    help="noise scale on each history coordinate (m; default %(default)s)")
@@ -229,5 +216,5 @@ def add_certify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], Non
     p.add_argument("--check-scenarios", type=integer_in(0, 10_000_000), default=0,
                    help="also attack the smoothed model at every radius on this many scenarios (default 0: no check)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default certify/<dataset>/<preset>/<cell>)")
-    common(p)
+    add_common_options(p)
     p.set_defaults(func=cmd_certify)

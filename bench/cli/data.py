@@ -229,7 +229,7 @@ def print_perf(r: dict[str, Any], stream=None) -> None:
 # ----------------------------------------------------------------------------------------------
 # argparse
 
-def _common(p: argparse.ArgumentParser, *, out: bool = False) -> None:
+def _split_options(p: argparse.ArgumentParser, *, out: bool = False) -> None:
     p.add_argument("--dataset", required=True, help="dataset name (bench list datasets)")
     p.add_argument("--root", type=Path, default=None, help="the dataset's root folder, in its own layout")
     p.add_argument("--split", default=None, help="split name (default: the first one present under --root)")
@@ -277,10 +277,10 @@ def add_data_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     data = subparsers.add_parser("data", help="inspect or export a dataset split")
     sub = data.add_subparsers(dest="data_command", required=True)
     p = sub.add_parser("inspect", help="scenarios, skipped files, labels, limits, map of a split")
-    _common(p)
+    _split_options(p)
     p.set_defaults(func=cmd_inspect)
     p = sub.add_parser("export", help="targets' history/future and labels of a split as .npz")
-    _common(p, out=True)
+    _split_options(p, out=True)
     p.set_defaults(func=cmd_export)
     return data
 
@@ -288,7 +288,7 @@ def add_data_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
 def add_perf_data_parser(perf_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``perf data`` on the ``perf`` command's subparsers."""
     p = perf_subparsers.add_parser("data", help="scenarios/s of a first parse and of a cached reload")
-    _common(p)
+    _split_options(p)
     p.add_argument("--repeats", type=int, default=3, help="runs per figure (median)")
     p.set_defaults(func=cmd_perf_data)
     return p
