@@ -10,7 +10,6 @@ or a module that registers its classes with :func:`register_dataset`, :func:`reg
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
 import torch
@@ -20,6 +19,8 @@ from trajrobust.datasets.base import Dataset, DatasetOptions, ScenarioSet, regis
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import LaneGraph, Scenario
 from trajrobust.metrics import Truth
+from trajrobust.model.loss import loss_options, trajectory_loss
+from trajrobust.model.prediction import Prediction
 from trajrobust.registry import ATTACKS, DEFAULT_PREDICTOR, DEFENSES, MODELS, REFERENCE_DEFENSE, registration_decorator  # noqa: F401
 
 __all__ = [
@@ -29,22 +30,11 @@ __all__ = [
 ]
 
 # The dataset classes (DatasetOptions, ScenarioSet, Dataset, register_dataset) live in the torch-free
-# trajrobust.datasets.base and are re-exported here.
+# trajrobust.datasets.base, Prediction and the default loss in trajrobust.model (below every model),
+# and are re-exported here.
 
 # ---------------------------------------------------------------------------------------------
-# Predictions and attacks
-
-@dataclass
-class Prediction:
-    traj: torch.Tensor  # (B, K, Tf, 2) anchor-relative world frame, modes sorted by nothing
-    scores: torch.Tensor  # (B, K) higher = more likely
-    extras: dict[str, torch.Tensor] = field(default_factory=dict)  # e.g. SSAT latents
-
-    def top(self) -> torch.Tensor:
-        """(B, Tf, 2): the top-scoring mode, the one every metric and attack uses."""
-        idx = self.scores.argmax(dim=1)
-        return self.traj[torch.arange(self.traj.shape[0], device=self.traj.device), idx]
-
+# Predictors and attacks
 
 class Predictor(Protocol):
     """A defense's whole inference path: ``predictor(batch, hist)`` with ``hist`` (B, Th, 2)
@@ -89,8 +79,6 @@ class Model(torch.nn.Module):
 
     def loss(self, pred: Prediction, fut: torch.Tensor, has_fut: torch.Tensor | None = None,
              weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        from trajrobust.model.lanegcn import loss_options, trajectory_loss
-
         return trajectory_loss(pred, fut, has_fut, weights=weights, **loss_options(getattr(self, "cfg", None)))
 
 

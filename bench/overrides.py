@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import fields, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from trajrobust.presets import Preset
+from trajrobust.presets import Preset
 
 
 def apply_overrides(preset: Preset, items: list[str]) -> Preset:
@@ -34,20 +33,20 @@ def apply_overrides(preset: Preset, items: list[str]) -> Preset:
             preset = replace(preset, sizes={**preset.sizes, parts[1]: value})
             continue
         if len(parts) == 1 and hasattr(preset, parts[0]):
-            preset = replace(preset, **{parts[0]: _typed(preset, parts[0], value, item)})
+            preset = replace(preset, **{parts[0]: typed_value(preset, parts[0], value, item)})
             continue
         if len(parts) == 2 and parts[0] in ("model", "train", "eval_attack", "train_attack", "planning"):
             sub = getattr(preset, parts[0])
             if not hasattr(sub, parts[1]):
                 valid = ", ".join(f.name for f in fields(sub))
                 raise ValueError(f"preset override {key!r}: {parts[0]} has no field {parts[1]!r} (it has: {valid})")
-            preset = replace(preset, **{parts[0]: replace(sub, **{parts[1]: _typed(sub, parts[1], value, item)})})
+            preset = replace(preset, **{parts[0]: replace(sub, **{parts[1]: typed_value(sub, parts[1], value, item)})})
             continue
         raise ValueError(f"preset override {key!r}: unknown field")
     return preset
 
 
-def _typed(obj: Any, name: str, value: Any, item: str) -> Any:
+def typed_value(obj: Any, name: str, value: Any, item: str) -> Any:
     """``value`` checked against the type of the field it replaces (ints for ints, numbers for
     floats, lists for tuples; ``null`` only where the field may be None), as that type."""
     current = getattr(obj, name)

@@ -391,6 +391,3 @@ def get_preset(name: str) -> Preset:
         raise KeyError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
     return PRESETS[name]
 
-
-# --set FIELD=VALUE lives in its own module; re-exported for the callers that import it from here
-from trajrobust.overrides import _typed, apply_overrides  # noqa: E402,F401

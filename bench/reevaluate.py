@@ -26,9 +26,10 @@ from typing import Any, Callable
 
 import numpy as np
 
+from trajrobust.checks import TOLERANCES, Check, split_preset
 from trajrobust.hashing import stable_hash
 
-SCENARIO_TOLERANCE = 1e-3  # trajrobust.verify.TOLERANCES["scenario"]
+SCENARIO_TOLERANCE = TOLERANCES["scenario"][0]
 
 
 def sample_ids(ids: list[str], n: int | None, key: dict[str, Any]) -> list[str]:
@@ -51,8 +52,6 @@ def with_extremes(ids: list[str], values: Any, chosen: list[str], k: int = 2) ->
 
 def population_check(label: str, got: list[str], want: list[str]) -> Any:
     """The records of one population hold exactly the scenarios the configuration produces, each once."""
-    from trajrobust.verify import Check
-
     dup = sorted({i for i in got if got.count(i) > 1}) if len(set(got)) != len(got) else []
     extra, missing = sorted(set(got) - set(want)), sorted(set(want) - set(got))
     bad = ([f"{len(dup)} twice ({dup[0]})"] if dup else []) + ([f"{len(extra)} not drawn ({extra[0]})"] if extra else []) \
@@ -68,8 +67,6 @@ NON_NEGATIVE = ("ade", "fde", "adv_ade", "adv_fde", "max_deviation_m")
 def range_check(label: str, rows: Any, eps_m: float | None, shares: tuple[str, ...] = ()) -> Any:
     """Every value of ``rows`` in its range: distances >= 0, success 0 or 1, the ``shares``
     (planning columns) in [0, 1] or unmeasured, perturbations within the declared bound."""
-    from trajrobust.verify import Check
-
     bad = []
     for c in rows.columns:
         v = rows[c].to_numpy(dtype=float)
@@ -93,8 +90,6 @@ def shipped_weights(label: str, m: dict[str, Any], layout: Any, why: str,
     """The card model ``m``'s weights file under ``layout.weights`` when it is there with the card's
     SHA-256 (else None), and the rows saying so (``why`` it must be shipped; ``passed_row``: a
     row for a matching hash too)."""
-    from trajrobust.verify import Check
-
     path = layout.weights / f"{m['model_key']}.safetensors"
     if not m.get("weights_sha256") or not path.is_file():
         return None, [Check(f"{label}: weights {path.name} ({why})", m.get("weights_sha256"), "missing", "exact", False)]
@@ -116,7 +111,6 @@ def reevaluate(entry: dict[str, Any], layout: Any, *, seeds: list[int] | None, s
     all of the card's seeds: each must ship its weights)."""
     from trajrobust.checkpoint import CorruptCheckpoint  # torch: imported when a model is loaded
     from trajrobust.store.source import ExportSource
-    from trajrobust.verify import Check
 
     models = entry["card"].get("models") or []
     if not models:
@@ -183,8 +177,6 @@ def report_data_or_none(entry: dict[str, Any], export: Path) -> Any:
 def side_run_missing(label: str, what: str, export: Path, manifest_key: str | None = None) -> Any:
     """The failed row of a side run (audit, certify) of a card's model that the export does not hold
     (``what``: its run), or whose per-scenario records it does not hold (``manifest_key``: their map)."""
-    from trajrobust.verify import Check
-
     if manifest_key is None:
         return Check(f"{label}: {what}", "present", "absent", "exact", False)
     return Check(f"{label} {what}: its per-scenario records in the export ('{manifest_key}' of {export.name}/"
@@ -196,7 +188,6 @@ def rerun_shipped(label: str, m: dict[str, Any], layout: Any, why: str, doing: s
     """A side run's model (audit, certify) again: its shipped weights checked (``why`` it must ship
     them), then ``rerun(weights)``; weights that do not load into the card's network fail a row."""
     from trajrobust.checkpoint import CorruptCheckpoint
-    from trajrobust.verify import Check
 
     path, rows = shipped_weights(label, m, layout, why, passed_row=False)
     if path is None:
@@ -211,7 +202,6 @@ def rerun_shipped(label: str, m: dict[str, Any], layout: Any, why: str, doing: s
 def _runner(entry: dict[str, Any], m: dict[str, Any], *, cache_dir: Path, device: str, progress: bool,
             root: Path | None = None) -> Any:
     from trajrobust.runner import RunConfig, Runner
-    from trajrobust.verify import split_preset
 
     preset, overrides = split_preset(entry["preset"])
     return Runner(RunConfig(dataset=entry["dataset"], root=root, preset=preset, overrides=overrides, seed=int(m["seed"]),
@@ -226,7 +216,6 @@ def _configuration_checks(entry: dict[str, Any], m: dict[str, Any], runner: Any,
     """Dataset versions, model key, and threat model: the card's and the run's, re-created here."""
     from trajrobust.report.cards import threat_model
     from trajrobust.runkey import at_key_precision, run_key
-    from trajrobust.verify import Check
 
     label = f"seed {m['seed']}, {m['train_attack']}"
     out = []
@@ -256,8 +245,6 @@ def _configuration_checks(entry: dict[str, Any], m: dict[str, Any], runner: Any,
 def declared_check(what: str, here: dict[str, Any], claimed: dict[str, Any]) -> Any:
     """One row: a declared configuration (``claimed``) equals the re-created one (``here``), naming
     the fields that differ."""
-    from trajrobust.verify import Check
-
     bad = sorted(k for k in set(here) | set(claimed) if here.get(k) != claimed.get(k))
     return Check(what + (f" (differs in {', '.join(bad)})" if bad else ""),
                  "; ".join(f"{k}={claimed.get(k)}" for k in bad) or "same",
@@ -265,7 +252,6 @@ def declared_check(what: str, here: dict[str, Any], claimed: dict[str, Any]) -> 
 
 
 def _compare(label: str, want: Any, got: Any, ids: list[str], columns: list[str]) -> list[Any]:
-    from trajrobust.verify import Check
 
     out = []
     for column in columns:
@@ -295,7 +281,6 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], weights: Path, rec
     from trajrobust.predictor import DefendedPredictor
     from trajrobust.settings import scoped, setting_budget
     from trajrobust.store.schema import TABLE_METRIC
-    from trajrobust.verify import Check
 
     label = f"seed {m['seed']}, {m['train_attack']}"
     runner = _runner(entry, m, cache_dir=cache_dir, device=device, progress=progress, root=root)

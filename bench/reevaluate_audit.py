@@ -34,6 +34,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from trajrobust.checks import TOLERANCES, Check, block_checks, close
 from trajrobust.reevaluate import (
     SCENARIO_TOLERANCE,
     _compare,
@@ -85,8 +86,6 @@ def _label(m: dict[str, Any]) -> str:
 def check_audit(entry: dict[str, Any], export: Path) -> list[Any]:
     """Step 1 (module doc): the card's audit and each audit's summary, worst case and flags, from
     the exported audit records."""
-    from trajrobust.verify import Check
-
     if not entry.get("audit"):
         return []
     try:
@@ -117,7 +116,6 @@ def _from_records(label: str, doc: dict[str, Any], rec: Any, tau: float) -> tupl
     """One audit's summary, worst case and flags recomputed from its records by the audit's own
     functions: (failed checks or one passed row, the summary rows, flagged)."""
     from trajrobust.audit import MEMBERS, _flags, _summarise, _worst_case
-    from trajrobust.verify import TOLERANCES, Check, close
 
     tol = TOLERANCES["card"][0]
     logged = doc.get("settings") or {}
@@ -188,7 +186,6 @@ def _card_audit(entry: dict[str, Any], data: Any,
     are the ones their records give."""
     from trajrobust.report.audit_report import worst_case_robust_error
     from trajrobust.report.stats import round6
-    from trajrobust.verify import Check, block_checks
 
     view = copy.copy(data)  # the report's data, each audit's document as its records give it
     view.audits = [a if str(a.get("run_id")) not in recomputed else
@@ -230,7 +227,6 @@ def reevaluate_audit(entry: dict[str, Any], layout: Any, *, seeds: list[int] | N
 def _budget_checks(label: str, entry: dict[str, Any], doc: dict[str, Any], budget: Any) -> list[Any]:
     """The card's declared audit budget and the audit's logged one, each the re-created configuration's."""
     from trajrobust.runkey import at_key_precision
-    from trajrobust.verify import Check
 
     here = at_key_precision(_plain(budget.to_json()))
     out = []
@@ -249,7 +245,6 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], doc: dict[str, Any
     from trajrobust.checkpoint import load_weights
     from trajrobust.evaluate import attack_population, evaluate_attack
     from trajrobust.predictor import DefendedPredictor
-    from trajrobust.verify import Check
 
     label, seed = _label(m), int(m["seed"])
     runner = _runner(entry, m, cache_dir=cache_dir, device=device, progress=progress, root=root)
@@ -314,8 +309,6 @@ def _reevaluate_one(entry: dict[str, Any], m: dict[str, Any], doc: dict[str, Any
 
 def _curves(label: str, logged: dict[str, Any], got: dict[str, Any]) -> list[Any]:
     """Each member's mean budget curves (iterations, restarts), re-run on every scenario."""
-    from trajrobust.verify import Check
-
     out = []
     for name, outcome in got.items():
         gaps = []

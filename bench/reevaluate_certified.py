@@ -31,6 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from trajrobust import reevaluate as RE  # the cells' re-evaluation: sampling, checks, the re-created runner
+from trajrobust.checks import Check, block_checks, diff_leaves
 from trajrobust.store.certify_records import CERTIFY, CERTIFY_RECORD_COLUMNS, DOCUMENTS
 
 #: what a re-certified scenario is compared on, at each radius
@@ -60,8 +61,6 @@ def _certified_models(entry: dict[str, Any], data: Any) -> list[tuple[dict[str, 
 
 def check_certified(entry: dict[str, Any], export: Path) -> list[Any]:
     """Step 1 (module doc): the card's certified block and each run's summary, from the exported records."""
-    from trajrobust.verify import Check
-
     if not entry.get("certified"):
         return []
     try:
@@ -93,7 +92,6 @@ def _from_records(label: str, doc: dict[str, Any], rec: Any) -> tuple[list[Any],
     """One run's summary recomputed from its records by certify's own functions: (failed checks or
     one passed row, its certify.json with the recomputed numbers)."""
     from trajrobust.certify import CertifyResult, settings_from, summarise
-    from trajrobust.verify import Check, diff_leaves
 
     missing = [c for c in CERTIFY_RECORD_COLUMNS if c not in rec.columns]
     if missing:
@@ -126,7 +124,6 @@ def _from_records(label: str, doc: dict[str, Any], rec: Any) -> tuple[list[Any],
 def _card_block(entry: dict[str, Any], data: Any, recomputed: dict[str, dict[str, Any]]) -> list[Any]:
     """The card's certified block against the report's function on the runs as their records give them."""
     from trajrobust.report.certified import certified_block
-    from trajrobust.verify import Check, block_checks
 
     view = copy.copy(data)
     view.certified = [{**d, "doc": recomputed[str(d["run_id"])]} if str(d["run_id"]) in recomputed else d
@@ -163,8 +160,6 @@ def reevaluate_certified(entry: dict[str, Any], layout: Any, *, seeds: list[int]
 def _in_range(label: str, rows: Any) -> Any:
     """Every record value in its range: each lower bound at most its upper one, distances >= 0, the
     flags 0 or 1."""
-    from trajrobust.verify import Check
-
     v = {c: rows[c].astype(float).to_numpy() for c in COMPARED}
     bad = [f"{c} < 0" for c in ("ade_lower", "box_max_width_m", "smoothed_ade", "base_ade") if (v[c] < 0).any()]
     bad += [f"{m}_upper < {m}_lower" for m in ("ade", "lateral", "longitudinal")
@@ -183,7 +178,6 @@ def _recertify(entry: dict[str, Any], m: dict[str, Any], c: dict[str, Any], rec:
     from trajrobust.evaluate import attack_population
     from trajrobust.predictor import DefendedPredictor
     from trajrobust.runkey import at_key_precision
-    from trajrobust.verify import Check
 
     seed, label = int(m["seed"]), _label(int(m["seed"]), str(m["train_attack"]))
     runner = RE._runner(entry, m, cache_dir=cache_dir, device=device, progress=progress, root=root)

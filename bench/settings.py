@@ -19,7 +19,8 @@ from __future__ import annotations
 from dataclasses import fields, replace
 from typing import Any
 
-from trajrobust.presets import AttackBudget, Preset, _typed, apply_overrides
+from trajrobust.overrides import apply_overrides, typed_value
+from trajrobust.presets import AttackBudget, Preset
 
 DEFAULT_SETTING = "default"
 #: the fields of the paper setting's budget that are Zhang's attack whatever the preset says
@@ -77,4 +78,4 @@ def for_dataset(preset: Preset, dataset: str, overrides: list[str] | None = None
 
 
 def _typed_fields(budget: AttackBudget, values: dict[str, Any]) -> dict[str, Any]:
-    return {k: _typed(budget, k, v, f"dataset_attack.{k}={v!r}") for k, v in values.items()}
+    return {k: typed_value(budget, k, v, f"dataset_attack.{k}={v!r}") for k, v in values.items()}

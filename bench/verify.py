@@ -30,13 +30,12 @@ each giving rows of number / card / re-run / difference / tolerance / pass:
    are certified again under the settings each run logged, on a keyed sample of its scenarios (the
    certify noise is keyed per scenario), and each scenario's bounds are compared with the records.
 
-The tolerances are in :data:`TOLERANCES`, each with its reason (docs/DETERMINISM.md, "Determinism: what holds
+The tolerances are in :data:`trajrobust.checks.TOLERANCES`, each with its reason (docs/DETERMINISM.md, "Determinism: what holds
 where").
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -44,39 +43,13 @@ from typing import Any, Callable
 
 import numpy as np
 
+from trajrobust.checks import TOLERANCES, Check, close, diff_leaves, split_preset
 from trajrobust.reevaluate import reevaluate, sample_ids, sha256  # noqa: F401 - step 3, bench verify's API
 from trajrobust.reevaluate_audit import check_audit, reevaluate_audit  # noqa: F401 - step 4, the card's audit
 from trajrobust.reevaluate_certified import check_certified, reevaluate_certified  # noqa: F401 - step 5
 
-#: name -> (tolerance, why); ``bench verify --help`` and the README print them
-TOLERANCES: dict[str, tuple[float, str]] = {
-    "card": (1e-6, "the card is rebuilt from its export by the same code: only the 6-decimal rounding may differ"),
-    "retrain": (5.0, "five of the entry's own seed-to-seed standard deviations: a model trained again on another CPU "
-                     "is another draw; regenerated under an emulated CPU without AVX2, quick seed 0's numbers moved "
-                     "by a median 1.4 and at most 4.2 seed standard deviations (docs/DETERMINISM.md)"),
-    "scenario": (1e-3, "one scenario's metric (m) from the same weights, the same attack and its seeded starts, in "
-                       "another batch (a sample, not the whole subset): 0 here; at most 1.2e-5 m under an emulated "
-                       "CPU without AVX2 (docs/DETERMINISM.md)"),
-}
 SAMPLE = 8  # attacked scenarios per cell and attack by default
 PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
-
-
-@dataclass
-class Check:
-    number: str
-    card: Any
-    rerun: Any
-    tolerance: str  # a TOLERANCES key, or "exact"
-    ok: bool
-    worst: float | None = None  # the largest per-scenario difference behind a mean
-    allowed: float | None = None  # the tolerance in the number's own unit, where it is not the key's value
-
-    @property
-    def difference(self) -> float | None:
-        if isinstance(self.card, (int, float)) and isinstance(self.rerun, (int, float)):
-            return abs(float(self.card) - float(self.rerun))
-        return None
 
 
 @dataclass
@@ -91,35 +64,6 @@ class Layout:
     def of(cls, card: Path, export: Path | None = None, weights: Path | None = None) -> "Layout":
         root = card.resolve().parents[3] if len(card.resolve().parents) > 3 else card.parent
         return cls(card, export or root / "runs", weights or root / "weights")
-
-
-def close(a: Any, b: Any, tol: float) -> bool:
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
-        # the same infinite bound on both sides (a certified bound N cannot give) is equal
-        return a == b or (math.isnan(a) and math.isnan(b)) or abs(float(a) - float(b)) <= tol
-    return a == b
-
-
-def diff_leaves(card: Any, rebuilt: Any, path: str = "") -> list[tuple[str, Any, Any]]:
-    """Every leaf of ``card`` that ``rebuilt`` does not have within the card tolerance: (path, card, rebuilt)."""
-    tol = TOLERANCES["card"][0]
-    if isinstance(card, dict) and isinstance(rebuilt, dict):
-        out = []
-        for k in sorted(set(card) | set(rebuilt)):
-            out += diff_leaves(card.get(k), rebuilt.get(k), f"{path}.{k}" if path else str(k))
-        return out
-    if isinstance(card, list) and isinstance(rebuilt, list) and len(card) == len(rebuilt):
-        return [d for i, (a, b) in enumerate(zip(card, rebuilt)) for d in diff_leaves(a, b, f"{path}[{i}]")]
-    return [] if close(card, rebuilt, tol) else [(path, card, rebuilt)]
-
-
-def block_checks(card: dict[str, Any], rebuilt: dict[str, Any], path: str, what: str, passed: str) -> list[Check]:
-    """A card's block (audit, certified) against the one ``what`` gives: one passed row named
-    ``passed``, or a failed row per number that differs, named by its path."""
-    diffs = diff_leaves(card, rebuilt, path)
-    if not diffs:
-        return [Check(f"{passed} = {what}", "all", "all equal", "card", True)]
-    return [Check(f"{p} = {what}", a, b, "card", False) for p, a, b in diffs]
 
 
 def check_declared(entry: dict[str, Any]) -> list[Check]:
@@ -279,11 +223,3 @@ def retrain(entry: dict[str, Any], *, seeds: list[int] | None, cache_dir: Path, 
                                  round(rerun, 6), "retrain" if std else "scenario", abs(card - rerun) <= allowed,
                                  allowed=allowed))
     return out
-
-
-def split_preset(label: str) -> tuple[str, list[str]]:
-    """``quick`` -> (quick, []); ``smoke[train.epochs=6,sizes.train=40]`` -> (smoke, [the overrides])."""
-    if "[" not in label:
-        return label, []
-    name, rest = label.split("[", 1)
-    return name, [x for x in rest.rstrip("]").split(",") if x]

@@ -18,7 +18,7 @@ import torch
 from trajrobust.api import Defense, ScenarioSet
 from trajrobust.batch import Batch
 from trajrobust.defenses.adversarial import attack_training_batch, step_seed
-from trajrobust.model.lanegcn import loss_options, trajectory_loss
+from trajrobust.model.loss import loss_options, trajectory_loss
 from trajrobust.model.ssat import (LOGNORMAL_MU, LOGNORMAL_SIGMA, SSATModel, discriminator_loss, generator_loss,
                                    semi_supervised_loss)
 from trajrobust.predictor import DefendedPredictor

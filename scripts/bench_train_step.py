@@ -19,7 +19,7 @@ import trajrobust  # noqa: F401  (first: it holds the CPU kernels to AVX2 before
 import torch
 
 from trajrobust.model.factory import build_predictor
-from trajrobust.model.lanegcn import loss_options, trajectory_loss
+from trajrobust.model.loss import loss_options, trajectory_loss
 from trajrobust.runner import RunConfig, Runner
 from trajrobust.train import batches
 

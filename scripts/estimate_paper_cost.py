@@ -22,7 +22,8 @@ import torch
 
 from trajrobust.api import DatasetOptions
 from trajrobust.batch import collate
-from trajrobust.model.lanegcn import LaneGCN, num_parameters, trajectory_loss
+from trajrobust.model.lanegcn import LaneGCN, num_parameters
+from trajrobust.model.loss import trajectory_loss
 from trajrobust.presets import PAPER
 from trajrobust.registry import DATASETS
 

@@ -16,7 +16,7 @@ from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.evaluate import evaluate_benign
 from trajrobust.defenses.ssat_network import ssat_network
 from trajrobust.model.factory import build_predictor
-from trajrobust.model.lanegcn import trajectory_loss
+from trajrobust.model.loss import trajectory_loss
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.presets import SMOKE
 from trajrobust.registry import ATTACKS, DEFENSES

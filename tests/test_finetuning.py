@@ -51,7 +51,7 @@ def test_frozen_group_does_not_move_during_warmup_then_trains(tmp_path):
     before = [p.detach().clone() for p in rest]
 
     def step(m, batch, epoch):
-        from trajrobust.model.lanegcn import trajectory_loss
+        from trajrobust.model.loss import trajectory_loss
 
         return trajectory_loss(m(batch, batch.hist), batch.fut, batch.has_fut)
 

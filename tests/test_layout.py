@@ -1,5 +1,6 @@
-"""The layout rules of issue 27, checked on the source: small files, no import cycle, mlflow only in
-the store, and function-level imports only where they keep torch out of a cheap import."""
+"""The layout rules of issue 27, checked on the source: small files, no import cycle (imports inside
+functions counted, issue 41), mlflow only in the store, and function-level imports only where they
+keep torch out of a cheap import."""
 
 from __future__ import annotations
 
@@ -52,22 +53,24 @@ def imported(node: ast.AST, module: str, is_pkg: bool) -> list[str]:
     return subs if len(subs) == len(node.names) else [target, *subs]
 
 
-def top_level_imports(module: str, path: Path) -> set[str]:
-    """Imports that run when the module is imported (module body, including try/if blocks)."""
-    tree = ast.parse(path.read_text())
-    out: set[str] = set()
+def dynamic_import(node: ast.AST) -> str | None:
+    """The module an ``importlib.import_module("literal")`` call loads, else None."""
+    if (isinstance(node, ast.Call) and ast.unparse(node.func) in ("importlib.import_module", "import_module")
+            and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+        return node.args[0].value
+    return None
 
-    def walk(stmts: list[ast.stmt]) -> None:
-        for s in stmts:
-            if isinstance(s, (ast.Import, ast.ImportFrom)):
-                out.update(imported(s, module, path.name == "__init__.py"))
-            elif isinstance(s, ast.If) and "TYPE_CHECKING" in ast.unparse(s.test):
-                continue
-            elif isinstance(s, (ast.If, ast.Try, ast.With)):
-                for block in ("body", "orelse", "finalbody", "handlers"):
-                    for b in getattr(s, block, []):
-                        walk(b.body if isinstance(b, ast.ExceptHandler) else [b])
-    walk(tree.body)
+
+def module_imports(module: str, path: Path) -> set[str]:
+    """Every trajrobust module the file imports, wherever the import is: the module body, a
+    function, a TYPE_CHECKING block, a relative import, ``importlib.import_module("literal")``. An
+    import deferred into a function still ties the two modules together (issue 41)."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        out.update(imported(node, module, path.name == "__init__.py"))
+        target = dynamic_import(node)
+        if target is not None:
+            out.add(target)
     return {m for m in out if m in MODULES and m != module}
 
 
@@ -89,7 +92,7 @@ def test_no_source_file_is_over_the_line_limit():
 
 
 def test_the_import_graph_has_no_cycle():
-    graph = {m: top_level_imports(m, p) for m, p in MODULES.items()}
+    graph = {m: module_imports(m, p) for m, p in MODULES.items()}
     state: dict[str, int] = {}  # 1 on the stack, 2 done
     cycles = []
 
@@ -109,14 +112,34 @@ def test_the_import_graph_has_no_cycle():
 
 
 def test_the_cycle_check_sees_a_cycle(tmp_path, monkeypatch):
-    """The walker itself: two modules importing each other are reported."""
+    """The walker itself: two modules importing each other at the top are reported."""
     a, b = tmp_path / "a.py", tmp_path / "b.py"
     a.write_text("from trajrobust.report import b\n")
     b.write_text("import trajrobust.report.a\n")
     monkeypatch.setitem(MODULES, "trajrobust.report.a", a)
     monkeypatch.setitem(MODULES, "trajrobust.report.b", b)
-    assert top_level_imports("trajrobust.report.a", a) == {"trajrobust.report.b"}
-    assert top_level_imports("trajrobust.report.b", b) == {"trajrobust.report.a"}
+    assert module_imports("trajrobust.report.a", a) == {"trajrobust.report.b"}
+    assert module_imports("trajrobust.report.b", b) == {"trajrobust.report.a"}
+    with pytest.raises(AssertionError, match="import cycles"):
+        test_the_import_graph_has_no_cycle()
+
+
+@pytest.mark.parametrize("first, second", [
+    ("def f():\n    from trajrobust.report import b\n", "def g():\n    import trajrobust.report.a\n"),
+    ("def f():\n    from . import b\n", "class C:\n    def g(self):\n        from .a import x\n"),
+    ("def f():\n    from .b import y\n",
+     "import importlib\n\ndef g():\n    return importlib.import_module('trajrobust.report.a')\n"),
+])
+def test_the_cycle_check_sees_imports_inside_functions(tmp_path, monkeypatch, first, second):
+    """A cycle whose imports are deferred into functions (absolute, relative, or by
+    importlib.import_module) is still a cycle."""
+    a, b = tmp_path / "a.py", tmp_path / "b.py"
+    a.write_text(first)
+    b.write_text(second)
+    monkeypatch.setitem(MODULES, "trajrobust.report.a", a)
+    monkeypatch.setitem(MODULES, "trajrobust.report.b", b)
+    assert module_imports("trajrobust.report.a", a) == {"trajrobust.report.b"}
+    assert module_imports("trajrobust.report.b", b) == {"trajrobust.report.a"}
     with pytest.raises(AssertionError, match="import cycles"):
         test_the_import_graph_has_no_cycle()
 

@@ -17,7 +17,8 @@ from trajrobust.datasets import apolloscape as ap  # noqa: E402
 from trajrobust.datasets.cache import load_split  # noqa: E402
 from trajrobust.datasets.limits import (DEFAULT_PERCENTILE, PhysicalLimits, limits_from_tracks,  # noqa: E402
                                         parse_limits_rule, trace_over_limits)
-from trajrobust.presets import QUICK, apply_overrides  # noqa: E402
+from trajrobust.overrides import apply_overrides  # noqa: E402
+from trajrobust.presets import QUICK  # noqa: E402
 
 
 def test_apolloscape_declares_zhangs_constants_exactly():

@@ -7,7 +7,8 @@ import torch
 from scenario_factory import straight_scenario
 from trajrobust.batch import collate
 from trajrobust.model.factory import build_predictor
-from trajrobust.model.lanegcn import LaneGCN, num_parameters, trajectory_loss
+from trajrobust.model.lanegcn import LaneGCN, num_parameters
+from trajrobust.model.loss import trajectory_loss
 from trajrobust.presets import PAPER, SMOKE
 
 torch.set_num_threads(1)
@@ -82,7 +83,8 @@ def test_frame_rule_is_a_model_option_in_the_key():
     import torch
 
     from trajrobust.model.lanegcn import frame_from_history
-    from trajrobust.presets import QUICK, apply_overrides
+    from trajrobust.overrides import apply_overrides
+    from trajrobust.presets import QUICK
 
     hist = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [4.6, 0.6]]])
     head = torch.tensor([float("nan")])
@@ -100,7 +102,7 @@ def test_loss_options_come_from_the_config_and_stay_out_of_run_keys():
     from dataclasses import replace
 
     from trajrobust.api import Prediction
-    from trajrobust.model.lanegcn import loss_options
+    from trajrobust.model.loss import loss_options
 
     g = torch.Generator().manual_seed(0)
     traj, scores, fut = torch.randn(5, 6, 4, 2, generator=g), torch.randn(5, 6, generator=g), torch.randn(5, 4, 2, generator=g)
@@ -122,7 +124,7 @@ def test_gradient_clipping_is_an_option_that_keeps_earlier_keys_at_its_default()
     key, at its default 10; in it, and so in a new key, when changed; refused when not positive."""
     import pytest
 
-    from trajrobust.presets import apply_overrides
+    from trajrobust.overrides import apply_overrides
 
     assert SMOKE.train.grad_clip_norm == 10.0 and "grad_clip_norm" not in SMOKE.to_json()["train"]
     changed = apply_overrides(SMOKE, ["train.grad_clip_norm=1"])
@@ -141,7 +143,8 @@ def test_kinematics_input_gives_the_model_the_scale_its_normalisation_hides():
 
     import pytest
 
-    from trajrobust.presets import QUICK, ModelConfig, apply_overrides
+    from trajrobust.overrides import apply_overrides
+    from trajrobust.presets import QUICK, ModelConfig
 
     assert "kinematics_input" not in QUICK.to_json()["model"]
     on = apply_overrides(QUICK, ["model.kinematics_input=true"])

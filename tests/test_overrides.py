@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from trajrobust.presets import apply_overrides, get_preset
+from trajrobust.overrides import apply_overrides
+from trajrobust.presets import get_preset
 
 QUICK = get_preset("quick")
 

@@ -8,7 +8,8 @@ import torch
 
 from trajrobust.batch import collate
 from trajrobust.planning import PlanningRule, lane_impact, summarise
-from trajrobust.presets import apply_overrides, get_preset
+from trajrobust.overrides import apply_overrides
+from trajrobust.presets import get_preset
 
 from scenario_factory import straight_scenario
 

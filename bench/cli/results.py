@@ -155,7 +155,8 @@ def cmd_matrix(args: argparse.Namespace) -> int:
         overrides=list(args.overrides), progress=not args.quiet, submitit_folder=args.submitit_folder,
         timeout_min=args.timeout_min,
         slurm_partition=args.slurm_partition, gpus_per_node=args.gpus_per_node)
-    from trajrobust.presets import apply_overrides, get_preset
+    from trajrobust.overrides import apply_overrides
+    from trajrobust.presets import get_preset
 
     preset = apply_overrides(get_preset(mc.preset), mc.overrides)  # unknown names and fields fail here, before any work
     models = M.parse_list(args.models, (DEFAULT_PREDICTOR,), "model", MODELS.names())

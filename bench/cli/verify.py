@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from trajrobust.checks import TOLERANCES, Check
 from trajrobust.cli.args import add_common_options, integer_in
 
 
@@ -101,8 +102,6 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def condensed(checks: list[Any]) -> list[Any]:
     """Every failed check, and the passed ones of each model (``seed S, ATTACK: ...``) as one row:
     how many passed and the largest difference among them (``--all-rows`` shows each)."""
-    from trajrobust.verify import Check
-
     out, groups = [], {}
     for c in checks:
         # a re-evaluated model's rows ("seed 0, ade: ..."; its audit's: "seed 0, ade: audit: ...", its
@@ -132,8 +131,6 @@ def condensed(checks: list[Any]) -> list[Any]:
 
 def render(path: Path, checks: list[Any], seconds: float, all_rows: bool = True) -> str:
     from tabulate import tabulate
-
-    from trajrobust.verify import TOLERANCES
 
     shown = checks if all_rows else condensed(checks)
     rows = [[c.number, _fmt(c.card), _fmt(c.rerun), _fmt(c.difference if c.worst is None else c.worst),

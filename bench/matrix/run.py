@@ -83,7 +83,8 @@ def plan(mc: MatrixConfig, uri: str, experiment_id: str) -> tuple[list[PlannedCe
 
 
 def _threads(mc: MatrixConfig) -> int:
-    from trajrobust.presets import apply_overrides, get_preset
+    from trajrobust.overrides import apply_overrides
+    from trajrobust.presets import get_preset
 
     return int(mc.threads or apply_overrides(get_preset(mc.preset), list(mc.overrides)).torch_threads)
 

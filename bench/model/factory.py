@@ -9,6 +9,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from trajrobust.model.loss import loss_options, trajectory_loss
 from trajrobust.presets import ModelConfig
 from trajrobust.registry import DEFAULT_PREDICTOR, MODELS
 
@@ -24,6 +25,4 @@ def model_loss(model: nn.Module, pred: Any, fut: torch.Tensor, has_fut: torch.Te
     own = getattr(model, "loss", None)
     if own is not None:
         return own(pred, fut, has_fut, weights=weights)
-    from trajrobust.model.lanegcn import loss_options, trajectory_loss
-
     return trajectory_loss(pred, fut, has_fut, weights=weights, **loss_options(model.cfg))

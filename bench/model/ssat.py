@@ -14,7 +14,7 @@ Losses (Eq. 2-5 of the paper):
 - ``semi_supervised_loss``: Eq. 5, cross-entropy of z_lat against the lateral label plus squared
   error of z_lon against the headway label, each term masked by its own label's presence and
   optionally weighted per sample (the flip re-weighting of Algorithm 1).
-- the trajectory loss (Eq. 2 + LaneGCN's score loss) is ``lanegcn.trajectory_loss``.
+- the trajectory loss (Eq. 2 + LaneGCN's score loss) is ``trajrobust.model.loss.trajectory_loss``.
 """
 
 from __future__ import annotations
