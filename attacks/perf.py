@@ -33,6 +33,7 @@ from trajrobust.batch import Batch, collate
 from trajrobust.datasets.limits import PhysicalLimits
 from trajrobust.datasets.scenario import Scenario
 from trajrobust.presets import AttackBudget
+from trajrobust.progress import bar_disabled
 
 
 def cast_batch(batch: Batch, dtype: torch.dtype) -> Batch:
@@ -69,7 +70,7 @@ def _sync(device: torch.device) -> None:
 def _timed(fn: Callable[[], Any], repeats: int, device: torch.device, desc: str,
            progress: bool) -> tuple[list[float], Any]:
     times, out = [], None
-    for _ in tqdm(range(repeats), desc=desc, leave=False, disable=not progress):
+    for _ in tqdm(range(repeats), desc=desc, leave=False, disable=bar_disabled(progress)):
         _sync(device)
         t0 = time.perf_counter()
         out = fn()

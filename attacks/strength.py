@@ -20,6 +20,7 @@ import numpy as np
 from trajrobust.api import ScenarioSet
 from trajrobust.evaluate import evaluate_attack
 from trajrobust.presets import FEASIBILITY, OPTIMIZERS, AttackBudget
+from trajrobust.progress import bar_disabled
 
 
 def strength_row(predictor: Any, test: ScenarioSet, attack: str, budget: AttackBudget, *, seed: int,
@@ -53,7 +54,7 @@ def compare_optimisers(predictor: Any, test: ScenarioSet, budget: AttackBudget, 
 
     combos = [(a, o, r) for a in attacks for r in rules for o in optimizers]
     rows = []
-    for a, o, r in tqdm(combos, desc="strength", disable=not progress, leave=False):
+    for a, o, r in tqdm(combos, desc="strength", disable=bar_disabled(progress), leave=False):
         rows.append(strength_row(predictor, test, a, replace(budget, optimizer=o, feasibility=r), seed=seed,
                                  batch_size=batch_size, num_scales=num_scales, device=device))
     return rows

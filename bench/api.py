@@ -163,6 +163,11 @@ class Defense(ABC):
         """Options that change the result; part of the run key."""
         return {}
 
+    def required_options(self) -> dict[str, dict[str, Any]]:
+        """The options ``fit`` gives each model of ``requires`` it starts from, by defense (absent:
+        that defense's defaults); ``bench run`` keys its plan of what it trains or reuses with them."""
+        return {}
+
     def preprocess(self, hist: torch.Tensor) -> torch.Tensor:
         return hist
 

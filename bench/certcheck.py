@@ -34,6 +34,7 @@ from trajrobust.certify import CertifySettings, bounds_of, default_clamp_m
 from trajrobust.evaluate import attack_population, truth_of
 from trajrobust.metrics import per_scenario
 from trajrobust.presets import AttackBudget
+from trajrobust.progress import bar_disabled
 from trajrobust.registry import ATTACKS
 from trajrobust.smoothed import SmoothedPredictor, aggregate, keyed_noise, noisy_top1
 from trajrobust.train import batches
@@ -131,7 +132,7 @@ def soundness_check(predictor: Any, test_set: ScenarioSet, budget: AttackBudget,
     metric = np.zeros(len(sub), bool)
     excess = np.full(len(sub), -np.inf)
     start = 0
-    bar = tqdm(total=len(sub) * len(attacks), desc=f"check r={radius_m:g} m", leave=False, disable=not progress)
+    bar = tqdm(total=len(sub) * len(attacks), desc=f"check r={radius_m:g} m", leave=False, disable=bar_disabled(progress))
     for _, b in batches(sub, batch_size, num_scales, device=device):
         truth = truth_of(b)
         with torch.no_grad():

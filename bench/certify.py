@@ -27,6 +27,7 @@ from trajrobust.evaluate import attack_population, truth_of
 from trajrobust.metrics import per_scenario
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.presets import AttackBudget
+from trajrobust.progress import bar_disabled
 from trajrobust.smoothed import AGGREGATES, SmoothedPredictor, aggregate
 from trajrobust.train import batches
 
@@ -154,7 +155,7 @@ def certify(predictor: Any, test_set: ScenarioSet, budget: AttackBudget, setting
     position = {test_set.scenarios[i].scenario_id: int(i) for i in idx}
     rows: list[dict[str, Any]] = []
     smoothed.eval()
-    with tqdm(total=len(sub), desc=f"certify (N={settings.samples})", leave=False, disable=not progress) as bar:
+    with tqdm(total=len(sub), desc=f"certify (N={settings.samples})", leave=False, disable=bar_disabled(progress)) as bar:
         for _, b in batches(sub, batch_size, num_scales, device=device):
             rows += certify_batch(smoothed, b, settings, clamp_m)
             bar.update(b.size)

@@ -21,6 +21,7 @@ from trajrobust.metrics import Truth, constant_velocity, directions, per_scenari
 from trajrobust.planning import PlanningRule, lane_impact
 from trajrobust.planning import summarise as summarise_planning
 from trajrobust.presets import AttackBudget
+from trajrobust.progress import bar_disabled
 from trajrobust.train import batches
 
 METRICS = ("ade", "fde", "lateral", "longitudinal", "min_ade", "min_fde", "miss")
@@ -51,7 +52,7 @@ def evaluate_benign(predictor: Any, test_set: ScenarioSet, *, batch_size: int, n
     predictor.eval()
     n_batches = -(-len(test_set) // batch_size)
     for idx, b in tqdm(batches(test_set, batch_size, num_scales, device=device), total=n_batches,
-                       desc="benign evaluation", leave=False, disable=not progress):
+                       desc="benign evaluation", leave=False, disable=bar_disabled(progress)):
         with torch.no_grad():
             p = predictor(b, b.hist)
             truth = truth_of(b)
@@ -117,7 +118,7 @@ def evaluate_attack(predictor: Any, test_set: ScenarioSet, attack_name: "str | A
     t0 = time.time()
     n_batches = -(-len(sub) // batch_size)
     for local_idx, b in tqdm(batches(sub, batch_size, num_scales, device=device), total=n_batches,
-                             desc=f"attack {attack_name}", leave=False, disable=not progress):
+                             desc=f"attack {attack_name}", leave=False, disable=bar_disabled(progress)):
         truth = truth_of(b)
         res = run_attack(predictor, b, attack, budget, test_set.limits, seed=seed, truth=truth)
         pb, pa, measured = measure_perturbation(predictor, b, attack, res.adv_hist, truth, tau_m, planning)

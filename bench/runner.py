@@ -31,6 +31,7 @@ from trajrobust.model.factory import build_predictor
 from trajrobust.model.lanegcn import init_seed_everything, num_parameters
 from trajrobust.predictor import DefendedPredictor
 from trajrobust.presets import Preset, get_preset
+from trajrobust.progress import bar_disabled
 from trajrobust.registry import ATTACKS, DATASETS, DEFAULT_PREDICTOR, DEFENSES, MODELS, REFERENCE_DEFENSE
 from trajrobust.runkey import RunSpec, keyed_train, run_key
 from trajrobust.settings import for_dataset, scoped, setting_budget
@@ -285,7 +286,6 @@ class Runner:
         """A new network of ``defense`` whose initial weights depend only on (seed, its model_kind),
         never on what was trained before it in this process (a dependency trained on demand draws
         random numbers too)."""
-        t = self.split("train")
         key = {"init": self.cfg.seed, "kind": defense.model_kind}
         if self.cfg.model != DEFAULT_PREDICTOR:  # the default predictor's draws stay those of every earlier run
             key["model"] = self.cfg.model
@@ -303,6 +303,10 @@ class Runner:
         m = self._fresh_network(self.defense(defense, options))
         m.load_state_dict(src.state_dict())
         return m
+
+    def _note(self, line: str) -> None:
+        if self.cfg.progress:  # a plain line: beside the bars on a terminal, alone in a log
+            tqdm.write(line)
 
     def _log(self, stage: str, metrics: dict[str, float], step: int) -> None:
         self.epoch_log.append({"stage": stage, "epoch": step, **metrics})
@@ -328,6 +332,7 @@ class Runner:
         # the contract's cheap checks first: a run that cannot be measured is not a result
         runtime_check(predictor, test, num_modes=self.preset.model.num_modes, num_scales=self.preset.model.num_scales,
                       device=self.device)
+        self._note(f"evaluating {defense} on the {len(test)} test scenarios: benign, then {len(test_attacks)} attack(s)")
         benign_rec = evaluate_benign(predictor, test, **ev)
         bad = benign_rec[~np.isfinite(benign_rec["ade"].to_numpy(dtype=float))]
         if len(bad):  # a NaN result must never be stored as a finished run
@@ -337,10 +342,11 @@ class Runner:
         recs = [benign_rec]
         attacks: dict[str, dict[str, float]] = {}
         exports: dict[str, dict[str, np.ndarray]] = {}
-        for name in tqdm(test_attacks, desc="test attacks", disable=not self.cfg.progress or len(test_attacks) < 2,
+        for name in tqdm(test_attacks, desc="test attacks", disable=bar_disabled(self.cfg.progress and len(test_attacks) > 1),
                          leave=False):
             for setting in self.preset.eval_settings:  # the default setting, then the paper's
                 key = scoped(name, setting)
+                self._note(f"attacking: {name}, {setting} setting")
                 out = evaluate_attack(predictor, test, name, setting_budget(self.preset.eval_attack, setting),
                                       seed=self.cfg.seed, tau_m=self.cfg.success_tau_m, planning=self.preset.planning,
                                       **ev)

@@ -22,6 +22,7 @@ from trajrobust.api import ScenarioSet
 from trajrobust.batch import Batch, collate
 from trajrobust.checkpoint import load_or_discard, load_state, save_state, save_weights
 from trajrobust.presets import AttackBudget, Preset
+from trajrobust.progress import bar_disabled
 
 StepFn = Callable[[torch.nn.Module, Batch, int], dict[str, torch.Tensor]]
 #: Per-epoch metrics of a stage, one JSON object a line, beside its checkpoints.
@@ -136,6 +137,8 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
             o.load_state_dict(state["optim"][name])
         start = int(state["epoch"]) + 1
         tqdm.write(f"[{stage}] resuming after epoch {start} of {epochs} from {last}")
+    if ctx.progress and start < epochs:  # the model key bench run's plan names (its checkpoint folder's name)
+        tqdm.write(f"[{stage}] training model {ctx.work_dir.name}: epochs {start + 1}-{epochs}")
     bs = ctx.preset.train.batch_size
     n_batches = math.ceil(len(ctx.train_set) / bs)
     def set_rates(epoch: int, step: int) -> None:
@@ -153,7 +156,7 @@ def fit_stage(ctx: FitContext, model: torch.nn.Module, stage: str, step_fn: Step
         t0 = time.time()
         bar = tqdm(batches(ctx.train_set, bs, ctx.num_scales, shuffle_seed=ctx.seed * 1000 + epoch,
                            device=ctx.device), total=n_batches, desc=f"{stage} epoch {epoch + 1}/{epochs}",
-                   leave=False, disable=not ctx.progress, mininterval=1.0)
+                   leave=False, disable=bar_disabled(ctx.progress), mininterval=1.0)
         for i_batch, (_, batch) in enumerate(bar):
             if schedule == "cosine":
                 set_rates(epoch, i_batch)

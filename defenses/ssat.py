@@ -60,6 +60,9 @@ class SSAT(SSATNetwork, Defense):
                 "lambda_g": self.opts.lambda_g, "lambda_semi": self.opts.lambda_semi,
                 "decoder_rate": self.opts.decoder_rate, "top1_weight": self.opts.top1_weight}
 
+    def required_options(self) -> dict[str, dict[str, Any]]:
+        return {"ssat-benign": self.benign_options()}
+
     def fit(self, ctx: FitContext) -> torch.nn.Module:
         model = ctx.trained("ssat-benign", self.benign_options())
         return fit_adversarial_ssat(ctx, self, model, self.opts)

@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     # MKL may use fewer threads when the machine is busy, which changes float reduction order and
     # so the numbers; a fixed thread count needs it off (set before torch is first imported)
     os.environ.setdefault("MKL_DYNAMIC", "FALSE")
+    if not sys.stdout.isatty() and hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)  # a log shows each progress line as it happens, in order
     parser = build_parser()
     args = parser.parse_args(argv)
     quiet = getattr(args, "quiet", False) and "TQDM_DISABLE" not in os.environ

@@ -27,6 +27,7 @@ from trajrobust.matrix.config import MatrixConfig, _config_to_json, plugin_modul
 from trajrobust.matrix.executors import _ProcessPool, _Sequential, _Submitit, resolve_executor
 from trajrobust.matrix.grid import EXECUTORS, Cell, closure, expand_grid, level
 from trajrobust.matrix.worker import Task, _runner
+from trajrobust.progress import bar_disabled
 from trajrobust.registry import ATTACKS, DATASETS, DEFENSES
 from trajrobust.runkey import run_key
 from trajrobust.store import schema as S
@@ -181,7 +182,7 @@ def run_matrix(mc: MatrixConfig, *, echo: Callable[[str], None] = print) -> Matr
     for t in tasks:
         t.parent_run_id = matrix_run
     bar = tqdm(total=len(planned), initial=report.reused + report.busy, desc=f"matrix {mc.dataset}/{mc.preset}",
-               unit="cell", disable=not mc.progress, dynamic_ncols=True)
+               unit="cell", disable=bar_disabled(mc.progress), dynamic_ncols=True)
 
     def done(res: dict[str, Any]) -> None:
         if res.get("mode") == "train":

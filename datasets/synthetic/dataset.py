@@ -84,7 +84,8 @@ class SyntheticDataset(Dataset):
             raise ValueError(f"synthetic dataset: unknown split {split!r}; splits: {', '.join(self.splits)}")
         n = self.size(split, opts)
         n_lim = self.limits_scenes(opts)
-        with tqdm(total=n, desc=f"synthetic {split}", disable=n < PROGRESS_FROM or progress_off(),
+        # disable None: tqdm draws the bar on a terminal only (a log gets no escape codes)
+        with tqdm(total=n, desc=f"synthetic {split}", disable=True if n < PROGRESS_FROM or progress_off() else None,
                   leave=False) as bar:
             scenarios, _, found = generate(opts.seed, split, n, self.extract_options(opts), bar)
         # always the first n_lim train scenes simulated on their own: a train split of another size
