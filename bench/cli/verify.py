@@ -18,7 +18,10 @@ import platform
 import re
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+
+from trajrobust.checks import TOLERANCES, Check
+from trajrobust.cli.args import add_common_options, integer_in
 
 
 def find_cards(args: argparse.Namespace) -> list[Path]:
@@ -99,8 +102,6 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def condensed(checks: list[Any]) -> list[Any]:
     """Every failed check, and the passed ones of each model (``seed S, ATTACK: ...``) as one row:
     how many passed and the largest difference among them (``--all-rows`` shows each)."""
-    from trajrobust.verify import Check
-
     out, groups = [], {}
     for c in checks:
         # a re-evaluated model's rows ("seed 0, ade: ..."; its audit's: "seed 0, ade: audit: ...", its
@@ -130,8 +131,6 @@ def condensed(checks: list[Any]) -> list[Any]:
 
 def render(path: Path, checks: list[Any], seconds: float, all_rows: bool = True) -> str:
     from tabulate import tabulate
-
-    from trajrobust.verify import TOLERANCES
 
     shown = checks if all_rows else condensed(checks)
     rows = [[c.number, _fmt(c.card), _fmt(c.rerun), _fmt(c.difference if c.worst is None else c.worst),
@@ -177,8 +176,7 @@ def record(path: Path, layout: Any, checks: list[Any], args: argparse.Namespace,
     return out
 
 
-def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None]) -> None:
-    from trajrobust.argtypes import integer_in
+def add_parser(sub: argparse._SubParsersAction) -> None:
     from trajrobust.matrix.grid import parse_seeds
     from trajrobust.verify import SAMPLE
 
@@ -205,5 +203,5 @@ def add_verify_parser(sub: Any, common: Callable[[argparse.ArgumentParser], None
                    help="print every re-evaluated number's row (default: each model's passes as one row, every "
                         "failure in full)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    common(p)
+    add_common_options(p)
     p.set_defaults(func=cmd_verify)
