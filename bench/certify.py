@@ -62,6 +62,8 @@ class CertifySettings:
             raise ValueError(f"alpha must lie in (0, 1), got {self.alpha!r}")
         if not self.radii_m or any(not (math.isfinite(r) and r >= 0) for r in self.radii_m):
             raise ValueError(f"radii must be finite numbers of metres >= 0, got {self.radii_m!r}")
+        if len({f"{r:g}" for r in self.radii_m}) != len(self.radii_m):  # records and metrics are keyed by radius
+            raise ValueError(f"radii must differ from each other, got {self.radii_m!r}")
         if self.clamp_m is not None and not (self.clamp_m > 0):
             raise ValueError(f"clamp_m must be > 0 metres, got {self.clamp_m!r}")
 

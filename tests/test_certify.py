@@ -233,3 +233,16 @@ def test_bench_certify_smoke_prints_writes_and_logs_its_run(smoke, tmp_path, cap
     assert again["radii"] == doc["radii"] and again["checks"] == []  # the same keyed draws, no check
     with pytest.raises(SystemExit):
         main(["certify", "--preset", "smoke", "--alpha", "1", "--no-track"])
+
+
+@pytest.mark.parametrize("text", ["0.1,0.1", "0.1,,0.2", "0.5,0.50", ""])
+def test_radii_named_twice_or_left_empty_are_refused(text):
+    """A radius twice would count every scenario twice in its row; an empty item is a typo."""
+    import argparse
+
+    from trajrobust.cli.certify import radii_list
+
+    with pytest.raises(argparse.ArgumentTypeError):
+        radii_list(text)
+    with pytest.raises(ValueError, match="differ"):
+        CertifySettings(radii_m=(0.1, 0.1))

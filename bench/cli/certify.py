@@ -28,12 +28,14 @@ from trajrobust.cli.args import add_common_options, add_run_options, integer_in,
 from trajrobust.cli.cells import cell_params, cell_runners, default_out, model_cells
 
 def radii_list(text: str) -> tuple[float, ...]:
-    try:
-        out = tuple(float(v) for v in text.split(",") if v.strip())
+    try:  # an empty item ("0.1,,0.2") is a typo, not a radius to leave out
+        out = tuple(float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: needs a comma list of radii in metres") from None
     if not out or any(not (math.isfinite(r) and r >= 0) for r in out):
         raise argparse.ArgumentTypeError(f"{text!r}: needs finite radii >= 0 m")
+    if len({f"{r:g}" for r in out}) != len(out):  # each radius keys its records and metrics once
+        raise argparse.ArgumentTypeError(f"{text!r}: names a radius twice")
     return out
 
 
