@@ -2,8 +2,8 @@
 # CI step: the README's test command, then the slow end-to-end tests it leaves out (-m slow), with
 # the leaderboard site's browser test required (it fails instead of skipping without a browser:
 # Debian's chromium and chromium-driver are installed with apt where no Chromium or Chrome is there,
-# as a pip tool's browser download fails in this workplace). Run by .ci/run and by
-# .github/workflows/ci.yml, so both run the same commands.
+# as a pip tool's browser download fails in this workplace). The workflow's step; .ci/run runs the
+# same commands inline, so both run the README's test command and then the slow tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/ci_browser.sh
