@@ -97,12 +97,17 @@ def _rel(root: Path, path: Path) -> str:
 def headline(root: Path) -> str:
     """The README's table: every defense on ApolloScape, from the results/apolloscape cards and claims."""
     where, cards = _cards(root, "apolloscape")
-    lines = ["| rank | defense | robust error (m) | mitigation (%) [95 % CI] | mitigation of the added error (%) "
-             "| benign ADE (m) | the paper's mitigation (%) |", "|---|---|---|---|---|---|---|"]
+    # the rank is the audit's worst case where the folder has an audit: show the number it ranks by
+    audited = any((c.get("audit") or {}).get("worst_case_robust_error") is not None for c in cards)
+    lines = ["| rank | defense |" + (" audit worst case (m) |" if audited else "")
+             + " robust error (m) | mitigation (%) [95 % CI] | mitigation of the added error (%) "
+             "| benign ADE (m) | the paper's mitigation (%) |", "|---|---|---|---|---|---|---|" + ("---|" if audited else "")]
     for c in cards:
         paper = (c.get("reported") or {}).get("mitigation_pct")
         paper_s = "(reference)" if c.get("defense") == "original" else ("—" if paper is None else f"{paper:.1f}")
-        lines.append(f"| {c['rank']} | {c['name']} | {_mean(c, 'robust_error', where):.2f} "
+        worst = (c.get("audit") or {}).get("worst_case_robust_error")
+        worst_s = (f" {worst:.2f} |" if worst is not None else " — |") if audited else ""
+        lines.append(f"| {c['rank']} | {c['name']} |{worst_s} {_mean(c, 'robust_error', where):.2f} "
                      f"| {_pct(c, 'mitigation_pct', where)} | {_pct(c, 'mitigation_added_pct', where)} "
                      f"| {c['metrics']['benign_ade']['mean']:.2f} | {paper_s} |")
     first = cards[0]["card"]
