@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pandas as pd
@@ -246,3 +247,25 @@ def test_radii_named_twice_or_left_empty_are_refused(text):
         radii_list(text)
     with pytest.raises(ValueError, match="differ"):
         CertifySettings(radii_m=(0.1, 0.1))
+
+
+def test_a_check_larger_than_the_certified_draw_and_an_unwritable_out_fail_before_any_work(smoke, tmp_path, capsys):
+    """The check attacks the certified draw's first K scenarios, so K > N is refused; an --out that
+    cannot be written fails at once with the folder and the reason, before a model is trained."""
+    from trajrobust.cli import main
+
+    _, _, cache = smoke
+    common = ["certify", "--preset", "smoke", "--samples", "16", "--quiet", "--no-track", "--cache-dir", str(cache)]
+    assert main([*common, "--scenarios", "2", "--check-scenarios", "3", "--out", str(tmp_path / "c")]) == 2
+    assert "--check-scenarios 3 is more than the 2 scenarios certified" in capsys.readouterr().err
+    assert not (tmp_path / "c" / "certify.json").exists()
+    assert main([*common, "--scenarios", "2", "--out", "/proc/trajrobust-cannot-be-here"]) == 2
+    assert "--out /proc/trajrobust-cannot-be-here: cannot be written" in capsys.readouterr().err
+    if os.geteuid() != 0:  # root writes into a read-only folder; /proc above is refused to everyone
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        try:
+            assert main([*common, "--scenarios", "2", "--out", str(locked / "out")]) == 2
+            assert f"--out {locked / 'out'}: cannot be written" in capsys.readouterr().err
+        finally:
+            locked.chmod(0o700)

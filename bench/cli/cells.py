@@ -70,3 +70,13 @@ def check_out_folder(out: Path) -> None:
     for parent in out.parents:
         if parent.exists() and not parent.is_dir():
             raise ValueError(f"--out {out}: {parent} is a file, not a folder")
+    # made and probed now: a folder that cannot be written (read-only, /proc) must fail before the
+    # work, not after an hour of it with a bare errno
+    import tempfile
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise ValueError(f"--out {out}: cannot be written ({exc.strerror or exc})") from None

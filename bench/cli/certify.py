@@ -69,6 +69,11 @@ def _certify_one(runner: Any, args: argparse.Namespace, settings: Any, defense: 
 
     cfg, p = runner.cfg, runner.preset
     spec = runner.spec(defense, train_attack)
+    certified = args.scenarios if args.scenarios is not None else p.eval_attack.subset
+    if args.check_scenarios and certified is not None and args.check_scenarios > certified:
+        # the check attacks the first K of the certified draw: more would attack scenarios the table never shows
+        raise ValueError(f"--check-scenarios {args.check_scenarios} is more than the {certified} scenarios certified "
+                         f"(--scenarios, default the preset's eval_attack.subset); give at most {certified}")
     label = f"{defense} ({train_attack}), {args.dataset}/{args.preset}, seed {cfg.seed}"
     out = Path(args.out or default_out(args, defense, train_attack, "certify"))
 
@@ -216,7 +221,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenarios", type=integer_in(1, 10_000_000), default=None,
                    help="certify this many of the seeded evaluation subset's draw (default the preset's subset)")
     p.add_argument("--check-scenarios", type=integer_in(0, 10_000_000), default=0,
-                   help="also attack the smoothed model at every radius on this many scenarios (default 0: no check)")
+                   help="also attack the smoothed model at every radius on the first K of the certified scenarios "
+                        "(at most --scenarios; default 0: no check)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default certify/<dataset>/<preset>/<cell>)")
     add_common_options(p)
     p.set_defaults(func=cmd_certify)
