@@ -144,3 +144,43 @@ def test_the_presets_record_the_budgets_their_committed_study_chose():
             assert budgets == chosen, f"{preset}/{dataset}: the preset's budgets are not docs/budgets/{dataset}/chosen.json's"
             for defense, budget in budgets.items():
                 Budget.parse(budget, f"{preset}/{dataset}/{defense}")
+
+
+def test_the_card_states_the_budget_its_spec_was_trained_at():
+    from dataclasses import asdict
+
+    from trajrobust.report.cards import training_budget
+
+    budgeted = _with_budget(_runner(), "standard-at", {"set": ["train.finetune_lr_scale=4", "train_attack.iterations=3"],
+                                                        "options": {"benign_weight": 1.0}})
+    got = training_budget(asdict(budgeted.spec("standard-at", "ade")), "standard-at")  # as a run logs it
+    assert got["train"]["finetune_lr_scale"] == 4 and got["train_attack"]["iterations"] == 3
+    assert got["options"]["benign_weight"] == 1.0
+    plain = training_budget(asdict(_runner().spec("original", "none")), "original")
+    assert plain["train_attack"] is None and plain["train"]["finetune_lr_scale"] != 4
+    assert training_budget({"preset": {}}, "original") is None  # a run that did not log its schedule
+
+
+def test_every_committed_card_states_the_budget_its_preset_chose():
+    """Each committed card of a defense with a chosen budget carries it (the fields it sets, its options)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "results"
+    checked = 0
+    for card_path in sorted(root.glob("*/leaderboard/*/*/*.json")):
+        if card_path.name.endswith(".verified.json"):
+            continue
+        entry = json.loads(card_path.read_text())
+        chosen = CHOSEN_BUDGETS.get(entry["preset"], {}).get(entry["dataset"], {}).get(entry["defense"])
+        budget = entry["card"]["training"].get("budget")
+        assert budget is not None, f"{card_path}: the card states no training budget"
+        if chosen is None:
+            continue
+        for item in chosen["set"]:
+            name, _, value = item.partition("=")
+            section, field = name.split(".", 1)
+            assert float(budget[section][field]) == float(value), f"{card_path}: {item} not on the card"
+        for k, v in chosen["options"].items():
+            assert budget["options"][k] == v, f"{card_path}: option {k}={v} not on the card"
+        checked += 1
+    assert checked >= 6  # the ApolloScape study's six defenses at least

@@ -88,6 +88,8 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
                      "dataset_version": spec.get("dataset_cache_keys"),
                      "extra_data": False, "semantic_labels": bool(facts["uses_labels"]),
                      "label_fraction": label_fraction if facts["uses_labels"] else None,
+                     # what the defense was trained at, chosen per dataset on validation (docs/BUDGETS.md)
+                     "budget": training_budget(spec, defense),
                      **_compute(spec, cells)},
         "threat_model": threat_model(spec),
         "run_ids": [str(r) for r in cells["run_id"]],
@@ -97,6 +99,24 @@ def card_for(data: Any, dataset: str, defense: str) -> dict[str, Any]:
         "experiment_id": _one(cells.get("experiment_id")),
         "commits": sorted({str(c) for c in cells.get(S.tag("git_commit"), []) if str(c)}),
     }
+
+
+#: the train-time attack's fields a card states: its strength (the rest is the evaluation's threat model)
+TRAIN_ATTACK_FIELDS = ("iterations", "restarts", "eps_m", "optimizer")
+
+
+def training_budget(spec: dict[str, Any], defense: str) -> dict[str, Any] | None:
+    """The budget a cell's spec says its defense was trained at: the resolved training schedule (the
+    fine-tuning rate, adversarial epochs, ...), the train-time attack's strength where the defense
+    trains under one, and its options (``benign_weight``, ...). None for runs that did not log it."""
+    train = (spec.get("preset") or {}).get("train")
+    if not isinstance(train, dict):
+        return None
+    uses_attack = DEFENSES.get(defense).uses_train_attack if defense in DEFENSES else spec.get("train_attack") != "none"
+    attack = spec.get("train_budget") if uses_attack else None
+    return {"train": dict(sorted(train.items())),
+            "train_attack": {k: attack.get(k) for k in TRAIN_ATTACK_FIELDS} if isinstance(attack, dict) else None,
+            "options": dict(sorted((spec.get("defense_config") or {}).items()))}
 
 
 def threat_model(spec: dict[str, Any]) -> dict[str, Any]:
