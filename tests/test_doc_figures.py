@@ -84,3 +84,23 @@ def test_a_block_without_its_end_or_of_an_unknown_name_is_an_error(repo: Path):
     readme.write_text(text + "\n<!-- results:begin nosuch -->\n<!-- results:end nosuch -->\n")
     res = run(repo, "--check")
     assert res.returncode == 2 and "nosuch" in res.stderr and "known blocks" in res.stderr, res.stderr
+
+
+def test_the_second_modules_blocks_are_checked_and_name_their_files(repo: Path):
+    """trajrobust.report.docfigures_docs registers its renderers in RENDERERS (whichever module is
+    imported first): a stale block of it fails --check, a missing source file names itself."""
+    from trajrobust.report import docfigures_docs
+
+    assert {"budgets-apolloscape", "certified-quick", "tuning-lanegcn"} <= set(docfigures.RENDERERS)
+    assert docfigures.RENDERERS["certified-quick"] is docfigures_docs.certified_quick
+    first = subprocess.run([sys.executable, "-c", "import trajrobust.report.docfigures_docs as d; "
+                            "assert 'certified-quick' in d.RENDERERS"], capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr
+    budgets = repo / "docs" / "BUDGETS.md"
+    text = budgets.read_text()
+    budgets.write_text(text.replace("| standard-at | rate x64, benign 1 |", "| standard-at | rate x16 |", 1))
+    res = run(repo, "--check")
+    assert res.returncode == 1 and "docs/BUDGETS.md: block budgets-apolloscape" in res.stderr, res.stderr
+    (repo / "docs" / "budgets" / "apolloscape" / "chosen.json").unlink()
+    res = run(repo, "--check")
+    assert res.returncode == 2 and "docs/budgets/apolloscape/chosen.json: missing" in res.stderr, res.stderr

@@ -8,7 +8,8 @@ A doc quotes a figure only inside a marked block::
 
 ``scripts/render_doc_figures.py`` rewrites every block; ``--check`` names the stale ones instead,
 and tests/test_doc_figures.py runs that check, so a regenerated results folder whose figures were
-not re-rendered fails the tests. Each renderer reads only committed files under ``results/`` and
+not re-rendered fails the tests. Each renderer (here and in ``docfigures_docs``) reads only committed
+files under ``results/`` (and the budget study under ``docs/budgets/``) and
 raises ``FigureError`` naming the file when a row it needs is missing.
 """
 
@@ -224,6 +225,9 @@ RENDERERS: dict[str, Callable[[Path], str]] = {
     "headline": headline, "ssat-apolloscape": ssat_apolloscape, "main-job": main_job,
     "shipped-weights": shipped_weights, "original-settings": original_settings, "matrix-cost": matrix_cost,
 }
+
+# the docs' other blocks (REAL_DATA, BUDGETS, CERTIFIED): that module adds its renderers to RENDERERS
+import trajrobust.report.docfigures_docs  # noqa: E402,F401
 
 
 # --- blocks in docs ------------------------------------------------------------------------------
