@@ -5,8 +5,12 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
+
+import pytest
 
 
 def test_a_redirected_run_reads_cleanly_plan_first_and_names_its_run(tmp_path):
@@ -40,3 +44,48 @@ def test_a_redirected_run_reads_cleanly_plan_first_and_names_its_run(tmp_path):
     from trajrobust import store
 
     assert store.client(uri).get_run(run_id).info.status == "FINISHED"
+
+
+def test_ctrl_c_says_what_was_kept_and_how_to_resume_without_a_traceback(tmp_path, monkeypatch, capsys):
+    from trajrobust import cli
+    from trajrobust.cli import run as run_cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.delenv("TRAJROBUST_TRACEBACK", raising=False)
+    monkeypatch.setattr(run_cli, "cmd_run", interrupted)
+    rc = cli.main(["run", "--preset", "smoke", "--cache-dir", str(tmp_path / "cache"), "--tracking-uri",
+                   f"sqlite:///{tmp_path}/mlflow.db"])
+    err = capsys.readouterr().err
+    assert rc == 130 and "Traceback" not in err
+    assert "bench: interrupted." in err and f"{tmp_path / 'cache'}/models" in err
+    assert "run the same command again to resume" in err and "marked FAILED" in err
+    rc = cli.main(["run", "--preset", "smoke", "--cache-dir", str(tmp_path / "cache"), "--no-track"])
+    assert rc == 130 and "MLflow" not in capsys.readouterr().err  # nothing was tracked
+
+
+@pytest.mark.slow
+def test_a_run_stopped_by_sigint_resumes_from_its_last_epoch(tmp_path):
+    """A real SIGINT in the middle of a training: one line, no traceback; the rerun's plan and
+    training say they resume."""
+    env = {k: v for k, v in os.environ.items() if k != "TRAJROBUST_TRACEBACK"}
+    args = [sys.executable, "-m", "trajrobust.cli", "run", "--preset", "smoke", "--defense", "original",
+            "--test-attack", "none", "--cache-dir", str(tmp_path / "cache"), "--no-track", "--set", "train.epochs=200"]
+    log = tmp_path / "run.log"
+    with log.open("wb") as fh:
+        proc = subprocess.Popen(args, cwd=tmp_path, stdout=fh, stderr=subprocess.STDOUT, env=env)
+        deadline = time.time() + 300
+        while "epoch 3/200" not in log.read_text() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=120)
+    text = log.read_text()
+    assert rc == 130, text[-2000:]
+    assert "Traceback" not in text and "bench: interrupted." in text and "to resume" in text
+    rerun = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, text=True)
+    first = [rerun.stdout.readline() for _ in range(8)]
+    rerun.send_signal(signal.SIGINT)
+    rerun.communicate(timeout=120)
+    assert any("to train, resuming from its checkpoints" in line for line in first), first
+    assert any(re.match(r"\[benign\] resuming after epoch \d+ of 200", line) for line in first), first

@@ -58,6 +58,18 @@ def error_line(exc: BaseException) -> str:
     return str(exc)
 
 
+def interrupted_note(args: argparse.Namespace) -> str:
+    """What an interrupted command left: a training's finished epochs are checkpointed in the
+    cache, so the same command resumes after the last of them; its MLflow run is marked FAILED."""
+    cache = getattr(args, "cache_dir", None)
+    if cache is None:
+        return ""
+    tracked = (" Its MLflow run is marked FAILED; the rerun logs a new one."
+               if getattr(args, "command", None) == "run" and not getattr(args, "no_track", True) else "")
+    return (f" Every finished training epoch is checkpointed under {cache}/models: run the same command again "
+            f"to resume after the last one.{tracked}")
+
+
 def main(argv: list[str] | None = None) -> int:
     # MKL may use fewer threads when the machine is busy, which changes float reduction order and
     # so the numbers; a fixed thread count needs it off (set before torch is first imported)
@@ -71,6 +83,11 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["TQDM_DISABLE"] = "1"  # every tqdm bar, dataset builders' included
     try:
         return int(args.func(args) or 0)
+    except KeyboardInterrupt:  # Ctrl-C: what was kept and how to go on, not a traceback
+        if os.environ.get("TRAJROBUST_TRACEBACK"):
+            raise
+        print(f"\nbench: interrupted.{interrupted_note(args)}", file=sys.stderr)
+        return 130
     except (KeyError, ValueError, OSError, RuntimeError) as exc:
         # user errors (unknown names list the valid ones; bad files name file, row and problem)
         if os.environ.get("TRAJROBUST_TRACEBACK"):
