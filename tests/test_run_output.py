@@ -89,3 +89,16 @@ def test_a_run_stopped_by_sigint_resumes_from_its_last_epoch(tmp_path):
     rerun.communicate(timeout=120)
     assert any("to train, resuming from its checkpoints" in line for line in first), first
     assert any(re.match(r"\[benign\] resuming after epoch \d+ of 200", line) for line in first), first
+
+
+def test_an_export_folder_that_cannot_be_written_fails_before_any_work(tmp_path, capsys):
+    from trajrobust import cli
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    for target, why in ((blocker, "is a file, not a folder"), (blocker / "sub", "not a writable folder")):
+        rc = cli.main(["run", "--preset", "smoke", "--test-attack", "ade", "--cache-dir", str(tmp_path / "cache"),
+                       "--no-track", "--export", str(target)])
+        out, err = capsys.readouterr()
+        assert rc == 2 and f"--export {target}: {why}" in err, err
+        assert "Plan:" not in out and not (tmp_path / "cache" / "models").exists()  # nothing trained

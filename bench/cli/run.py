@@ -29,6 +29,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     DATASETS.entry(args.dataset)
     DEFENSES.entry(args.defense)
     cfg = run_config_from_args(args)
+    if cfg.export_dir is not None:  # a folder that cannot be written fails now, not after the training
+        from trajrobust.runner import check_writable_dir
+
+        check_writable_dir(Path(cfg.export_dir), "--export")
     runner = Runner(cfg)
     replays = None
     if getattr(args, "replay", None) is not None:  # a bad replay folder fails now, not after the training
