@@ -26,3 +26,14 @@ def test_a_store_that_cannot_be_opened_says_so_and_what_to_do(tmp_path):
     bad.write_bytes(b"not a database at all")
     with pytest.raises(RuntimeError, match=r"bad\.db: cannot be opened .*move it away"):
         store.ensure_experiment(f"sqlite:///{bad}", "synthetic")
+
+
+def test_a_store_whose_folder_cannot_be_made_names_the_option(tmp_path):
+    from trajrobust import store
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    for db in (blocker / "mlflow.db", blocker / "sub" / "mlflow.db"):  # a file where its folder should be
+        with pytest.raises(RuntimeError, match=rf"--tracking-uri sqlite:///{db}: the store's folder .* is not a "
+                                               r"writable folder \("):
+            store.ensure_experiment(f"sqlite:///{db}", "synthetic")

@@ -87,7 +87,7 @@ def open_sqlite_store(make_client: Callable[[], Any], path: Path) -> Any:
     file lock beside it: processes that create one fresh store at once would otherwise race
     MLflow's schema migrations and leave it half-migrated. A store that cannot be opened gets an
     error saying what to do."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    store_folder(path)
     with FileLock(path.with_name(f".{path.name}.lock")):
         try:
             c = make_client()
@@ -99,6 +99,19 @@ def open_sqlite_store(make_client: Callable[[], Any], path: Path) -> Any:
                 f"command left it half-created, move it away and rerun; if another MLflow version made it, "
                 f"run `mlflow db upgrade sqlite:///{path}`") from None
     return c
+
+
+def store_folder(path: Path) -> None:
+    """Create the folder of the sqlite store ``path`` (and check a file can be made in it), or say
+    which option points where it cannot be, before any work is done."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = path.parent / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise RuntimeError(f"--tracking-uri sqlite:///{path}: the store's folder {path.parent} is not a writable "
+                           f"folder ({exc.strerror or exc})") from None
 
 
 def experiment_name(dataset: str) -> str:
@@ -118,7 +131,7 @@ def ensure_experiment(uri: str, dataset: str) -> str:
     uri = resolve_uri(uri)
     path = sqlite_path(uri)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        store_folder(path)
     c = client(uri)
     name = experiment_name(dataset)
     exp = c.get_experiment_by_name(name)
