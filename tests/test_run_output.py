@@ -102,3 +102,15 @@ def test_an_export_folder_that_cannot_be_written_fails_before_any_work(tmp_path,
         out, err = capsys.readouterr()
         assert rc == 2 and f"--export {target}: {why}" in err, err
         assert "Plan:" not in out and not (tmp_path / "cache" / "models").exists()  # nothing trained
+
+
+def test_a_device_torch_does_not_know_is_refused_naming_the_option(tmp_path, capsys):
+    from trajrobust import cli
+
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["run", "--preset", "smoke", "--no-track", "--cache-dir", str(tmp_path), "--device", "nonsense"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "argument --device: 'nonsense' is not a device: cpu, cuda or cuda:N" in err, err
+    from trajrobust.cli.args import device_name
+
+    assert [device_name(d) for d in ("cpu", "cuda", "cuda:1")] == ["cpu", "cuda", "cuda:1"]  # kept as given

@@ -67,6 +67,18 @@ def integer_in(minimum: int, maximum: int) -> Callable[[str], int]:
     return parse
 
 
+def device_name(text: str) -> str:
+    """``--device``: a name torch parses (``cpu``, ``cuda``, ``cuda:1``), kept as the text given."""
+    import torch
+
+    try:
+        torch.device(text)
+    except (RuntimeError, ValueError):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a device: cpu, cuda or cuda:N") from None
+    return text
+
+
+device_name.__name__ = "device"
 seed_number = integer_in(0, 2**31 - 1)
 thread_count = integer_in(1, 1024)
 resample_count = integer_in(0, 100_000)
@@ -74,7 +86,7 @@ resample_count = integer_in(0, 100_000)
 
 def add_common_options(p: argparse.ArgumentParser) -> None:
     """``--device``, ``--cache-dir`` and ``--tracking-uri``: where a command computes, caches and logs."""
-    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
+    p.add_argument("--device", type=device_name, default="cpu", help="cpu | cuda | cuda:N (default cpu)")
     p.add_argument("--cache-dir", type=Path, default=cachepaths.default_cache_dir(),
                    help="datasets and trained models (env TRAJROBUST_CACHE; default .trajrobust_cache)")
     p.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"),
