@@ -39,16 +39,15 @@ from trajrobust.train import FitContext, check_beats_cv, read_epoch_logs, valida
 from trajrobust import cachepaths, kernels
 
 PAPER_ATTACKS = ("ade", "lateral", "longitudinal")
-DATASET_SPLITS = {"synthetic": ("train", "val", "test")}
 
 
-def default_cache_dir() -> Path:
-    return cachepaths.default_cache_dir()
-
-
-def parse_test_attacks(value: str | list[str]) -> list[str]:
-    """``all`` -> the paper's three, ``none`` -> benign only, else a comma list of names."""
-    names = value if isinstance(value, list) else [v.strip() for v in value.split(",") if v.strip()]
+def parse_test_attacks(value: str | list[str], option: str = "--test-attack") -> list[str]:
+    """``all`` -> the paper's three, ``none`` -> benign only, else a comma list of names. An empty
+    item (``ade,,lateral``, a typo) and ``none`` beside names are refused, never silently dropped."""
+    names = value if isinstance(value, list) else [v.strip() for v in value.split(",")]
+    if "" in names or ("none" in names and len(names) > 1):
+        why = "an empty item" if "" in names else "'none' (benign only) beside attack names"
+        raise ValueError(f"{option} {value!r}: {why}; give NAME[,NAME...], all or none (bench list attacks)")
     out: list[str] = []
     for n in names:
         if n == "all":
@@ -73,7 +72,7 @@ class RunConfig:
     preset: str = "quick"
     seed: int = 0
     device: str = "cpu"
-    cache_dir: Path = field(default_factory=default_cache_dir)
+    cache_dir: Path = field(default_factory=cachepaths.default_cache_dir)
     export_dir: Path | None = None
     label_fraction: float | None = None  # None = the preset's
     on_error: str = "raise"

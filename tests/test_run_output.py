@@ -114,3 +114,18 @@ def test_a_device_torch_does_not_know_is_refused_naming_the_option(tmp_path, cap
     from trajrobust.cli.args import device_name
 
     assert [device_name(d) for d in ("cpu", "cuda", "cuda:1")] == ["cpu", "cuda", "cuda:1"]  # kept as given
+
+
+def test_a_test_attack_list_with_an_empty_item_or_none_beside_names_is_refused(tmp_path, capsys):
+    from trajrobust import cli
+    from trajrobust.runner import parse_test_attacks
+
+    for bad, why in (("ade,,lateral", "an empty item"), (",", "an empty item"), ("", "an empty item"),
+                     ("none,ade", "'none' (benign only) beside attack names")):
+        rc = cli.main(["run", "--preset", "smoke", "--no-track", "--cache-dir", str(tmp_path), "--test-attack", bad])
+        out, err = capsys.readouterr()
+        assert rc == 2 and f"--test-attack {bad!r}: {why}" in err and "Plan:" not in out, err
+    assert parse_test_attacks("ade, lateral") == ["ade", "lateral"] and parse_test_attacks("none") == []
+    assert parse_test_attacks("all,fde") == ["ade", "lateral", "longitudinal", "fde"]
+    with pytest.raises(ValueError, match=r"--test-attacks 'ade,'"):
+        parse_test_attacks("ade,", "--test-attacks")

@@ -95,7 +95,7 @@ def cmd_perf_strength(args: argparse.Namespace) -> int:
     predictor = DefendedPredictor(model, runner.defense(args.defense))
     data = runner.split(args.split)
     budget = getattr(runner.preset, args.budget)
-    attacks = parse_test_attacks(args.attack)
+    attacks = parse_test_attacks(args.attack, "--attack")
     ev = dict(seed=args.seed, batch_size=runner.preset.eval_batch_size, num_scales=runner.preset.model.num_scales,
               device=runner.device)
     rows = compare_optimisers(predictor, data, budget, attacks, progress=not args.json, **ev)
