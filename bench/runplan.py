@@ -29,18 +29,22 @@ class Stage:
 
 
 def stages(runner: Any, defense: str, train_attack: str) -> list[Stage]:
-    """The models ``runner`` uses to run ``defense``, dependencies first, each once."""
+    """The models ``runner`` uses to run ``defense``, dependencies first, each once. A cached
+    model's dependencies are not used (``Runner.model`` loads its weights and trains nothing), so
+    they are not listed: the plan never says "to train" of a model the run does not touch."""
     out: list[Stage] = []
 
     def visit(name: str, options: dict[str, Any] | None, attack: str) -> None:
-        wanted = runner.defense(name, options).required_options()
-        for dep in DEFENSES.get(name).requires:  # a dependency is trained under no attack (Runner._copy)
-            visit(dep, wanted.get(dep, {}), "none")
         spec = runner.spec(name, attack, options)
         key = run_key(spec, "model")
+        state = state_of(runner.cache_dir, key)
+        if state != CACHED:
+            wanted = runner.defense(name, options).required_options()
+            for dep in DEFENSES.get(name).requires:  # a dependency is trained under no attack (Runner._copy)
+                visit(dep, wanted.get(dep, {}), "none")
         if all(s.model_key != key for s in out):
             out.append(Stage(name, DEFENSES.get(name).label or name, spec.train_attack, key,
-                             cachepaths.model_weights(runner.cache_dir, key), state_of(runner.cache_dir, key)))
+                             cachepaths.model_weights(runner.cache_dir, key), state))
 
     visit(defense, None, train_attack)
     return out

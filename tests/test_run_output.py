@@ -129,3 +129,19 @@ def test_a_test_attack_list_with_an_empty_item_or_none_beside_names_is_refused(t
     assert parse_test_attacks("all,fde") == ["ade", "lateral", "longitudinal", "fde"]
     with pytest.raises(ValueError, match=r"--test-attacks 'ade,'"):
         parse_test_attacks("ade,", "--test-attacks")
+
+
+def test_the_plan_lists_no_dependency_of_a_cached_model(tmp_path):
+    """A cached model is loaded and nothing it starts from is touched: the plan must not say that
+    a missing dependency is "to train"."""
+    from trajrobust import cachepaths
+    from trajrobust.runner import RunConfig, Runner
+    from trajrobust.runplan import CACHED, TRAINS, stages
+
+    runner = Runner(RunConfig(preset="smoke", defense="ssat", cache_dir=tmp_path, progress=False))
+    fresh = stages(runner, "ssat", "ade")
+    assert [(s.defense, s.state) for s in fresh] == [("original", TRAINS), ("ssat-benign", TRAINS), ("ssat", TRAINS)]
+    weights = cachepaths.model_weights(tmp_path, fresh[2].model_key)  # ssat cached, what it starts from not
+    weights.parent.mkdir(parents=True)
+    weights.write_bytes(b"")
+    assert [(s.defense, s.state) for s in stages(runner, "ssat", "ade")] == [("ssat", CACHED)]
