@@ -30,9 +30,18 @@ def test_a_redirected_run_reads_cleanly_plan_first_and_names_its_run(tmp_path):
     training = lines.index(f"[benign] training model {key}: epochs 1-2")
     threat = next(i for i, line in enumerate(lines) if line.startswith("Threat model: ade on the target's"))
     assert plan < threat < training
+    # the plan says per setting how many scenarios it attacks, before the work: the n of the table
+    planned = re.search(r"default \(.*: (\d+) left out, (\d+) attacked\)", lines[threat])
+    assert planned, lines[threat]
+    assert re.search(r"on a seeded draw of up to \d+ of the test split's 24 scenarios", lines[threat])
+    row = next(line for line in lines if re.match(r"ade +\d+ ", line))
+    assert int(row.split()[1]) == int(planned.group(2))
+    paper = re.search(r"paper \(.*: (\d+) attacked, \d+ of them over the limits\)", lines[threat])
+    assert paper and int(next(line for line in lines if line.startswith("paper.ade ")).split()[1]) == int(paper.group(1))
     assert re.search(r"\[benign\] epoch 2/2: .*val_ade=", text)  # a plain line per epoch, no bar
     # every count says what it is, with the reason the code has for it
     default = next(line for line in lines if line.startswith("default setting: "))
+    assert default.startswith(f"default setting: {planned.group(1)} of the test split's 24")
     assert re.match(r"default setting: \d+ of the test split's 24 scenarios have a benign trace .* already over "
                     r"the limits .*over_limits='exclude': left out of the draw: under fixed limits no perturbation "
                     r"of them is feasible", default)

@@ -35,13 +35,27 @@ def threat_line(runner: Any, test_attacks: list[str]) -> str:
     p, test = runner.preset, runner.split("test")
     b = p.eval_attack
     usable = sum(1 for s in test.scenarios if s.has_future)
-    drawn = (f"a seeded {b.subset} of the test split's {usable} scenarios" if b.subset is not None and b.subset < usable
+    drawn = (f"a seeded draw of up to {b.subset} of the test split's {usable} scenarios" if b.subset is not None and b.subset < usable
              else f"all {usable} test scenarios")
+    attacked = {s: attacked_count(runner, s) for s in p.eval_settings}
     settings = {"default": f"default ({b.optimizer} optimiser; benign traces over the limits "
-                           f"{OVER_LIMITS_SAID[b.over_limits]})",
-                "paper": "paper (Zhang et al.'s optimiser and fixed limits)"}
+                           f"{OVER_LIMITS_SAID[b.over_limits]}: {attacked.get('default')})",
+                "paper": f"paper (Zhang et al.'s optimiser and fixed limits: {attacked.get('paper')})"}
     return (f"Threat model: {', '.join(test_attacks)} on the target's observed history, at most {b.eps_m:g} m per "
             f"frame, feasible ({FEASIBILITY_SAID[b.feasibility]}) under the test split's limits "
             f"({test.limits.source or 'no source'}); {b.iterations} iterations x {b.restarts} restarts on {drawn}; "
             f"success: moved by more than {runner.cfg.success_tau_m:g} m; settings: "
             + ", ".join(settings.get(s, s) for s in p.eval_settings))
+
+
+def attacked_count(runner: Any, setting: str) -> str:
+    """How many test scenarios ``setting`` attacks, known before any work: its budget's seeded draw
+    after the over-limits rule (``exclude`` leaves those out first), as the evaluation draws it."""
+    from trajrobust.evaluate import attack_population
+    from trajrobust.settings import setting_budget
+
+    budget = setting_budget(runner.preset.eval_attack, setting)
+    drawn, _, over, flags = attack_population(runner.split("test"), budget, runner.cfg.seed)
+    if budget.over_limits == "exclude":
+        return f"{over} left out, {len(drawn)} attacked"
+    return f"{len(drawn)} attacked, {int(flags[drawn].sum())} of them over the limits"
