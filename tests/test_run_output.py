@@ -154,3 +154,24 @@ def test_the_plan_lists_no_dependency_of_a_cached_model(tmp_path):
     weights.parent.mkdir(parents=True)
     weights.write_bytes(b"")
     assert [(s.defense, s.state) for s in stages(runner, "ssat", "ade")] == [("ssat", CACHED)]
+
+
+def test_the_attacked_table_says_what_its_shares_are_and_prints_them_alike():
+    """success, theta<1 and the deviation keep their decimals (tabulate printed 0.00 as 0 and 1.00 as
+    1 beside 0.33), and the header says what each share counts."""
+    from types import SimpleNamespace
+
+    from trajrobust.cli.run_result import format_result
+    from trajrobust.runner import RunConfig
+
+    attack = {"scenarios": 9, "success_rate": 0.0, "limited_share": 1.0, "effective_deviation_m": 0.01,
+              "seconds_per_scenario": 0.02, **{f"{m}_{k}": 1.0 for m in ("ade", "fde", "lateral", "longitudinal")
+                                                for k in ("benign", "adv")}}
+    result = SimpleNamespace(config=RunConfig(preset="smoke", success_tau_m=0.75), train_attack="none",
+                             model_key="0" * 16, num_parameters=1, benign={}, attacks={"ade": attack}, spec=None,
+                             training=[], wall_seconds=1.0, train_seconds=0.0)
+    text = format_result(result)
+    row = next(line for line in text.splitlines() if line.startswith("ade "))
+    assert re.search(r" 0\.00 +1\.00 +0\.010 +0\.020$", row), row
+    assert "success = share of them moved by more than 0.75 m; theta<1 = share whose perturbation was scaled " \
+           "down" in text and "mean |theta*delta| = the applied perturbation's mean length per frame, m" in text

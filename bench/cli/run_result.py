@@ -94,9 +94,14 @@ def format_result(result: Any, usable: int | None = None) -> str:
                          f"{a.get('success_rate', nan):.2f}", f"{a.get('limited_share', nan):.2f}",
                          f"{a.get('effective_deviation_m', nan):.3f}", f"{a['seconds_per_scenario']:.3f}"])
         lines.append("\nAttacked (seeded subset of the test split; benign / attacked; paper.<attack> = the paper "
-                     "setting, Zhang's optimiser and fixed limits; n = scenarios attacked, who they are below)")
+                     "setting, Zhang's optimiser and fixed limits; n = scenarios attacked, who they are below; "
+                     f"success = share of them moved by more than {cfg.success_tau_m:g} m; theta<1 = share whose "
+                     "perturbation was scaled down (by theta) to stay within the bound and the limits; "
+                     "mean |theta*delta| = the applied perturbation's mean length per frame, m)")
+        # the numbers are formatted here: tabulate's number parsing would print 0.00 as 0 and 1.00 as 1
         lines.append(tabulate(rows, headers=["attack", "n", "ADE", "FDE", "lateral", "longitudinal", "success",
-                                             "theta<1", "mean |theta*delta|", "s/scenario"]))
+                                             "theta<1", "mean |theta*delta|", "s/scenario"], disable_numparse=True,
+                              colalign=("left", "right", *["left"] * 4, *["right"] * 4)))
         lines += population_lines(result, usable)
     adversarial = [r for r in result.training if "train_success_rate" in r]
     if adversarial:
