@@ -175,3 +175,18 @@ def test_the_attacked_table_says_what_its_shares_are_and_prints_them_alike():
     assert re.search(r" 0\.00 +1\.00 +0\.010 +0\.020$", row), row
     assert "success = share of them moved by more than 0.75 m; theta<1 = share whose perturbation was scaled " \
            "down" in text and "mean |theta*delta| = the applied perturbation's mean length per frame, m" in text
+
+
+def test_the_end_of_a_cached_run_claims_no_weights_trained_now(tmp_path):
+    from types import SimpleNamespace
+
+    from trajrobust.cli.run import where_written
+
+    runner = SimpleNamespace(cache_dir=tmp_path)
+    args = SimpleNamespace(tracking_uri="sqlite:///x.db")
+    cached = SimpleNamespace(trained_weights={}, model_key="a" * 16, config=SimpleNamespace(dataset="synthetic"))
+    text = where_written(runner, cached, args, "r1", [])
+    assert "(loaded from the cache)" in text and "trained now" not in text and "Written" not in text
+    trained = SimpleNamespace(trained_weights={"a" * 16: tmp_path}, model_key="a" * 16, config=cached.config)
+    assert "records.parquet with one row per scenario and attack, the weights trained now)" in where_written(
+        runner, trained, args, "r1", [])

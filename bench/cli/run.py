@@ -73,7 +73,7 @@ def where_written(runner: Any, result: Any, args: argparse.Namespace, run_id: st
     """The run's end: where its numbers, records and models are (the MLflow run, the cache, exports)."""
     from trajrobust import cachepaths
 
-    lines = ["\nWritten:"]
+    lines = ["\nWhere the results and models are:"]  # a model loaded from the cache was not written now
     for key in dict.fromkeys([*result.trained_weights, result.model_key]):
         done = "trained now" if key in result.trained_weights else "loaded from the cache"
         lines.append(f"  model {key} ({done}): {cachepaths.model_weights(runner.cache_dir, key)}")
@@ -83,8 +83,9 @@ def where_written(runner: Any, result: Any, args: argparse.Namespace, run_id: st
     else:  # the last line names the run (scripts read the id after "(run ")
         from trajrobust import store
 
+        weights = ", the weights trained now" if result.trained_weights else ""  # a cached model's are in the cache
         lines.append("  the MLflow run: parameters, metrics and artifacts (config.json, epoch_log.json, records.parquet "
-                     "with one row per scenario and attack, the weights trained now)")
+                     f"with one row per scenario and attack{weights})")
         lines.append(f"tracked in {args.tracking_uri}, experiment {store.experiment_name(result.config.dataset)} "
                      f"(run {run_id})")
     return "\n".join(lines)
