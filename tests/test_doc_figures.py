@@ -87,15 +87,13 @@ def test_a_block_without_its_end_or_of_an_unknown_name_is_an_error(repo: Path):
 
 
 def test_the_second_modules_blocks_are_checked_and_name_their_files(repo: Path):
-    """trajrobust.report.docfigures_docs registers its renderers in RENDERERS (whichever module is
-    imported first): a stale block of it fails --check, a missing source file names itself."""
+    """trajrobust.report.docfigures_docs's renderers are in RENDERERS: a stale block of it fails
+    --check, a missing source file names itself."""
     from trajrobust.report import docfigures_docs
 
     assert {"budgets-apolloscape", "certified-quick", "tuning-lanegcn"} <= set(docfigures.RENDERERS)
     assert docfigures.RENDERERS["certified-quick"] is docfigures_docs.certified_quick
-    first = subprocess.run([sys.executable, "-c", "import trajrobust.report.docfigures_docs as d; "
-                            "assert 'certified-quick' in d.RENDERERS"], capture_output=True, text=True)
-    assert first.returncode == 0, first.stderr
+    assert set(docfigures_docs.DOC_RENDERERS) <= set(docfigures.RENDERERS)
     budgets = repo / "docs" / "BUDGETS.md"
     text = budgets.read_text()
     budgets.write_text(text.replace("| standard-at | rate x64, benign 1 |", "| standard-at | rate x16 |", 1))

@@ -15,8 +15,6 @@ raises ``FigureError`` naming the file when a row it needs is missing.
 
 from __future__ import annotations
 
-import csv
-import json
 import re
 from collections import Counter
 from pathlib import Path
@@ -24,73 +22,14 @@ from typing import Callable
 
 import pyarrow.parquet as pq
 
+from trajrobust.report.docfigures_docs import DOC_RENDERERS
+from trajrobust.report.docfigures_io import (  # noqa: F401 - FigureError is this module's API too
+    FigureError, _cards, _csv, _json, _mean, _pct, _rel, _row, _signed)
+
 BLOCK = re.compile(r"(<!-- results:begin (?P<name>[\w.-]+) -->\n)(?P<body>.*?)(<!-- results:end (?P=name) -->)", re.S)
 MARKER = re.compile(r"<!-- results:(begin|end) ([\w.-]+) -->")
 #: the folders whose figures the docs quote, in the order the docs present them
 FOLDERS = ("apolloscape", "quick", "smoke")
-
-
-class FigureError(ValueError):
-    """A block cannot be rendered: a results file or one of its rows is missing (the message names it)."""
-
-
-# --- reading results files ---------------------------------------------------------------------
-
-def _json(path: Path) -> dict:
-    if not path.is_file():
-        raise FigureError(f"{path}: missing (a doc figure is rendered from it)")
-    return json.loads(path.read_text())
-
-
-def _csv(path: Path) -> list[dict[str, str]]:
-    if not path.is_file():
-        raise FigureError(f"{path}: missing (a doc figure is rendered from it)")
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _row(rows: list[dict[str, str]], path: Path, **match: str) -> dict[str, str]:
-    hits = [r for r in rows if all(r.get(k) == v for k, v in match.items())]
-    if len(hits) != 1:
-        what = ", ".join(f"{k}={v}" for k, v in match.items())
-        raise FigureError(f"{path}: {'no' if not hits else len(hits)} rows with {what} (one expected)")
-    return hits[0]
-
-
-def _cards(root: Path, folder: str) -> tuple[Path, list[dict]]:
-    """Every leaderboard card of a results folder, ranked (one dataset and preset per folder)."""
-    base = root / "results" / folder / "leaderboard"
-    paths = sorted(p for p in base.glob("*/*/*.json") if not p.name.endswith(".verified.json"))
-    if not paths:
-        raise FigureError(f"{base}: no leaderboard cards (<dataset>/<preset>/<defense>.json)")
-    cards = [_json(p) for p in paths]
-    for p, c in zip(paths, cards):
-        if not isinstance(c.get("rank"), int):
-            raise FigureError(f"{p}: no rank")
-    return paths[0].parent, sorted(cards, key=lambda c: c["rank"])
-
-
-def _mean(card: dict, field: str, where: Path) -> float:
-    try:
-        return float(card[field]["mean"])
-    except (KeyError, TypeError):
-        raise FigureError(f"{where}/{card.get('defense', '?')}.json: no {field}.mean") from None
-
-
-def _pct(card: dict, field: str, where: Path) -> str:
-    if card.get("defense") == "original":
-        return "(reference)"
-    value = _mean(card, field, where)
-    ci = card[field].get("ci95")
-    return f"{value:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]" if ci else f"{value:.1f}"
-
-
-def _signed(x: float) -> str:
-    return f"{x + 0.0:+.2f}".replace("-0.00", "+0.00")  # no negative zero in a table
-
-
-def _rel(root: Path, path: Path) -> str:
-    return str(path.relative_to(root))
 
 
 # --- the blocks ----------------------------------------------------------------------------------
@@ -224,10 +163,8 @@ def matrix_cost(root: Path) -> str:
 RENDERERS: dict[str, Callable[[Path], str]] = {
     "headline": headline, "ssat-apolloscape": ssat_apolloscape, "main-job": main_job,
     "shipped-weights": shipped_weights, "original-settings": original_settings, "matrix-cost": matrix_cost,
+    **DOC_RENDERERS,  # the docs' other blocks (REAL_DATA, BUDGETS, CERTIFIED)
 }
-
-# the docs' other blocks (REAL_DATA, BUDGETS, CERTIFIED): that module adds its renderers to RENDERERS
-import trajrobust.report.docfigures_docs  # noqa: E402,F401
 
 
 # --- blocks in docs ------------------------------------------------------------------------------

@@ -3,7 +3,7 @@
 The second half of ``trajrobust.report.docfigures`` (kept apart so that each module stays short): the
 renderers here read ``results/apolloscape`` (its tuning tables and runs), ``results/quick`` (its
 certify runs) and the budget study in ``docs/budgets/apolloscape``, and register themselves in
-``docfigures.RENDERERS`` when ``docfigures`` is imported. As there, a missing file or row is a
+``docfigures.RENDERERS`` (as ``DOC_RENDERERS``). As there, a missing file or row is a
 ``FigureError`` naming it.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from trajrobust import budgetstudy
-from trajrobust.report.docfigures import RENDERERS, FigureError, _cards, _json, _mean, _rel
+from trajrobust.report.docfigures_io import FigureError, _cards, _json, _mean, _rel
 
 
 def _runs(root: Path, folder: str, columns: list[str]) -> tuple[Path, list[dict]]:
@@ -257,9 +257,10 @@ def certified_attack_reach(root: Path) -> str:
             f"then at least sqrt({t_hist}) x {min(dev):.2f} = {math.sqrt(t_hist) * min(dev):.1f} m.\n")
 
 
-RENDERERS.update({
+#: merged into docfigures.RENDERERS
+DOC_RENDERERS = {
     "apolloscape-cv": apolloscape_cv, "tuning-lanegcn": tuning_lanegcn, "tuning-trajectron": tuning_trajectron,
     "apolloscape-test-original": apolloscape_test_original, "budgets-apolloscape": budgets_apolloscape,
     "budgets-apolloscape-test": budgets_apolloscape_test, "certified-quick": certified_quick,
     "certified-attack-reach": certified_attack_reach,
-})
+}

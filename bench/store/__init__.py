@@ -11,7 +11,7 @@ mlflow itself is imported inside the functions that talk to it, so importing thi
 from trajrobust.store.connection import (
     DEFAULT_URI, EXPERIMENT_KIND, EXPERIMENT_KIND_TAG, INSERT_RACES, KIND_AUDIT, KIND_CELL, KIND_CERTIFY, KIND_MATRIX,
     KIND_TABLES, KIND_TRANSFER, RACES, client, ensure_experiment, experiment_name, experiments, open_sqlite_store, quiet_mlflow,
-    resolve_uri, sqlite_path,
+    resolve_uri, sqlite_path, store_folder,
 )
 from trajrobust.store.provenance import defense_facts_tag, environment_tags, git_info, plugin_tags, versions
 from trajrobust.store.locks import FileLock, cell_lock_path, lock_is_held, model_lock, model_lock_path
