@@ -76,9 +76,16 @@ def budget_for(table: Mapping[str, Any], dataset: str, defense: str) -> Budget:
 
 
 #: the budgets the study chose (docs/BUDGETS.md), per preset then dataset: written from
-#: docs/budgets/<dataset>/chosen.json (a test keeps them equal). quick's are recorded with the
-#: regenerated results/quick; smoke and paper have none.
+#: docs/budgets/<dataset>/chosen.json (a test keeps them equal). smoke and paper have none.
 CHOSEN_BUDGETS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
+    "quick": {"synthetic": {
+        "standard-at": {"set": ["train.finetune_lr_scale=2"], "options": {}},
+        "ssat": {"set": [], "options": {}},
+        "mixup-ssat": {"set": [], "options": {}},
+        "unsup-ssat": {"set": [], "options": {}},
+        "heuristic-aug": {"set": ["train.finetune_lr_scale=8"], "options": {}},
+        "data-aug": {"set": [], "options": {}},
+    }},
     "real": {"apolloscape": {
         "standard-at": {"set": ["train.finetune_lr_scale=16"], "options": {"benign_weight": 1.0}},
         "ssat": {"set": ["train.finetune_lr_scale=16"], "options": {"benign_weight": 1.0}},

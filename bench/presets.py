@@ -347,6 +347,7 @@ QUICK = Preset(
     # throughput (docs/DETERMINISM.md)
     eval_batch_size=80, torch_threads=1,
     dataset_options={"lane_radius_m": 40.0, "segment_m": 4.0, "max_neighbours": 10},
+    defense_budgets=CHOSEN_BUDGETS["quick"],  # chosen on the synthetic world's validation split (docs/BUDGETS.md)
 )
 
 PAPER = Preset(
