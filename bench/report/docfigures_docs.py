@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import statistics
+from functools import partial
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -135,8 +136,8 @@ def apolloscape_test_original(root: Path) -> str:
             f"scenarios, constant velocity {cells[0]['v1/benign/cv_ade']:.2f} m ({_rel(root, path)}).\n")
 
 
-def _study(root: Path) -> tuple[Path, list[dict], dict, list[dict]]:
-    base = root / "docs" / "budgets" / "apolloscape"
+def _study(root: Path, dataset: str) -> tuple[Path, list[dict], dict, list[dict]]:
+    base = root / "docs" / "budgets" / dataset
     paths = sorted((base / "rows").glob("*.json"))
     if not paths:
         raise FigureError(f"{base / 'rows'}: no rows (<defense>__<candidate>__s<seed>.json)")
@@ -152,9 +153,9 @@ def _study(root: Path) -> tuple[Path, list[dict], dict, list[dict]]:
     return base, rows, chosen, summary
 
 
-def budgets_apolloscape(root: Path) -> str:
-    """The ApolloScape budget study: Original, every defense's chosen candidate and Standard AT's others."""
-    base, rows, chosen, summary = _study(root)
+def budgets_study(root: Path, dataset: str) -> str:
+    """A dataset's budget study: Original, every defense's chosen candidate and Standard AT's others."""
+    base, rows, chosen, summary = _study(root, dataset)
     orig = summary[0]
     by = {(r["defense"], r["candidate"]): r for r in summary}
 
@@ -187,12 +188,12 @@ def budgets_apolloscape(root: Path) -> str:
             f"({_rel(root, base)}: rows/, chosen.json).\n")
 
 
-def budgets_apolloscape_test(root: Path) -> str:
-    """The budgeted defenses on test (results/apolloscape): mitigation and benign cost per train attack."""
-    _, _, chosen, _ = _study(root)
-    where, cards = _cards(root, "apolloscape")
+def budgets_test(root: Path, dataset: str, folder: str) -> str:
+    """The budgeted defenses on test (results/FOLDER): mitigation and benign cost per train attack."""
+    _, _, chosen, _ = _study(root, dataset)
+    where, cards = _cards(root, folder)
     by = {c["defense"]: c for c in cards}
-    path, rows = _runs(root, "apolloscape", ["defense", "train_attack", "model", "seed", "v1/benign/ade"])
+    path, rows = _runs(root, folder, ["defense", "train_attack", "model", "seed", "v1/benign/ade"])
     orig = statistics.mean(c["v1/benign/ade"] for c in _cells(rows, path, defense="original", model="lanegcn"))
     attacks = ("ade", "lateral", "longitudinal")
     lines = ["| defense | mitigation (%) [95 % CI] | benign cost, trained on ADE / lateral / longitudinal |",
@@ -260,7 +261,9 @@ def certified_attack_reach(root: Path) -> str:
 #: merged into docfigures.RENDERERS
 DOC_RENDERERS = {
     "apolloscape-cv": apolloscape_cv, "tuning-lanegcn": tuning_lanegcn, "tuning-trajectron": tuning_trajectron,
-    "apolloscape-test-original": apolloscape_test_original, "budgets-apolloscape": budgets_apolloscape,
-    "budgets-apolloscape-test": budgets_apolloscape_test, "certified-quick": certified_quick,
+    "apolloscape-test-original": apolloscape_test_original, "budgets-apolloscape": partial(budgets_study, dataset="apolloscape"),
+    "budgets-apolloscape-test": partial(budgets_test, dataset="apolloscape", folder="apolloscape"),
+    "budgets-synthetic": partial(budgets_study, dataset="synthetic"),
+    "budgets-quick-test": partial(budgets_test, dataset="synthetic", folder="quick"), "certified-quick": certified_quick,
     "certified-attack-reach": certified_attack_reach,
 }
