@@ -9,9 +9,10 @@ from typing import Any
 from trajrobust import budgetstudy as study
 
 
-def load_rows(out: Path) -> list[dict[str, Any]]:
+def load_rows(out: Path, folder: str = "rows") -> list[dict[str, Any]]:
+    """The study's measurements (``rows/``) or its training-guard results (``guard/``)."""
     rows = []
-    for path in sorted((out / "rows").glob("*.json")):
+    for path in sorted((out / folder).glob("*.json")):
         try:
             rows.append(json.loads(path.read_text()))
         except json.JSONDecodeError as exc:
@@ -28,7 +29,9 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
     """Write ``study.md``, ``study.png`` and ``chosen.json`` into ``out``; returns their paths."""
     summary = study.summarise(load_rows(out), seeds)
     extra = study.attack_budgets_that_matter(summary) if "standard-at" in defenses else ()
-    chosen = {d: study.choose(summary, d, extra if d != "standard-at" else ()) for d in defenses}
+    guard = load_rows(out, "guard")
+    failed = {d: study.guard_failures(guard, d) for d in defenses}
+    chosen = {d: study.choose(summary, d, extra if d != "standard-at" else (), failed[d]) for d in defenses}
     lines = [f"# Budget study: {dataset}, preset `{preset}`, seeds {', '.join(map(str, seeds))}", "",
              f"Made by `{command}`. Validation split only; the rule (docs/BUDGETS.md) was fixed before",
              "the study ran: the lowest robust error (ADE under the ADE attack, default setting) whose benign",
@@ -44,6 +47,13 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
     elif "standard-at" in defenses:
         lines += ["Second phase: on Standard AT no train-time attack budget beat \"rate x16\" by more than "
                   f"{study.TIE_SHARE:.0%}, so the SSAT family kept the preset's attack budget.", ""]
+    if guard:
+        passed = sorted({(r["defense"], r["candidate"]) for r in guard} - {(d, c) for d in failed for c in failed[d]})
+        lines += [f"Training guard: each adversarial defense's chosen candidate trained under the "
+                  f"{' and '.join(study.GUARD_TRAIN_ATTACKS)} attacks for every seed; a model worse than constant "
+                  "velocity on validation makes its candidate inadmissible and the rule chooses again. "
+                  + "; ".join([*(f"{d} / {c}: failed ({w})" for d in defenses for c, w in failed[d].items()),
+                               *(f"{d} / {c}: passed" for d, c in passed)]) + ".", ""]
     lines += ["| defense | candidate | budget | benign ADE (m) | benign cost | robust error (m) | per seed | "
               "mitigation | train s | chosen |", "|---|---|---|---|---|---|---|---|---|---|"]
     for d in defenses:
@@ -52,7 +62,8 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
         for r in sorted((r for r in summary if r["defense"] == d and r["candidate"] in names),
                         key=lambda r: names.index(r["candidate"])):
             mark = "**chosen**" if pick and r["candidate"] == pick["candidate"] else \
-                ("over the bound" if r["benign_cost"] > study.MAX_BENIGN_COST else "")
+                (f"failed the training guard ({failed[d][r['candidate']]})" if r["candidate"] in failed[d] else
+                 "over the bound" if r["benign_cost"] > study.MAX_BENIGN_COST else "")
             budget = ", ".join([*r["budget"]["set"], *(f"{k}={v}" for k, v in r["budget"]["options"].items())]) or "preset"
             lines.append(f"| {d} | {r['candidate']} | `{budget}` | {r['val_ade']:.3f} | {r['benign_cost']:.3f}x | "
                          f"{r['val_robust']:.3f} | {_fmt_seeds(r['val_robust_seeds'])} | "

@@ -12,7 +12,12 @@ candidate budgets (``grid``), each trained on the training split for every seed 
 - no admissible candidate: the one with the lowest benign cost, flagged ``admissible = False``;
 - second phase: the train-attack budgets tried on Standard AT that beat the same rate at the
   preset's attack by more than ``TIE_SHARE`` are tried on the SSAT family too
-  (``attack_budgets_that_matter``).
+  (``attack_budgets_that_matter``);
+- the training guard: a defense's chosen candidate is trained under the matrix's other train
+  attacks (``GUARD_TRAIN_ATTACKS``) for every seed, and one whose model there ends worse than
+  constant velocity on validation (the guard every training stage runs, ``trajrobust.train``) is
+  inadmissible: the rule chooses again without it (``guard_failures``). A budget the matrix cannot
+  train is not a budget; the study itself measures under the ADE attack only.
 """
 
 from __future__ import annotations
@@ -34,6 +39,9 @@ AUGMENTATION = ("heuristic-aug", "data-aug")
 #: the train attack the adversarial candidates train under (the leaderboard's; the budget is then
 #: used for every train attack)
 STUDY_TRAIN_ATTACK = "ade"
+#: the matrix's other train attacks, under which a chosen budget must still train (the guard);
+#: longitudinal first, the one that has diverged
+GUARD_TRAIN_ATTACKS = ("longitudinal", "lateral")
 
 
 @dataclass(frozen=True)
@@ -138,16 +146,29 @@ def summarise(rows: Iterable[Mapping[str, Any]], seeds: list[int]) -> list[dict[
     return out
 
 
-def choose(summary: list[dict[str, Any]], defense: str, extra: tuple[Candidate, ...] = ()) -> dict[str, Any] | None:
-    """The rule (module docstring) on ``defense``'s summarised candidates of its grid, in grid order."""
+def guard_failures(guard_rows: Iterable[Mapping[str, Any]], defense: str) -> dict[str, str]:
+    """``defense``'s candidates that failed the training guard: name -> where (train attack, seed)."""
+    out: dict[str, str] = {}
+    for r in sorted(guard_rows, key=lambda r: (r["candidate"], r["train_attack"], r["seed"])):
+        if r["defense"] == defense and not r["passed"] and r["candidate"] not in out:
+            out[r["candidate"]] = f"{r['train_attack']}, seed {r['seed']}"
+    return out
+
+
+def choose(summary: list[dict[str, Any]], defense: str, extra: tuple[Candidate, ...] = (),
+           failed: Iterable[str] = ()) -> dict[str, Any] | None:
+    """The rule (module docstring) on ``defense``'s summarised candidates of its grid, in grid order;
+    ``failed``: the candidates that failed the training guard (inadmissible)."""
     names = [c.name for c in grid(defense, extra)]
+    failed = set(failed)
     cands = sorted((r for r in summary if r["defense"] == defense and r["candidate"] in names),
                    key=lambda r: names.index(r["candidate"]))
     if not cands:
         return None
-    admissible = [r for r in cands if r["benign_cost"] <= MAX_BENIGN_COST]
+    admissible = [r for r in cands if r["benign_cost"] <= MAX_BENIGN_COST and r["candidate"] not in failed]
     if not admissible:
-        return {**min(cands, key=lambda r: r["benign_cost"]), "admissible": False}
+        pool = [r for r in cands if r["candidate"] not in failed] or cands
+        return {**min(pool, key=lambda r: r["benign_cost"]), "admissible": False}
     best = min(r["val_robust"] for r in admissible)
     first = next(r for r in admissible if r["val_robust"] <= best * (1 + TIE_SHARE))
     return {**first, "admissible": True}

@@ -13,6 +13,9 @@ scenarios drawn by the seed. Then it applies the rule (docs/BUDGETS.md) and writ
 - ``rows/*.json``: one measurement each (resumable: a row already there is not measured again, and
   every trained model is cached under its own key, so an interrupted study loses at most the
   models in flight);
+- ``guard/*.json``: the training guard, one per (chosen candidate, other train attack, seed): did
+  the model the matrix will train beat constant velocity on validation (a failure makes the rule
+  choose again);
 - ``study.md``: the table, the rule and the chosen budgets; ``study.png``: each candidate's robust
   error against its benign cost, the chosen one marked; ``chosen.json``: the choice, in the form of
   ``Preset.defense_budgets``, for the preset to record (the study never edits code).
@@ -107,11 +110,78 @@ def _unit(args: dict[str, Any]) -> list[str]:
     return done
 
 
-def _run_units(units: list[dict[str, Any]], jobs: int, desc: str, quiet: bool) -> None:
+def _guard_path(out: Path, defense: str, candidate: str, attack: str, seed: int) -> Path:
+    safe = candidate.replace(" ", "").replace(",", "_")
+    return out / "guard" / f"{defense}__{safe}__{attack}__s{seed}.json"
+
+
+def _guard_unit(args: dict[str, Any]) -> list[str]:
+    """One (defense, candidate, seed) of the training guard: its model under each other train attack
+    of the matrix, trained as the matrix would, must beat constant velocity on validation. Stops at
+    the first that does not (the candidate is then out). Runs in a worker process."""
+    from trajrobust.train import DivergedStageError
+
+    out, defense, seed = Path(args["out"]), args["defense"], args["seed"]
+    runner = Runner(RunConfig(dataset=args["dataset"], root=args["root"], preset=args["preset"], seed=seed,
+                              progress=False, threads=1, **({"cache_dir": args["cache_dir"]} if args["cache_dir"] else {})))
+    extra = tuple(c for c in study.ATTACK_BUDGET_GRID if c.name in args.get("extra", ()))
+    cand = next(c for c in study.grid(defense, extra) if c.name == args["candidate"])
+    budget = cand.budget(runner.preset.train.finetune_lr_scale)
+    runner.preset = replace(runner.preset, defense_budgets={args["dataset"]: {defense: budget.to_json()}})
+    done = []
+    for attack in study.GUARD_TRAIN_ATTACKS:
+        path = _guard_path(out, defense, cand.name, attack, seed)
+        if path.exists():
+            if not json.loads(path.read_text())["passed"]:
+                break
+            continue
+        t0 = time.time()
+        try:
+            runner.model(defense, attack)
+            passed, error = True, None
+        except DivergedStageError as exc:  # the training guard: the model is never saved
+            passed, error = False, str(exc)
+        _write_json(path, {"defense": defense, "candidate": cand.name, "seed": seed, "train_attack": attack,
+                           "budget": budget.to_json(), "model_key": run_key(runner.spec(defense, attack), "model"),
+                           "passed": passed, "error": error, "train_seconds": time.time() - t0})
+        done.append(path.name)
+        if not passed:
+            break
+    return done
+
+
+def _guard(args: argparse.Namespace, common: dict[str, Any], seeds: list[int], defenses: list[str]) -> None:
+    """The training guard (trajrobust.budgetstudy): until every adversarial defense's choice has
+    trained under every other train attack for every seed, train the ones missing; a failure
+    makes the rule choose again, and that choice is guarded in turn."""
+    from trajrobust.budgetrender import load_rows
+
+    while True:
+        summary = study.summarise(load_rows(args.out), seeds)
+        extra = study.attack_budgets_that_matter(summary) if "standard-at" in defenses else ()
+        guard = load_rows(args.out, "guard")
+        units = []
+        for d in (d for d in defenses if d in study.ADVERSARIAL):
+            mine = extra if d != "standard-at" else ()
+            pick = study.choose(summary, d, mine, study.guard_failures(guard, d))
+            if pick is None:
+                continue
+            for s in seeds:
+                paths = [_guard_path(args.out, d, pick["candidate"], a, s) for a in study.GUARD_TRAIN_ATTACKS]
+                if not all(p.exists() for p in paths) and not any(
+                        p.exists() and not json.loads(p.read_text())["passed"] for p in paths):
+                    units.append(dict(common, defense=d, seed=s, candidate=pick["candidate"],
+                                      extra=[c.name for c in mine]))
+        if not units:
+            return
+        _run_units(units, args.jobs, "training guard", args.quiet, work=_guard_unit)
+
+
+def _run_units(units: list[dict[str, Any]], jobs: int, desc: str, quiet: bool, work: Any = None) -> None:
     """Each unit in a worker process; a failed unit is named and stops the study (rows kept)."""
     bar = tqdm(total=len(units), desc=desc, disable=quiet, unit="unit")
     with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("forkserver")) as pool:
-        futures = {pool.submit(_unit, u): u for u in units}
+        futures = {pool.submit(work or _unit, u): u for u in units}
         for fut in as_completed(futures):
             u = futures[fut]
             try:
@@ -163,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             units = [dict(common, defense=d, seed=s, extra=[c.name for c in extra])
                      for d in defenses if d in study.ADVERSARIAL and d != "standard-at" for s in seeds]
             _run_units(units, args.jobs, f"second phase ({', '.join(c.name for c in extra)})", args.quiet)
+        _guard(args, common, seeds, defenses)
     from trajrobust.budgetrender import render
     paths = render(args.out, seeds, defenses, dataset=args.dataset, preset=args.preset,
                    command=" ".join(["python scripts/budget_study.py", *(argv if argv is not None else sys.argv[1:])]))

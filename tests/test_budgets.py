@@ -81,6 +81,37 @@ def test_rule_prefers_the_cheaper_within_one_percent_and_flags_none_admissible()
     assert pick["candidate"] == "rate x16" and not pick["admissible"]
 
 
+def _guard_row(candidate: str, attack: str, seed: int, passed: bool) -> dict:
+    return {"defense": "standard-at", "candidate": candidate, "train_attack": attack, "seed": seed, "passed": passed}
+
+
+def test_a_candidate_that_fails_the_training_guard_is_not_chosen_and_the_rule_chooses_again(tmp_path):
+    """A budget whose model diverges under another train attack (worse than constant velocity on
+    validation) cannot be the matrix's: the next candidate by the same rule is taken."""
+    rows = _rows({"original": [(1.0, 10.0), (1.0, 10.0)], "preset": [(1.0, 9.0), (1.0, 9.0)],
+                  "rate x4": [(1.1, 8.0), (1.1, 8.0)], "rate x16": [(1.12, 8.5), (1.12, 8.5)]})
+    summary = study.summarise(rows, [0, 1])
+    guard = [_guard_row("rate x4", "longitudinal", 0, False), _guard_row("rate x4", "lateral", 1, True),
+             _guard_row("rate x16", "longitudinal", 0, True)]
+    failed = study.guard_failures(guard, "standard-at")
+    assert failed == {"rate x4": "longitudinal, seed 0"}
+    assert study.choose(summary, "standard-at")["candidate"] == "rate x4"
+    assert study.choose(summary, "standard-at", failed=failed)["candidate"] == "rate x16"
+    everything = {"preset": "x", "rate x4": "x", "rate x16": "x"}
+    pick = study.choose(summary, "standard-at", failed=everything)  # all failed: flagged, never silently chosen
+    assert not pick["admissible"]
+    (tmp_path / "rows").mkdir()
+    (tmp_path / "guard").mkdir()
+    for i, row in enumerate(rows):
+        (tmp_path / "rows" / f"{i}.json").write_text(json.dumps(row))
+    for i, row in enumerate(guard):
+        (tmp_path / "guard" / f"{i}.json").write_text(json.dumps(row))
+    md, _, js = render(tmp_path, [0, 1], ["standard-at"], dataset="synthetic", preset="smoke", command="x")
+    assert json.loads(js.read_text())["candidates"] == {"standard-at": "rate x16"}
+    text = md.read_text()
+    assert "failed the training guard (longitudinal, seed 0)" in text and "standard-at / rate x4: failed" in text
+
+
 def test_a_candidate_missing_a_seed_is_not_chosen_and_original_must_be_complete():
     rows = _rows({"original": [(1.0, 10.0), (1.0, 10.0)], "preset": [(1.0, 9.0), (1.0, 9.0)],
                   "rate x4": [(1.0, 1.0)]})
