@@ -79,7 +79,7 @@ def budget_for(table: Mapping[str, Any], dataset: str, defense: str) -> Budget:
 #: docs/budgets/<dataset>/chosen.json (a test keeps them equal). smoke and paper have none.
 CHOSEN_BUDGETS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "quick": {"synthetic": {
-        "standard-at": {"set": ["train.finetune_lr_scale=2"], "options": {}},
+        "standard-at": {"set": [], "options": {}},
         "ssat": {"set": [], "options": {}},
         "mixup-ssat": {"set": [], "options": {}},
         "unsup-ssat": {"set": [], "options": {}},
