@@ -30,6 +30,9 @@ def test_a_redirected_run_reads_cleanly_plan_first_and_names_its_run(tmp_path):
     training = lines.index(f"[benign] training model {key}: epochs 1-2")
     threat = next(i for i, line in enumerate(lines) if line.startswith("Threat model: ade on the target's"))
     assert plan < threat < training
+    # smoke's models do not beat constant velocity (its guard is off): the plan says so, not the user's guess
+    note = next(i for i, line in enumerate(lines) if line.startswith("Note: preset smoke checks the plumbing only"))
+    assert plan < note < threat and "Its numbers are not results" in lines[note]
     # the plan says per setting how many scenarios it attacks, before the work: the n of the table
     planned = re.search(r"default \(.*: (\d+) left out, (\d+) attacked\)", lines[threat])
     assert planned, lines[threat]

@@ -24,6 +24,10 @@ def format_plan(runner: Any) -> str:
         attack = f", under the {s.train_attack} attack" if s.train_attack != "none" else ""
         lines.append(f"  {i}. {s.defense} ({s.label}{attack}): model {s.model_key}, "
                      + STATE_SAID[s.state].format(weights=s.weights))
+    if not getattr(runner.preset, "beat_constant_velocity", True):
+        # smoke's models are a plumbing check: without this line its numbers read as results
+        lines.append(f"Note: preset {cfg.preset} checks the plumbing only: its models are trained too briefly to beat "
+                     "constant velocity, and the guard that refuses such a model is off. Its numbers are not results.")
     lines.append(threat_line(runner, list(cfg.test_attacks)))
     return "\n".join(lines)
 
