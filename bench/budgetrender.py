@@ -9,14 +9,21 @@ from typing import Any
 from trajrobust import budgetstudy as study
 
 
-def load_rows(out: Path, folder: str = "rows") -> list[dict[str, Any]]:
-    """The study's measurements (``rows/``) or its training-guard results (``guard/``)."""
+def load_rows(out: Path, folder: str = "rows", scale: float | None = None, **expect: Any) -> list[dict[str, Any]]:
+    """The study's measurements (``rows/``) or its training-guard results (``guard/``), each checked
+    (``budgetstudy.check_record``): a bad one is an error naming its file, never skipped."""
     rows = []
-    for path in sorted((out / folder).glob("*.json")):
+    for path in sorted((Path(out) / folder).glob("*.json")):
         try:
-            rows.append(json.loads(path.read_text()))
+            rec = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: not JSON ({exc.msg}); delete it to measure that row again") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{path}: unreadable ({exc})") from None
+        problem = study.check_record(path.name, rec, folder, scale, **expect)
+        if problem:
+            raise ValueError(f"{path}: {problem}; delete it to measure that row again")
+        rows.append(rec)
     return rows
 
 
@@ -25,11 +32,13 @@ def _fmt_seeds(values: list[float]) -> str:
 
 
 def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, preset: str,
-           command: str) -> list[Path]:
-    """Write ``study.md``, ``study.png`` and ``chosen.json`` into ``out``; returns their paths."""
-    summary = study.summarise(load_rows(out), seeds)
+           command: str, scale: float | None = None, **expect: Any) -> list[Path]:
+    """Write ``study.md``, ``study.png`` and ``chosen.json`` into ``out``; returns their paths.
+    ``scale`` and ``expect`` check the records (``load_rows``)."""
+    expect = {"dataset": dataset, "preset": preset, **expect}
+    summary = study.summarise(load_rows(out, "rows", scale, **expect), seeds)
     extra = study.attack_budgets_that_matter(summary) if "standard-at" in defenses else ()
-    guard = load_rows(out, "guard")
+    guard = load_rows(out, "guard", scale, **expect)
     failed = {d: study.guard_failures(guard, d) for d in defenses}
     chosen = {d: study.choose(summary, d, extra if d != "standard-at" else (), failed[d]) for d in defenses}
     lines = [f"# Budget study: {dataset}, preset `{preset}`, seeds {', '.join(map(str, seeds))}", "",

@@ -105,6 +105,71 @@ def grid(defense: str, extra: tuple[Candidate, ...] = ()) -> tuple[Candidate, ..
     return tuple(c for c in COST_ORDER if c in allowed)
 
 
+def _safe(candidate: str) -> str:
+    return candidate.replace(" ", "").replace(",", "_")
+
+
+def row_name(defense: str, candidate: str, seed: int) -> str:
+    """The file of one measurement in ``rows/``."""
+    return f"{defense}__{_safe(candidate)}__s{seed}.json"
+
+
+def guard_name(defense: str, candidate: str, attack: str, seed: int) -> str:
+    """The file of one training-guard result in ``guard/``."""
+    return f"{defense}__{_safe(candidate)}__{attack}__s{seed}.json"
+
+
+#: the fields every record needs, and their types: ``rows/`` (a measurement), ``guard/`` (a guard result)
+RECORD_FIELDS = {
+    "rows": {"defense": str, "candidate": str, "seed": int, "val_ade": float, "val_robust": float, "budget": dict},
+    "guard": {"defense": str, "candidate": str, "seed": int, "train_attack": str, "passed": bool, "budget": dict},
+}
+
+
+def _typed(value: Any, kind: type) -> bool:
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and bool(np.isfinite(value))
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, kind)
+
+
+def check_record(name: str, rec: Any, folder: str, scale: float | None = None, **expect: Any) -> str | None:
+    """What is wrong with one record of ``folder`` (rows | guard) stored in file ``name``, or None.
+    ``scale``: the preset's ``train.finetune_lr_scale`` (the candidate's budget must be the one it
+    gives); ``expect``: dataset / preset / val_subset the record must have where it states them
+    (rows written before they were recorded state none)."""
+    if not isinstance(rec, dict):
+        return "not a JSON object"
+    for field_name, kind in RECORD_FIELDS[folder].items():
+        if field_name not in rec:
+            return f"no field {field_name!r}"
+        if not _typed(rec[field_name], kind):
+            return f"field {field_name!r} is {rec[field_name]!r}, not {kind.__name__}"
+    for key, want in expect.items():
+        if want is not None and key in rec and rec[key] != want:
+            return f"made with {key} {rec[key]!r}, not this study's {want!r} (another study's record?)"
+    d, c, s = rec["defense"], rec["candidate"], rec["seed"]
+    if folder == "guard" and rec["train_attack"] not in GUARD_TRAIN_ATTACKS:
+        return f"train_attack {rec['train_attack']!r} is not one the guard trains under ({', '.join(GUARD_TRAIN_ATTACKS)})"
+    want_name = guard_name(d, c, rec["train_attack"], s) if folder == "guard" else row_name(d, c, s)
+    if want_name != name:
+        return f"holds {d} / {c!r} / seed {s}, whose file is {want_name}"
+    if d == "original" and folder == "rows":
+        cand = Candidate("-") if c == "-" else None
+    else:
+        try:
+            cand = next((x for x in grid(d, ATTACK_BUDGET_GRID) if x.name == c), None)
+        except ValueError as exc:
+            return str(exc)
+    if cand is None:
+        return f"{d} has no candidate {c!r} in the grid"
+    want = cand.budget(scale).to_json() if scale is not None or d == "original" else None
+    if want is not None and rec["budget"] != want:
+        return f"budget {rec['budget']} is not candidate {c!r}'s at this preset ({want})"
+    return None
+
+
 def attack_budgets_that_matter(summary: list[dict[str, Any]]) -> tuple[Candidate, ...]:
     """The train-attack budgets (``ATTACK_BUDGET_GRID``) whose Standard AT robust error is more than
     ``TIE_SHARE`` below "rate x16"'s (the same rate with the preset's attack): the rule's second

@@ -43,8 +43,7 @@ from trajrobust.runner import RunConfig, Runner
 
 
 def _row_path(out: Path, defense: str, candidate: str, seed: int) -> Path:
-    safe = candidate.replace(" ", "").replace(",", "_")
-    return out / "rows" / f"{defense}__{safe}__s{seed}.json"
+    return out / "rows" / study.row_name(defense, candidate, seed)
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -79,7 +78,7 @@ def _unit(args: dict[str, Any]) -> list[str]:
         if not path.exists():
             t0 = time.time()
             row = _measure(runner, "original", "none", args["val_subset"])
-            _write_json(path, {"defense": "original", "candidate": "-", "seed": seed, **row,
+            _write_json(path, {"defense": "original", "candidate": "-", "seed": seed, **row, **_stamp(args),
                                "model_key": run_key(runner.spec("original", "none"), "model"),
                                "seconds": time.time() - t0, "budget": {"set": [], "options": {}}})
             done.append(path.name)
@@ -103,7 +102,7 @@ def _unit(args: dict[str, Any]) -> list[str]:
         row = _measure(runner, defense, train_attack, args["val_subset"])
         success = [r["train_success_rate"] for r in runner.epoch_log if "train_success_rate" in r]
         _write_json(path, {"defense": defense, "candidate": cand.name, "seed": seed, "train_attack": train_attack,
-                           "budget": budget.to_json(), "model_key": key, **row,
+                           "budget": budget.to_json(), "model_key": key, **row, **_stamp(args),
                            "train_success_rate": success[-1] if success else None,
                            "train_seconds": model_seconds, "seconds": time.time() - t0})
         done.append(path.name)
@@ -111,8 +110,19 @@ def _unit(args: dict[str, Any]) -> list[str]:
 
 
 def _guard_path(out: Path, defense: str, candidate: str, attack: str, seed: int) -> Path:
-    safe = candidate.replace(" ", "").replace(",", "_")
-    return out / "guard" / f"{defense}__{safe}__{attack}__s{seed}.json"
+    return out / "guard" / study.guard_name(defense, candidate, attack, seed)
+
+
+def _stamp(args: dict[str, Any]) -> dict[str, Any]:
+    """What makes a record this study's (checked when the folder is read: budgetstudy.check_record)."""
+    return {"dataset": args["dataset"], "preset": args["preset"], "val_subset": args["val_subset"]}
+
+
+def _load(args: argparse.Namespace, folder: str = "rows") -> list[dict[str, Any]]:
+    from trajrobust.budgetrender import load_rows
+
+    return load_rows(args.out, folder, args.scale, dataset=args.dataset, preset=args.preset,
+                     **({"val_subset": args.val_subset} if folder == "rows" else {}))
 
 
 def _guard_unit(args: dict[str, Any]) -> list[str]:
@@ -143,7 +153,8 @@ def _guard_unit(args: dict[str, Any]) -> list[str]:
             passed, error = False, str(exc)
         _write_json(path, {"defense": defense, "candidate": cand.name, "seed": seed, "train_attack": attack,
                            "budget": budget.to_json(), "model_key": run_key(runner.spec(defense, attack), "model"),
-                           "passed": passed, "error": error, "train_seconds": time.time() - t0})
+                           "passed": passed, "error": error, "train_seconds": time.time() - t0,
+                           "dataset": args["dataset"], "preset": args["preset"]})
         done.append(path.name)
         if not passed:
             break
@@ -154,12 +165,10 @@ def _guard(args: argparse.Namespace, common: dict[str, Any], seeds: list[int], d
     """The training guard (trajrobust.budgetstudy): until every adversarial defense's choice has
     trained under every other train attack for every seed, train the ones missing; a failure
     makes the rule choose again, and that choice is guarded in turn."""
-    from trajrobust.budgetrender import load_rows
-
     while True:
-        summary = study.summarise(load_rows(args.out), seeds)
+        summary = study.summarise(_load(args), seeds)
         extra = study.attack_budgets_that_matter(summary) if "standard-at" in defenses else ()
-        guard = load_rows(args.out, "guard")
+        guard = _load(args, "guard")
         units = []
         for d in (d for d in defenses if d in study.ADVERSARIAL):
             mine = extra if d != "standard-at" else ()
@@ -193,12 +202,10 @@ def _run_units(units: list[dict[str, Any]], jobs: int, desc: str, quiet: bool, w
     bar.close()
 
 
-def _extra(out: Path, seeds: list[int], defenses: list[str]) -> tuple[study.Candidate, ...]:
-    from trajrobust.budgetrender import load_rows
-
+def _extra(args: argparse.Namespace, seeds: list[int], defenses: list[str]) -> tuple[study.Candidate, ...]:
     if "standard-at" not in defenses:
         return ()
-    return study.attack_budgets_that_matter(study.summarise(load_rows(out), seeds))
+    return study.attack_budgets_that_matter(study.summarise(_load(args), seeds))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -215,10 +222,46 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render", action="store_true", help="only re-render the table and picture from the rows")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
-    seeds = [int(s) for s in args.seeds.split(",")]
+    try:
+        return _main(args, argv)
+    except (ValueError, OSError) as exc:  # bad input or a bad record: one line naming it, no traceback
+        print(f"budget_study: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _seeds(text: str) -> list[int]:
+    items = [s.strip() for s in text.split(",")]
+    if not all(s.isdigit() for s in items):
+        raise ValueError(f"--seeds: a comma-separated list of non-negative integers, got {text!r}")
+    seeds = [int(s) for s in items]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds: {text!r} names a seed twice")
+    return seeds
+
+
+def _main(args: argparse.Namespace, argv: list[str] | None) -> int:
+    from trajrobust.presets import PRESETS
+    from trajrobust.settings import for_dataset
+
+    seeds = _seeds(args.seeds)
     defenses = [d.strip() for d in args.defenses.split(",") if d.strip()]
+    if not defenses:
+        raise ValueError(f"--defenses: no defense in {args.defenses!r}")
     for d in defenses:
         study.grid(d)  # an unknown defense fails before any work
+    if args.preset not in PRESETS:
+        raise ValueError(f"--preset: unknown preset {args.preset!r} (one of {', '.join(PRESETS)})")
+    args.scale = for_dataset(PRESETS[args.preset], args.dataset).train.finetune_lr_scale
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out}: exists and is not a folder")
+    if args.render and not (args.out / "rows").is_dir():
+        raise ValueError(f"--render: {args.out / 'rows'} does not exist (run the study first)")
+    if not args.render:
+        try:  # an unwritable --out fails here, before any work
+            (args.out / "rows").mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"--out {args.out}: cannot make its rows/ ({exc.strerror or exc})") from None
+    _load(args), _load(args, "guard")  # every record already there is this study's, before any work
     common = dict(out=str(args.out), dataset=args.dataset, root=args.root, preset=args.preset,
                   cache_dir=args.cache_dir, val_subset=args.val_subset)
     if not args.render:
@@ -228,14 +271,15 @@ def main(argv: list[str] | None = None) -> int:
                         key=lambda u: -len(study.grid(u["defense"])))
         _run_units(units, args.jobs, "budget study", args.quiet)
         # the rule's second phase: the train-attack budgets that mattered on Standard AT, on the SSAT family
-        extra = _extra(args.out, seeds, defenses)
+        extra = _extra(args, seeds, defenses)
         if extra:
             units = [dict(common, defense=d, seed=s, extra=[c.name for c in extra])
                      for d in defenses if d in study.ADVERSARIAL and d != "standard-at" for s in seeds]
             _run_units(units, args.jobs, f"second phase ({', '.join(c.name for c in extra)})", args.quiet)
         _guard(args, common, seeds, defenses)
     from trajrobust.budgetrender import render
-    paths = render(args.out, seeds, defenses, dataset=args.dataset, preset=args.preset,
+    paths = render(args.out, seeds, defenses, dataset=args.dataset, preset=args.preset, scale=args.scale,
+                   val_subset=args.val_subset,
                    command=" ".join(["python scripts/budget_study.py", *(argv if argv is not None else sys.argv[1:])]))
     for p in paths:
         print(p)

@@ -62,8 +62,19 @@ def _rows(values: dict[str, list[tuple[float, float]]]) -> list[dict]:
         for seed, (ade, robust) in enumerate(per_seed):
             out.append({"defense": "original" if name == "original" else "standard-at",
                         "candidate": "-" if name == "original" else name, "seed": seed, "val_ade": ade,
-                        "val_robust": robust, "budget": {"set": [name], "options": {}}})
+                        "val_robust": robust, "budget": {"set": [] if name == "original" else [name], "options": {}}})
     return out
+
+
+def _write(folder, rows, guard=()) -> None:
+    """The records as the study names them (rows/<defense>__<candidate>__s<seed>.json, guard/...)."""
+    (folder / "rows").mkdir(exist_ok=True)
+    (folder / "guard").mkdir(exist_ok=True)
+    for row in rows:
+        (folder / "rows" / study.row_name(row["defense"], row["candidate"], row["seed"])).write_text(json.dumps(row))
+    for row in guard:
+        name = study.guard_name(row["defense"], row["candidate"], row["train_attack"], row["seed"])
+        (folder / "guard" / name).write_text(json.dumps(row))
 
 
 def test_rule_takes_the_lowest_robust_error_within_the_bound():
@@ -82,7 +93,8 @@ def test_rule_prefers_the_cheaper_within_one_percent_and_flags_none_admissible()
 
 
 def _guard_row(candidate: str, attack: str, seed: int, passed: bool) -> dict:
-    return {"defense": "standard-at", "candidate": candidate, "train_attack": attack, "seed": seed, "passed": passed}
+    return {"defense": "standard-at", "candidate": candidate, "train_attack": attack, "seed": seed, "passed": passed,
+            "budget": {"set": [candidate], "options": {}}}
 
 
 def test_a_candidate_that_fails_the_training_guard_is_not_chosen_and_the_rule_chooses_again(tmp_path):
@@ -100,12 +112,7 @@ def test_a_candidate_that_fails_the_training_guard_is_not_chosen_and_the_rule_ch
     everything = {"preset": "x", "rate x4": "x", "rate x16": "x"}
     pick = study.choose(summary, "standard-at", failed=everything)  # all failed: flagged, never silently chosen
     assert not pick["admissible"]
-    (tmp_path / "rows").mkdir()
-    (tmp_path / "guard").mkdir()
-    for i, row in enumerate(rows):
-        (tmp_path / "rows" / f"{i}.json").write_text(json.dumps(row))
-    for i, row in enumerate(guard):
-        (tmp_path / "guard" / f"{i}.json").write_text(json.dumps(row))
+    _write(tmp_path, rows, guard)
     md, _, js = render(tmp_path, [0, 1], ["standard-at"], dataset="synthetic", preset="smoke", command="x")
     assert json.loads(js.read_text())["candidates"] == {"standard-at": "rate x16"}
     text = md.read_text()
@@ -121,15 +128,44 @@ def test_a_candidate_missing_a_seed_is_not_chosen_and_original_must_be_complete(
 
 
 def test_render_writes_table_picture_and_choice(tmp_path):
-    (tmp_path / "rows").mkdir()
-    for i, row in enumerate(_rows({"original": [(1.0, 10.0)], "preset": [(1.0, 9.0)], "rate x4": [(1.1, 7.0)]})):
-        (tmp_path / "rows" / f"{i}.json").write_text(json.dumps(row))
+    _write(tmp_path, _rows({"original": [(1.0, 10.0)], "preset": [(1.0, 9.0)], "rate x4": [(1.1, 7.0)]}))
     md, png, js = render(tmp_path, [0], ["standard-at"], dataset="synthetic", preset="smoke", command="x")
     assert "**chosen**" in md.read_text() and png.stat().st_size > 10_000
     assert json.loads(js.read_text())["candidates"] == {"standard-at": "rate x4"}
     (tmp_path / "rows" / "bad.json").write_text("{")
     with pytest.raises(ValueError, match="bad.json: not JSON"):
         render(tmp_path, [0], ["standard-at"], dataset="synthetic", preset="smoke", command="x")
+
+
+def test_a_hand_edited_or_foreign_record_is_an_error_naming_its_file_never_skipped(tmp_path):
+    """A record that is not what its file says (another seed, another candidate's budget, another
+    study's preset, a missing or mistyped field) would be silently mis-summarised: each is refused."""
+    scale = 0.25  # smoke's train.finetune_lr_scale
+    rows = _rows({"original": [(1.0, 10.0), (1.0, 10.0)]})
+    for seed in (0, 1):
+        for cand in study.grid("standard-at")[:2]:
+            rows.append({"defense": "standard-at", "candidate": cand.name, "seed": seed, "val_ade": 1.0,
+                         "val_robust": 9.0, "budget": cand.budget(scale).to_json(), "preset": "smoke"})
+    good = dict(dataset="synthetic", preset="smoke", command="x", scale=scale)
+    _write(tmp_path, rows)
+    render(tmp_path, [0, 1], ["standard-at"], **good)  # as written: fine
+    path = tmp_path / "rows" / study.row_name("standard-at", "rate x4", 1)
+    ok = json.loads(path.read_text())
+    for edit, says in [({"seed": 0}, "whose file is standard-at__ratex4__s0.json"),
+                       ({"budget": {"set": [], "options": {}}}, "is not candidate 'rate x4''s"),
+                       ({"preset": "quick"}, "preset 'quick'"), ({"val_robust": "9"}, "'val_robust' is '9'"),
+                       ({"candidate": "rate x5"}, "whose file is"), ({"val_ade": None}, "'val_ade' is None")]:
+        path.write_text(json.dumps({**ok, **edit}))
+        with pytest.raises(ValueError, match=f"{path.name}: .*{says[:20]}".replace("(", r"\(").replace("'", ".")):
+            render(tmp_path, [0, 1], ["standard-at"], **good)
+    path.write_text(json.dumps({k: v for k, v in ok.items() if k != "val_ade"}))
+    with pytest.raises(ValueError, match="no field 'val_ade'"):
+        render(tmp_path, [0, 1], ["standard-at"], **good)
+    path.write_text(json.dumps(ok))
+    guard = _guard_row("rate x4", "lateral", 0, True) | {"budget": study.grid("standard-at")[1].budget(scale).to_json()}
+    _write(tmp_path, [], [guard | {"passed": "false"}])
+    with pytest.raises(ValueError, match="'passed' is 'false', not bool"):
+        render(tmp_path, [0, 1], ["standard-at"], **good)
 
 
 def test_second_phase_takes_the_attack_budgets_that_beat_the_same_rate_on_standard_at():
@@ -215,3 +251,23 @@ def test_every_committed_card_states_the_budget_its_preset_chose():
             assert budget["options"][k] == v, f"{card_path}: option {k}={v} not on the card"
         checked += 1
     assert checked >= 6  # the ApolloScape study's six defenses at least
+
+
+def test_the_study_script_refuses_bad_input_in_one_line_before_any_work(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "budget_study.py"
+    spec = importlib.util.spec_from_file_location("budget_study_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    (tmp_path / "file").write_text("")
+    base = ["--preset", "smoke", "--jobs", "1"]
+    for args, says in [(["--seeds", "0,,1"], "--seeds: a comma-separated list"), (["--seeds", "0,0"], "names a seed twice"),
+                       (["--defenses", "ssatt"], "not 'ssatt'"), (["--out", str(tmp_path / "file")], "is not a folder"),
+                       (["--render", "--out", str(tmp_path / "none")], "run the study first")]:
+        argv = base + (args if "--out" in args else args + ["--out", str(tmp_path / "study")])
+        assert script.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert says in err and "\n" not in err and err.startswith("budget_study: error:"), err
+    assert not (tmp_path / "study").exists()  # nothing was started
