@@ -70,7 +70,9 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
         names = [c.name for c in study.grid(d, extra if d != "standard-at" else ())]
         for r in sorted((r for r in summary if r["defense"] == d and r["candidate"] in names),
                         key=lambda r: names.index(r["candidate"])):
-            mark = "**chosen**" if pick and r["candidate"] == pick["candidate"] else \
+            mark = ("**chosen**" + ("" if pick["admissible"] else f", flagged: {pick['flag']}")
+                    + (f", failed the training guard ({failed[d][r['candidate']]})" if r["candidate"] in failed[d] else "")) \
+                if pick and r["candidate"] == pick["candidate"] else \
                 (f"failed the training guard ({failed[d][r['candidate']]})" if r["candidate"] in failed[d] else
                  "over the bound" if r["benign_cost"] > study.MAX_BENIGN_COST else "")
             budget = ", ".join([*r["budget"]["set"], *(f"{k}={v}" for k, v in r["budget"]["options"].items())]) or "preset"
@@ -80,15 +82,17 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
     missing = [d for d in defenses if chosen[d] is None]
     if missing:
         lines += ["", f"Not yet measured on every seed: {', '.join(missing)}."]
-    flagged = [d for d in defenses if chosen[d] and not chosen[d]["admissible"]]
+    flagged = {d: chosen[d]["flag"] for d in defenses if chosen[d] and not chosen[d]["admissible"]}
     if flagged:
-        lines += ["", f"No candidate within the bound: {', '.join(flagged)} (the lowest benign cost is taken)."]
+        lines += ["", "**Flagged** (chosen by the rule's fallback, not an admissible candidate: see chosen.json's "
+                  "\"flagged\"):", "", *(f"- {d}: {why}." for d, why in flagged.items())]
     md = out / "study.md"
     md.write_text("\n".join(lines) + "\n")
     table = {dataset: {d: chosen[d]["budget"] for d in defenses if chosen[d]}}
     js = out / "chosen.json"
     js.write_text(json.dumps({"defense_budgets": table, "candidates": {d: chosen[d]["candidate"] for d in defenses
-                                                                         if chosen[d]}}, indent=1, sort_keys=True) + "\n")
+                                                                         if chosen[d]},
+                              **({"flagged": flagged} if flagged else {})}, indent=1, sort_keys=True) + "\n")
     return [md, _picture(out / "study.png", summary, chosen, defenses, dataset, preset), js]
 
 

@@ -231,9 +231,11 @@ def choose(summary: list[dict[str, Any]], defense: str, extra: tuple[Candidate, 
     if not cands:
         return None
     admissible = [r for r in cands if r["benign_cost"] <= MAX_BENIGN_COST and r["candidate"] not in failed]
-    if not admissible:
-        pool = [r for r in cands if r["candidate"] not in failed] or cands
-        return {**min(pool, key=lambda r: r["benign_cost"]), "admissible": False}
+    if not admissible:  # flagged, with why: the table and chosen.json both say so
+        pool = [r for r in cands if r["candidate"] not in failed]
+        flag = "no candidate within the bound (the lowest benign cost is taken)" if pool else \
+            "every candidate failed the training guard: no budget the matrix can train"
+        return {**min(pool or cands, key=lambda r: r["benign_cost"]), "admissible": False, "flag": flag}
     best = min(r["val_robust"] for r in admissible)
     first = next(r for r in admissible if r["val_robust"] <= best * (1 + TIE_SHARE))
     return {**first, "admissible": True}

@@ -283,6 +283,8 @@ def _main(args: argparse.Namespace, argv: list[str] | None) -> int:
                    command=" ".join(["python scripts/budget_study.py", *(argv if argv is not None else sys.argv[1:])]))
     for p in paths:
         print(p)
+    for d, why in json.loads(paths[-1].read_text()).get("flagged", {}).items():
+        print(f"budget_study: flagged: {d}: {why}", file=sys.stderr)  # never a silent choice
     return 0
 
 

@@ -117,6 +117,13 @@ def test_a_candidate_that_fails_the_training_guard_is_not_chosen_and_the_rule_ch
     assert json.loads(js.read_text())["candidates"] == {"standard-at": "rate x16"}
     text = md.read_text()
     assert "failed the training guard (longitudinal, seed 0)" in text and "standard-at / rate x4: failed" in text
+    every = [_guard_row(c, "longitudinal", 0, False) for c in ("preset", "rate x16")]
+    _write(tmp_path, [], every)  # now every candidate has failed: flagged in both files, never silently chosen
+    md, _, js = render(tmp_path, [0, 1], ["standard-at"], dataset="synthetic", preset="smoke", command="x")
+    assert "every candidate failed the training guard" in json.loads(js.read_text())["flagged"]["standard-at"]
+    chosen_line = next(line for line in md.read_text().splitlines() if "**chosen**" in line)
+    assert "flagged: every candidate failed the training guard" in chosen_line and "failed the training guard (" in chosen_line
+    assert "No candidate within the bound" not in md.read_text()
 
 
 def test_a_candidate_missing_a_seed_is_not_chosen_and_original_must_be_complete():
