@@ -37,7 +37,9 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
     ``scale`` and ``expect`` check the records (``load_rows``)."""
     expect = {"dataset": dataset, "preset": preset, **expect}
     summary = study.summarise(load_rows(out, "rows", scale, **expect), seeds)
-    extra = study.attack_budgets_that_matter(summary) if "standard-at" in defenses else ()
+    # the second phase is the rows' (Standard AT's, wherever measured), not --defenses': the SSAT family's
+    # choice is the same whichever defenses are rendered
+    extra = study.attack_budgets_that_matter(summary)
     guard = load_rows(out, "guard", scale, **expect)
     failed = {d: study.guard_failures(guard, d) for d in defenses}
     chosen = {d: study.choose(summary, d, extra if d != "standard-at" else (), failed[d]) for d in defenses}

@@ -167,7 +167,7 @@ def _guard(args: argparse.Namespace, common: dict[str, Any], seeds: list[int], d
     makes the rule choose again, and that choice is guarded in turn."""
     while True:
         summary = study.summarise(_load(args), seeds)
-        extra = study.attack_budgets_that_matter(summary) if "standard-at" in defenses else ()
+        extra = study.attack_budgets_that_matter(summary)  # as render's: the rows', whatever --defenses
         guard = _load(args, "guard")
         units = []
         for d in (d for d in defenses if d in study.ADVERSARIAL):
@@ -203,8 +203,7 @@ def _run_units(units: list[dict[str, Any]], jobs: int, desc: str, quiet: bool, w
 
 
 def _extra(args: argparse.Namespace, seeds: list[int], defenses: list[str]) -> tuple[study.Candidate, ...]:
-    if "standard-at" not in defenses:
-        return ()
+    # Standard AT measured in this folder (now or before) decides the second phase, whatever --defenses
     return study.attack_budgets_that_matter(study.summarise(_load(args), seeds))
 
 

@@ -186,6 +186,18 @@ def test_second_phase_takes_the_attack_budgets_that_beat_the_same_rate_on_standa
     assert study.attack_budgets_that_matter(study.summarise(rows[:2], [0])) == ()  # not all measured yet
 
 
+def test_the_ssat_familys_choice_does_not_depend_on_which_defenses_are_rendered(tmp_path):
+    rows = _rows({"original": [(1.0, 10.0)], "rate x16": [(1.1, 8.0)], "rate x16, 2 restarts": [(1.1, 8.0)],
+                  "rate x16, 10 iterations": [(1.1, 7.0)]})
+    for name, robust in (("preset", 9.0), ("rate x16, 10 iterations", 6.0)):
+        rows.append({"defense": "ssat", "candidate": name, "seed": 0, "val_ade": 1.0, "val_robust": robust,
+                     "budget": {"set": [name], "options": {}}})
+    _write(tmp_path, rows)
+    picks = [json.loads(render(tmp_path, [0], defenses, dataset="synthetic", preset="smoke", command="x")[-1]
+                        .read_text())["candidates"]["ssat"] for defenses in (["standard-at", "ssat"], ["ssat"])]
+    assert picks == ["rate x16, 10 iterations"] * 2
+
+
 @pytest.mark.slow
 def test_study_script_runs_resumes_and_renders(tmp_path):
     import subprocess
