@@ -65,6 +65,9 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
                   "velocity on validation makes its candidate inadmissible and the rule chooses again. "
                   + "; ".join([*(f"{d} / {c}: failed ({w})" for d in defenses for c, w in failed[d].items()),
                                *(f"{d} / {c}: passed" for d, c in passed)]) + ".", ""]
+        if any(r.get("checked") is False for r in guard):
+            lines += ["**The guard checked nothing here**: this preset does not require a model to beat constant "
+                      "velocity (`beat_constant_velocity` off), so \"passed\" only means the model trained.", ""]
     lines += ["| defense | candidate | budget | benign ADE (m) | benign cost | robust error (m) | per seed | "
               "mitigation | train s | chosen |", "|---|---|---|---|---|---|---|---|---|---|"]
     for d in defenses:

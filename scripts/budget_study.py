@@ -154,7 +154,9 @@ def _guard_unit(args: dict[str, Any]) -> list[str]:
         _write_json(path, {"defense": defense, "candidate": cand.name, "seed": seed, "train_attack": attack,
                            "budget": budget.to_json(), "model_key": run_key(runner.spec(defense, attack), "model"),
                            "passed": passed, "error": error, "train_seconds": time.time() - t0,
-                           "dataset": args["dataset"], "preset": args["preset"]})
+                           "dataset": args["dataset"], "preset": args["preset"],
+                           # a preset without the check (smoke) trains anything: "passed" then checked nothing
+                           "checked": bool(runner.preset.beat_constant_velocity)})
         done.append(path.name)
         if not passed:
             break

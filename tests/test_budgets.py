@@ -124,6 +124,9 @@ def test_a_candidate_that_fails_the_training_guard_is_not_chosen_and_the_rule_ch
     chosen_line = next(line for line in md.read_text().splitlines() if "**chosen**" in line)
     assert "flagged: every candidate failed the training guard" in chosen_line and "failed the training guard (" in chosen_line
     assert "No candidate within the bound" not in md.read_text()
+    _write(tmp_path, [], [_guard_row("rate x16", "lateral", 0, True) | {"checked": False}])  # smoke: no check
+    assert "The guard checked nothing here" in render(tmp_path, [0, 1], ["standard-at"], dataset="synthetic",
+                                                      preset="smoke", command="x")[0].read_text()
 
 
 def test_a_candidate_missing_a_seed_is_not_chosen_and_original_must_be_complete():
