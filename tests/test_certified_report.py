@@ -226,3 +226,27 @@ def test_missing_certify_records_or_weights_fail_naming_them(store):
         "seed 0, none: certified: weights "
         f"{json.loads((dest / CARD).read_text())['card']['models'][0]['model_key']}.safetensors "
         "(a certified model ships its weights)"]
+
+
+def test_the_committed_models_pass_the_soundness_check_their_folder_records():
+    """results/*/soundness_check.json: bench certify --check-scenarios on the committed seed-0 models.
+    No attacked smoothed output left its certified box beyond what the confidence level allows, and
+    the bounds checked are the committed ones (the same keyed noise gives the same bound)."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "results"
+    files = sorted(root.glob("*/soundness_check.json"))
+    assert files, "no committed soundness check"
+    for path in files:
+        doc = json.loads(path.read_text())
+        committed = {f"{c['defense']}-{c['train_attack']}-s{c['seed']}": c["doc"]["radii"]["0.5"]["ade_upper"]
+                     for c in json.loads((path.parent / "runs" / "certified.json").read_text())}
+        assert set(doc["models"]) == set(committed), f"{path}: not every certified model was checked"
+        for cell, m in doc["models"].items():
+            assert m["certified_ade_upper_r0.5_m"] == pytest.approx(committed[cell], abs=1e-3), f"{path}: {cell}"
+            assert {c["radius_m"] for c in m["checks"]} >= {0.1, 0.25, 0.5, 1.0}
+            for c in m["checks"]:
+                assert c["scenarios"] > 0
+                assert c["confident_violations"] <= c["allowed"], f"{path}: {cell} r={c['radius_m']}"
+                assert c["metric_violations"] <= c["allowed"], f"{path}: {cell} r={c['radius_m']}"

@@ -131,7 +131,9 @@ def compare_leaderboard(expected: Path, actual: Path, tol: float) -> list[str]:
 MADE_ELSEWHERE = ("README.md", "machine.txt", "threat_sweep.md", "threat_sweep.csv", "threat_sweep.png",
                   "threat_sweep_apolloscape.md", "threat_sweep_apolloscape.csv", "threat_sweep_apolloscape.png",
                   "tuning_lanegcn.md", "tuning_lanegcn.json", "tuning_trajectron.md", "tuning_trajectron.json",
-                  "tuning_predictor.md", "tuning_predictor.json", "seed_spread.md", "seed_spread.json")
+                  "tuning_predictor.md", "tuning_predictor.json", "seed_spread.md", "seed_spread.json",
+                  # bench certify --check-scenarios on the committed models (its runs are not exported)
+                  "soundness_check.json")
 
 _STAMP = re.compile(rb"generated \d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ")
 VOLATILE_META = ("generated_at", "tables_code")
