@@ -27,6 +27,18 @@ def load_rows(out: Path, folder: str = "rows", scale: float | None = None, **exp
     return rows
 
 
+def _mark(row: dict[str, Any], pick: dict[str, Any] | None, failed: dict[str, str]) -> str:
+    """The table's last column for one candidate: chosen (and flagged why), failed the guard, over the bound."""
+    parts = []
+    if pick and row["candidate"] == pick["candidate"]:
+        parts.append("**chosen**" + ("" if pick["admissible"] else f", flagged: {pick['flag']}"))
+    if row["candidate"] in failed:
+        parts.append(f"failed the training guard ({failed[row['candidate']]})")
+    elif not parts and row["benign_cost"] > study.MAX_BENIGN_COST:
+        parts.append("over the bound")
+    return ", ".join(parts)
+
+
 def _fmt_seeds(values: list[float]) -> str:
     return " / ".join(f"{v:.2f}" for v in values)
 
@@ -75,11 +87,7 @@ def render(out: Path, seeds: list[int], defenses: list[str], *, dataset: str, pr
         names = [c.name for c in study.grid(d, extra if d != "standard-at" else ())]
         for r in sorted((r for r in summary if r["defense"] == d and r["candidate"] in names),
                         key=lambda r: names.index(r["candidate"])):
-            mark = ("**chosen**" + ("" if pick["admissible"] else f", flagged: {pick['flag']}")
-                    + (f", failed the training guard ({failed[d][r['candidate']]})" if r["candidate"] in failed[d] else "")) \
-                if pick and r["candidate"] == pick["candidate"] else \
-                (f"failed the training guard ({failed[d][r['candidate']]})" if r["candidate"] in failed[d] else
-                 "over the bound" if r["benign_cost"] > study.MAX_BENIGN_COST else "")
+            mark = _mark(r, pick, failed[d])
             budget = ", ".join([*r["budget"]["set"], *(f"{k}={v}" for k, v in r["budget"]["options"].items())]) or "preset"
             lines.append(f"| {d} | {r['candidate']} | `{budget}` | {r['val_ade']:.3f} | {r['benign_cost']:.3f}x | "
                          f"{r['val_robust']:.3f} | {_fmt_seeds(r['val_robust_seeds'])} | "

@@ -368,8 +368,9 @@ class Runner:
                          trained_weights=dict(self.trained_now))
 
 
-def check_writable_dir(path: Path, what: str) -> None:
-    """Create ``path`` if needed and check a file can be written in it, before any work is done."""
+def check_writable_dir(path: Path, what: str, problem: str = "not a writable folder") -> None:
+    """Create ``path`` if needed and check a file can be written in it, before any work is done;
+    the error names ``what`` (the option), the path and ``problem``."""
     if path.exists() and not path.is_dir():
         raise RuntimeError(f"{what} {path}: is a file, not a folder")
     try:
@@ -378,7 +379,7 @@ def check_writable_dir(path: Path, what: str) -> None:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
-        raise RuntimeError(f"{what} {path}: not a writable folder ({exc.strerror or exc})") from None
+        raise RuntimeError(f"{what} {path}: {problem} ({exc.strerror or exc})") from None
 
 
 def hide_labels(s: ScenarioSet, fraction: float, seed: int) -> ScenarioSet:

@@ -66,12 +66,27 @@ def _measure(runner: Runner, defense: str, train_attack: str, subset: int) -> di
             "val_robust_benign": float(rec["attack_metric_benign"].mean()), "val_robust_n": int(len(rec))}
 
 
+def _runner(args: dict[str, Any], seed: int) -> Runner:
+    """The unit's Runner: the study's dataset and preset, one thread, no bars."""
+    return Runner(RunConfig(dataset=args["dataset"], root=args["root"], preset=args["preset"], seed=seed,
+                            progress=False, threads=1, **({"cache_dir": args["cache_dir"]} if args["cache_dir"] else {})))
+
+
+def _at_budget(runner: Runner, base_preset: Any, dataset: str, defense: str, cand: study.Candidate) -> Any:
+    """Set ``cand`` as ``defense``'s budget, as the preset would record it (the same model key)."""
+    budget = cand.budget(base_preset.train.finetune_lr_scale)
+    runner.preset = replace(base_preset, defense_budgets={dataset: {defense: budget.to_json()}})
+    return budget
+
+
+def _guard_failed(path: Path) -> bool:
+    return path.exists() and not json.loads(path.read_text())["passed"]
+
+
 def _unit(args: dict[str, Any]) -> list[str]:
     """One (defense, seed): every candidate not yet measured. Runs in a worker process."""
     out, defense, seed = Path(args["out"]), args["defense"], args["seed"]
-    base_cfg = RunConfig(dataset=args["dataset"], root=args["root"], preset=args["preset"], seed=seed,
-                         progress=False, threads=1, **({"cache_dir": args["cache_dir"]} if args["cache_dir"] else {}))
-    runner = Runner(base_cfg)
+    runner = _runner(args, seed)
     done = []
     if defense == "original":
         path = _row_path(out, "original", "-", seed)
@@ -90,9 +105,7 @@ def _unit(args: dict[str, Any]) -> list[str]:
         path = _row_path(out, defense, cand.name, seed)
         if path.exists():
             continue
-        budget = cand.budget(base_preset.train.finetune_lr_scale)
-        # the candidate is the defense's budget, as the preset would record it: the same model key
-        runner.preset = replace(base_preset, defense_budgets={args["dataset"]: {defense: budget.to_json()}})
+        budget = _at_budget(runner, base_preset, args["dataset"], defense, cand)
         key = run_key(runner.spec(defense, train_attack), "model")
         t0 = time.time()
         runner.epoch_log = []
@@ -132,18 +145,16 @@ def _guard_unit(args: dict[str, Any]) -> list[str]:
     from trajrobust.train import DivergedStageError
 
     out, defense, seed = Path(args["out"]), args["defense"], args["seed"]
-    runner = Runner(RunConfig(dataset=args["dataset"], root=args["root"], preset=args["preset"], seed=seed,
-                              progress=False, threads=1, **({"cache_dir": args["cache_dir"]} if args["cache_dir"] else {})))
+    runner = _runner(args, seed)
     extra = tuple(c for c in study.ATTACK_BUDGET_GRID if c.name in args.get("extra", ()))
     cand = next(c for c in study.grid(defense, extra) if c.name == args["candidate"])
-    budget = cand.budget(runner.preset.train.finetune_lr_scale)
-    runner.preset = replace(runner.preset, defense_budgets={args["dataset"]: {defense: budget.to_json()}})
+    budget = _at_budget(runner, runner.preset, args["dataset"], defense, cand)
     done = []
     for attack in study.GUARD_TRAIN_ATTACKS:
         path = _guard_path(out, defense, cand.name, attack, seed)
+        if _guard_failed(path):
+            break
         if path.exists():
-            if not json.loads(path.read_text())["passed"]:
-                break
             continue
         t0 = time.time()
         try:
@@ -179,8 +190,7 @@ def _guard(args: argparse.Namespace, common: dict[str, Any], seeds: list[int], d
                 continue
             for s in seeds:
                 paths = [_guard_path(args.out, d, pick["candidate"], a, s) for a in study.GUARD_TRAIN_ATTACKS]
-                if not all(p.exists() for p in paths) and not any(
-                        p.exists() and not json.loads(p.read_text())["passed"] for p in paths):
+                if not all(p.exists() for p in paths) and not any(_guard_failed(p) for p in paths):
                     units.append(dict(common, defense=d, seed=s, candidate=pick["candidate"],
                                       extra=[c.name for c in mine]))
         if not units:

@@ -72,11 +72,6 @@ def check_out_folder(out: Path) -> None:
             raise ValueError(f"--out {out}: {parent} is a file, not a folder")
     # made and probed now: a folder that cannot be written (read-only, /proc) must fail before the
     # work, not after an hour of it with a bare errno
-    import tempfile
+    from trajrobust.runner import check_writable_dir
 
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out):
-            pass
-    except OSError as exc:
-        raise ValueError(f"--out {out}: cannot be written ({exc.strerror or exc})") from None
+    check_writable_dir(out, "--out", "cannot be written")
